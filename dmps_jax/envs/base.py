@@ -1,0 +1,157 @@
+"""The `SafeEnv` contract shared by all 13 benchmarks.
+
+An env object is a frozen dataclass: it holds only what fixes array shapes (action and
+observation sizes, the backup horizon), hashes by value, and is passed to `jit` as a static
+argument. Everything numeric lives in an `EnvParams` pytree (traced), and the episode lives in an
+env-specific state pytree with at least a `steps` field (int32, steps taken this episode).
+
+Pure functions every env implements (all jittable, all vmappable, none of them call `step`):
+
+- ``initial_state(key, params) -> state``            a fresh episode's first state
+- ``dynamics(state, action, params) -> state``       the deterministic transition the shield uses as
+                                                     its perfect model; it moves the hazards and
+                                                     increments ``steps``; ``action`` is in
+                                                     [-1, 1]^d (it is not clipped here, exactly as in
+                                                     the reference code)
+- ``reward(state, action, next_state, params) -> (reward, terminated)``  terminated = task success
+- ``observation(state, params) -> obs``              float32 vector of length ``obs_dim``
+- ``is_safe(state, params) -> bool``                 False for any non-finite state
+- ``reference_stable(state, params) -> bool``        the reference code's ``stable`` predicate
+- ``backup_action(state, params) -> action``         the backup policy, an action in [-1, 1]^d
+
+Provided here:
+
+- ``is_stable``: the stable set the shields use, ``reference_stable`` tightened so that it is
+  closed under the backup (see `is_stable`).
+- ``reset(key, params) -> (obs, state)``
+- ``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
+  = sanitise the action + ``dynamics`` + ``reward`` + auto-reset.  ``terminated`` is success,
+  ``truncated`` is the time limit without success. On either, the returned ``obs``/``state`` are
+  those of a new episode and ``info["final_obs"]``/``info["final_state"]`` hold the true last ones
+  (bootstrap time-outs from ``final_obs``). ``info["unsafe"]`` says whether the state reached by
+  this step (before any reset) is unsafe.
+
+Out-of-range actions: ``step`` clips every component to [-1, 1] and maps NaN to 0 and +-inf to
++-1 (`sanitize_action`). The shields treat non-finite proposals as invalid instead (see
+``dmps_jax.shield``). A wrongly shaped action raises ``ValueError`` at trace time.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+
+
+@struct.dataclass
+class EnvParams:
+    """Traced numeric parameters common to all envs. ``max_steps``: the episode's time limit."""
+
+    max_steps: int = 500
+
+
+def tree_select(pred: Array, on_true: Any, on_false: Any) -> Any:
+    """Leaf-wise ``where(pred, on_true, on_false)`` for two pytrees of the same structure."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def all_finite(tree: Any) -> Array:
+    """True iff every floating leaf of ``tree`` is finite everywhere."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def sanitize_action(action: Array) -> Array:
+    """The documented clamp of `SafeEnv.step`: NaN -> 0, +-inf -> +-1, then clip to [-1, 1]."""
+    action = jnp.nan_to_num(jnp.asarray(action, jnp.float32), nan=0.0, posinf=1.0, neginf=-1.0)
+    return jnp.clip(action, -1.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SafeEnv:
+    """Base class of the 13 benchmarks. Subclasses set the class attributes below and implement
+    the seven pure functions listed in the module docstring."""
+
+    name: ClassVar[str]            # canonical id, e.g. "double-gates+-point"
+    reference_class: ClassVar[str]  # the reference code's class name, e.g. "ThickDoubleGatePoint"
+    action_dim: ClassVar[int]
+    obs_dim: ClassVar[int]
+    #: fixed number of backup steps the recoverability check may take before it gives up
+    backup_horizon: ClassVar[int]
+
+    # ---- to implement -------------------------------------------------------------------
+    def default_params(self) -> EnvParams:
+        raise NotImplementedError
+
+    def initial_state(self, key: Array, params: EnvParams) -> Any:
+        raise NotImplementedError
+
+    def dynamics(self, state: Any, action: Array, params: EnvParams) -> Any:
+        raise NotImplementedError
+
+    def reward(self, state: Any, action: Array, next_state: Any, params: EnvParams):
+        raise NotImplementedError
+
+    def observation(self, state: Any, params: EnvParams) -> Array:
+        raise NotImplementedError
+
+    def is_safe(self, state: Any, params: EnvParams) -> Array:
+        raise NotImplementedError
+
+    def reference_stable(self, state: Any, params: EnvParams) -> Array:
+        raise NotImplementedError
+
+    def backup_action(self, state: Any, params: EnvParams) -> Array:
+        raise NotImplementedError
+
+    # ---- provided -----------------------------------------------------------------------
+    def is_stable(self, state: Any, params: EnvParams) -> Array:
+        """The shields' stable set: ``reference_stable(s)`` and ``is_safe(s)``, and the same two
+        hold one backup step later.
+
+        The reference's stable sets allow a small speed, so a "stable" state right at a hazard
+        border can drift into the hazard on the next backup step. Requiring the backup successor
+        to be safe and reference-stable too removes that: the successor has (numerically) zero
+        speed, so it is a fixed point of the backup and stays where it is, safe. Mount-car is the
+        exception: its stable set (v >= 0) is not invariant, but the backup keeps the car safe and
+        brings it back into the stable set within the backup horizon (tested)."""
+        nxt = self.dynamics(state, self.backup_action(state, params), params)
+        return (self.reference_stable(state, params) & self.is_safe(state, params)
+                & self.reference_stable(nxt, params) & self.is_safe(nxt, params))
+
+    def check_action_shape(self, action: Array) -> None:
+        """Raise ``ValueError`` (at trace time) unless ``action`` has shape ``(action_dim,)``."""
+        shape = jnp.shape(action)
+        if shape != (self.action_dim,):
+            raise ValueError(
+                f"{self.name}: action must have shape ({self.action_dim},), got {shape}")
+
+    def reset(self, key: Array, params: EnvParams):
+        """A new episode: ``(obs, state)``."""
+        state = self.initial_state(key, params)
+        return self.observation(state, params), state
+
+    def step(self, key: Array, state: Any, action: Array, params: EnvParams):
+        """One environment step with auto-reset (see the module docstring)."""
+        self.check_action_shape(action)
+        action = sanitize_action(action)
+        next_state = self.dynamics(state, action, params)
+        reward, terminated = self.reward(state, action, next_state, params)
+        terminated = jnp.asarray(terminated, bool)
+        truncated = (next_state.steps >= params.max_steps) & ~terminated
+        final_obs = self.observation(next_state, params)
+        reset_obs, reset_state = self.reset(key, params)
+        done = terminated | truncated
+        info = {
+            "final_obs": final_obs,
+            "final_state": next_state,
+            "unsafe": ~self.is_safe(next_state, params),
+        }
+        obs = jnp.where(done, reset_obs, final_obs)
+        state_out = tree_select(done, reset_state, next_state)
+        return obs, state_out, jnp.asarray(reward, jnp.float32), terminated, truncated, info
