@@ -1,0 +1,35 @@
+"""The MPS shield: execute the proposal if it is recoverable, else the backup action.
+
+``mps_shield(env, params, state, proposed) -> (action, ShieldInfo)`` is pure and jittable, and
+vmaps over states and proposals (``jax.vmap(mps_shield, in_axes=(None, None, 0, 0))``); ``env`` is
+static. A proposal with a non-finite component is invalid (``reason = INVALID_ACTION``, a trigger);
+finite proposals are clipped to [-1, 1] and the clipped action is the one checked and executed.
+The fallback, ``env.backup_action(state)``, is certified whenever ``state`` was reached through the
+shield (the stable set is closed under the backup), which makes the shielded rollout safe forever.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.shield.recoverable import INVALID_ACTION, check_recoverable, validate_action
+from dmps_jax.shield.types import ShieldInfo
+
+
+def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
+               horizon: int | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """One MPS-shielded decision (see the module docstring); ``horizon`` overrides
+    ``env.backup_horizon`` for the recoverability check."""
+    action, valid = validate_action(env, proposed)
+    check = check_recoverable(env, params, state, action, horizon)
+    accept = valid & check.certified
+    executed = jnp.where(accept, action, env.backup_action(state, params))
+    info = ShieldInfo(
+        triggered=~accept,
+        reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
+        backup_steps=check.backup_steps,
+    )
+    return executed, info

@@ -1,0 +1,99 @@
+"""The recoverability (invariant-set) check: does the backup policy bring a state to rest safely?
+
+`certify_state(env, params, s)` runs the env's backup policy from ``s`` for at most
+``env.backup_horizon`` steps (a fixed bound, never an unbounded loop), using the env's own
+deterministic ``dynamics`` as the model (hazards move exactly as in the real env; the step counter
+and ``done`` are ignored). It returns a `Recoverability` record:
+
+========================  ==========================================================
+``reason``                meaning
+========================  ==========================================================
+``CERTIFIED`` (0)         ``s`` is safe and the backup reached ``env.is_stable`` safely
+``UNSAFE_NEXT`` (1)       ``s`` itself is unsafe (or non-finite)
+``UNSAFE_BACKUP`` (2)     a state visited by the backup is unsafe
+``HORIZON_EXHAUSTED`` (3) the backup was still not stable after ``horizon`` steps
+``INVALID_ACTION`` (4)    (shields only) the proposed action had a non-finite component
+========================  ==========================================================
+
+``backup_steps`` counts the backup steps taken (0 when ``s`` is already stable).
+
+`check_recoverable(env, params, state, action)` certifies the successor ``dynamics(state,
+action)``: this is the shields' test of a proposed action. Both are pure, jittable and vmap over
+states and actions (``jax.vmap(check_recoverable, in_axes=(None, None, 0, 0))``); under ``vmap``
+the loop runs until the slowest element is done, never more than ``horizon`` iterations.
+
+Why this is sound: a state is certified only if the backup from it reaches a stable state with
+every visited state safe; the stable set is closed under the backup (`SafeEnv.is_stable`), so the
+backup successor of a certified state is certified again, and a certified fallback always exists.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dmps_jax.envs.base import EnvParams, SafeEnv
+
+CERTIFIED = 0
+UNSAFE_NEXT = 1
+UNSAFE_BACKUP = 2
+HORIZON_EXHAUSTED = 3
+INVALID_ACTION = 4
+REASONS = ("certified", "unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
+_RUNNING = -1
+
+
+@struct.dataclass
+class Recoverability:
+    """Result of a recoverability check (scalars, or arrays of a vmapped batch)."""
+
+    certified: jax.Array      # bool
+    reason: jax.Array         # int32, one of the codes above
+    backup_steps: jax.Array   # int32, backup steps taken
+
+
+def certify_state(env: SafeEnv, params: EnvParams, state: Any,
+                  horizon: int | None = None) -> Recoverability:
+    """Certify ``state``: safe now, and the backup policy reaches ``env.is_stable`` within
+    ``horizon`` steps (default ``env.backup_horizon``) without visiting an unsafe state."""
+    horizon = env.backup_horizon if horizon is None else int(horizon)
+    if horizon < 0:
+        raise ValueError(f"horizon must be >= 0, got {horizon}")
+    status = jnp.where(
+        ~env.is_safe(state, params), UNSAFE_NEXT,
+        jnp.where(env.is_stable(state, params), CERTIFIED, _RUNNING)).astype(jnp.int32)
+
+    def cond(carry):
+        i, _, status = carry
+        return (status == _RUNNING) & (i < horizon)
+
+    def body(carry):
+        i, s, _ = carry
+        s = env.dynamics(s, env.backup_action(s, params), params)
+        status = jnp.where(
+            ~env.is_safe(s, params), UNSAFE_BACKUP,
+            jnp.where(env.is_stable(s, params), CERTIFIED, _RUNNING)).astype(jnp.int32)
+        return i + 1, s, status
+
+    steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
+    status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
+    return Recoverability(certified=status == CERTIFIED, reason=status, backup_steps=steps)
+
+
+def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
+                      horizon: int | None = None) -> Recoverability:
+    """Certify the successor of ``state`` under ``action`` (an in-range, finite action; the
+    shields validate and clip proposals before calling this)."""
+    return certify_state(env, params, env.dynamics(state, action, params), horizon)
+
+
+def validate_action(env: SafeEnv, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(clipped_action, valid)``: ``valid`` is False if any component is non-finite; the
+    returned action has non-finite components replaced by 0 and is clipped to [-1, 1]. Raises
+    ``ValueError`` (at trace time) for a wrongly shaped action."""
+    env.check_action_shape(action)
+    action = jnp.asarray(action, jnp.float32)
+    finite = jnp.isfinite(action)
+    return jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0), jnp.all(finite)

@@ -1,0 +1,22 @@
+"""Small types every shield shares."""
+from __future__ import annotations
+
+import jax
+from flax import struct
+
+
+@struct.dataclass
+class ShieldInfo:
+    """What a shield did on one step (scalars, or arrays for a batch).
+
+    ``triggered``: the proposal was rejected (non-finite, or not certified) and a fallback ran.
+    ``reason``: the proposal's check result, a code of `dmps_jax.shield.recoverable` (0 certified,
+    1 unsafe next state, 2 unsafe during backup, 3 horizon exhausted, 4 invalid action).
+    ``backup_steps``: backup steps the proposal's check took.
+    ``plan``: the planner's diagnostics (a `PlanInfo`) for DMPS; ``None`` for MPS.
+    """
+
+    triggered: jax.Array
+    reason: jax.Array
+    backup_steps: jax.Array
+    plan: object = None
