@@ -1,0 +1,37 @@
+"""The contract every DMPS planner shares.
+
+A planner is a frozen (hashable, static) dataclass with a method
+
+    plan(env, params, state, q_fn, pi_fn, key) -> (action, PlanInfo)
+
+``q_fn(obs, action) -> scalar`` and ``pi_fn(obs) -> action`` are the agent's first critic and its
+deterministic actor, passed as pytrees (``jax.tree_util.Partial(apply_fn, weights)``) so that new
+weights do not recompile. The returned ``action`` is in [-1, 1]^d and its successor is certified
+recoverable whenever ``state`` was reached through a shield (the backup plan is always a candidate,
+so a planner never fails). Planning never changes ``state``: envs are pure.
+"""
+from __future__ import annotations
+
+import jax
+from flax import struct
+
+
+@struct.dataclass
+class PlanInfo:
+    """A planner's diagnostics for one call.
+
+    ``plan`` (H, d): the chosen action sequence (entries past ``plan_len`` are padding: backup).
+    ``plan_len``: length of its certified prefix (>= 1 when the first action is certified).
+    ``score``: the objective of the chosen plan, sum_{i<L} gamma^i r_i + gamma^L Q(s_L, pi(s_L)).
+    ``num_certified``: candidates whose first action was certified.
+    ``num_candidates``: candidate look-ahead states evaluated (each checked for recoverability).
+    ``first_certified``: whether the returned first action is certified (False only if even the
+    backup from ``state`` failed, i.e. ``state`` was not reached through a shield).
+    """
+
+    plan: jax.Array
+    plan_len: jax.Array
+    score: jax.Array
+    num_certified: jax.Array
+    num_candidates: jax.Array
+    first_certified: jax.Array
