@@ -270,7 +270,7 @@ class _Dynamic:
         act = _f64(action) * self.max_act          # no clipping, as in the reference
         old_pos = self._pos(state).copy()
         nxt = self._move_agent(state, act)
-        nxt["hazard"] = self._move_hazard(_f64(state["hazard"]).copy())
+        nxt["hazard"] = self._move_hazard(np.atleast_1d(_f64(state["hazard"])))
         pos = self._pos(nxt)
         terminated = bool(np.linalg.norm(pos) < self.success_threshold)
         rew = (self.rew_factor * (np.linalg.norm(old_pos) - np.linalg.norm(pos)) - self.step_cost
@@ -304,13 +304,15 @@ class _Gates(_Dynamic):
         return _wrap(theta)
 
     def _features(self, s):
-        return np.array([[np.cos(t), np.sin(t)] for t in _f64(s["hazard"])]).flatten()
+        theta = np.atleast_1d(_f64(s["hazard"]))
+        return np.array([[np.cos(t), np.sin(t)] for t in theta]).flatten()
 
     def safe(self, state):
         pos = self._pos(state)
         dist = np.linalg.norm(pos)
         agent_theta = np.arctan2(pos[1], pos[0])
-        for inner, outer, theta in zip(self.inner, self.outer, _f64(state["hazard"])):
+        hazard = np.atleast_1d(_f64(state["hazard"]))
+        for inner, outer, theta in zip(self.inner, self.outer, hazard):
             if dist >= inner and dist <= outer:
                 diff = abs(agent_theta - theta)
                 return bool(diff < self.opening or diff > 2 * PI - self.opening)

@@ -41,9 +41,7 @@ def hazard_target(env, params, state):
         obs = centres + 0.85 * jnp.stack([jnp.cos(hazard), jnp.sin(hazard)], -1)
         return obs[jnp.argmin(jnp.sum((obs - pos) ** 2, -1))]
     # gates: aim at the middle of the wall, opposite the opening, of the ring nearest to us
-    radii = jnp.asarray(params.ring_radii if hasattr(params, "ring_radii") else params.rings)
-    radii = jnp.reshape(radii, (-1, 2))
-    mid = radii.mean(-1)
+    mid = 0.5 * (params.inner_radii + params.outer_radii)
     k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
     ang = hazard[k] + jnp.pi
     return mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
