@@ -1,0 +1,1 @@
+"""Adapters from the pure JAX envs to other APIs."""
