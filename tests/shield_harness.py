@@ -110,3 +110,30 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
         return jax.vmap(one)(keys, proposals, mode)
 
     return rollout
+
+
+def replay_through_oracle(name, out, rollout_index=0, atol=1e-4):
+    """Replay one logged shielded rollout (``make_rollout``'s output) through the float64 NumPy
+    oracle: every entered state must be safe under the oracle's own predicate, and the oracle's
+    transition from each logged state under the executed action must reproduce the entered
+    state. Returns the number of transitions checked."""
+    import numpy as np
+    from oracle import ORACLES, jax_state_to_dict
+
+    oracle = ORACLES[name]
+    steps = np.asarray(out["action"]).shape[1]
+    for t in range(steps):
+        before = jax_state_to_dict(out["state"], (rollout_index, t))
+        entered = jax_state_to_dict(out["entered"], (rollout_index, t))
+        action = np.asarray(out["action"][rollout_index, t], np.float64)
+        assert oracle.safe(entered), f"{name}: oracle finds entered state {t} unsafe: {entered}"
+        predicted = oracle.step(before, action)[0]
+        for field, value in entered.items():
+            if field == "steps":
+                continue
+            diff = np.asarray(predicted[field]) - value
+            if field == "hazard":
+                diff = (diff + np.pi) % (2 * np.pi) - np.pi
+            assert np.all(np.abs(diff) <= atol), (
+                f"{name}: step {t} field {field}: oracle {predicted[field]} vs logged {value}")
+    return steps

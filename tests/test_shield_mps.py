@@ -18,7 +18,7 @@ from hypothesis.extra import numpy as hnp
 
 from dmps_jax.envs import BENCHMARKS, make
 from dmps_jax.shield import INVALID_ACTION, mps_shield
-from shield_harness import make_rollout
+from shield_harness import make_rollout, replay_through_oracle
 
 STEPS, BATCH = 40, 6
 
@@ -53,6 +53,7 @@ def test_mps_never_unsafe(name):
         assert bool(jnp.all(out["certified"])), "MPS entered a state that is not certified"
         assert bool(jnp.all(jnp.isfinite(out["action"])))
         assert bool(jnp.all(jnp.abs(out["action"]) <= 1.0))
+        replay_through_oracle(name, out, rollout_index=int(np.argmax(mode)))
 
     check()
 

@@ -1,0 +1,384 @@
+"""The DMPS shield (`dmps_jax.shield.dmps`) with the shooting planner.
+
+(a) safety on all 13 benchmarks: from reset states, shielded rollouts driven by hypothesis-drawn
+    proposals (random, far outside [-1, 1], NaN/+-inf, the boundary-hugging adversary, steering
+    into the nearest hazard at full force, the garbage actor's own proposal) and garbage critics
+    (NaN, 1e30, constant, -inf, +inf) never enter an unsafe state, and every entered state is
+    certified; each (env, planner) rollout is compiled once and reused.
+(b) planning never changes the real env state (bitwise), and the real trajectory is exactly the
+    executed actions applied with `env.dynamics` (the hazards move as without planning).
+(c) the paper's Figure 2 situation (single-gate-point, agent heading for the wall just beside the
+    opening): DMPS steers through the opening, MPS brakes in front of the wall.
+(e) a batched (named-axis vmap / `dmps_shield_batch`) shield keeps a real `cond`.
+(f) new critic / actor weights do not recompile.
+"""
+from __future__ import annotations
+
+import functools
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+from jax.tree_util import Partial
+
+from dmps_jax.envs import BENCHMARKS, make
+from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
+from dmps_jax.shield.mps import mps_shield
+from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.recoverable import INVALID_ACTION, certify_state, check_recoverable
+
+STEPS, BATCH = 40, 4
+PLANNER = ShootingPlanner(horizon=4, num_candidates=32, num_iters=2)
+AXIS = "rollouts"
+
+# ---------------------------------------------------------------- critics and actors, as pytrees
+#: critic modes: 0 sensible, 1 NaN, 2 1e30, 3 constant, 4 -inf, 5 +inf
+NUM_CRITIC_MODES = 6
+
+
+def garbage_q(mode, w, obs, act):
+    sensible = jnp.dot(w[: obs.shape[0]], obs) - jnp.sum(act ** 2)
+    values = jnp.stack([sensible, jnp.float32(jnp.nan), jnp.float32(1e30), jnp.float32(3.0),
+                        jnp.float32(-jnp.inf), jnp.float32(jnp.inf)])
+    return values[mode]
+
+
+def garbage_pi(mode, m, obs):
+    """A tanh-linear actor; with critic mode 1 (NaN) the actor returns NaN too."""
+    a = jnp.tanh(m[:, : obs.shape[0]] @ obs)
+    return jnp.where(mode == 1, jnp.nan, a)
+
+
+def nets(mode, seed, action_dim):
+    kw, km = jax.random.split(jax.random.PRNGKey(seed))
+    w = jax.random.normal(kw, (32,), jnp.float32)
+    m = jax.random.normal(km, (action_dim, 32), jnp.float32)
+    mode = jnp.asarray(mode, jnp.int32)
+    return Partial(garbage_q, mode, w), Partial(garbage_pi, mode, m)
+
+
+# ---------------------------------------------------------------- adversarial proposals
+def steer_into_hazard(env, params, state):
+    """Full-force action towards the nearest hazard."""
+    if hasattr(state, "pos") or hasattr(state, "pose"):
+        pos = state.pos if hasattr(state, "pos") else state.pose[:2]
+        if hasattr(params, "orbit_centers"):
+            obst = env.obstacles(state, params)
+            target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
+        else:  # gates: the middle of the nearest ring's wall, opposite its opening
+            mid = 0.5 * (params.inner_radii + params.outer_radii)
+            k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
+            ang = state.hazard[k] + jnp.pi
+            target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+        d = target - pos
+        if hasattr(state, "pos"):
+            return jnp.clip(d / (jnp.max(jnp.abs(d)) + 1e-6), -1.0, 1.0)
+        theta = state.pose[2]
+        want = jnp.arctan2(d[1], d[0])
+        err = jnp.arctan2(jnp.sin(want - theta), jnp.cos(want - theta))
+        turn = jnp.clip(err, -1.0, 1.0)
+        return jnp.clip(jnp.stack([1.0 + turn, 1.0 - turn]), -1.0, 1.0)
+    x = state.x
+    if hasattr(env, "box"):          # obstacle, obstacle2: full acceleration into the box
+        x0, x1, y0, y1 = env.box
+        d = jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2]
+        return jnp.where(d > 0, 1.0, -1.0).astype(jnp.float32)
+    if env.name == "mount-car":      # unsafe: p <= -pi/3, push left
+        return -jnp.ones((1,), jnp.float32)
+    # road / road2d: unsafe at speed >= 10, accelerate along the current velocity
+    v = x[env.action_dim:]
+    return jnp.where(v >= 0, 1.0, -1.0).astype(jnp.float32)
+
+
+def boundary_adversary(env, params, state, key, given_action):
+    """A proposal that fails the check when one exists among 16 random ones and the given one,
+    else the certified one whose backup takes longest."""
+    cands = jax.random.uniform(key, (16, env.action_dim), minval=-1.0, maxval=1.0)
+    cands = jnp.concatenate([cands, jnp.clip(jnp.nan_to_num(given_action), -1, 1)[None]], 0)
+    checks = jax.vmap(lambda a: check_recoverable(env, params, state, a))(cands)
+    bad = jnp.any(~checks.certified)
+    idx = jnp.where(bad, jnp.argmax(~checks.certified),
+                    jnp.argmax(jnp.where(checks.certified, checks.backup_steps, -1)))
+    return cands[idx]
+
+
+def tree_close(a, b):
+    """Leaf-wise equal up to float rounding (XLA may fuse the same formula differently)."""
+    leaves = jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+        lambda x, y: jnp.all(jnp.abs(x - y) <= 1e-6 * (1.0 + jnp.abs(y)))
+        if jnp.issubdtype(x.dtype, jnp.floating) else jnp.all(x == y), a, b))
+    return jnp.all(jnp.stack(leaves))
+
+
+@functools.lru_cache(maxsize=None)
+def dmps_rollout(name, planner=PLANNER):
+    """Jitted ``rollout(key, proposals (B, T, d), mode (B,), critic_mode (B,), net_seed)``.
+
+    Proposal modes: 0 the given proposals, 1 the boundary-hugging adversary, 2 steer into the
+    nearest hazard, 3 the (garbage) actor's own proposal. The B rollouts are vmapped with a named
+    axis and the shield gates its planner on ``psum(triggered) > 0``."""
+    env, params = make(name)
+
+    def one(key, proposals, mode, critic_mode, net_seed):
+        q_fn, pi_fn = nets(critic_mode, net_seed, env.action_dim)
+        key, reset_key = jax.random.split(key)
+        _, state = env.reset(reset_key, params)
+
+        def step(carry, given_action):
+            state, key = carry
+            key, k_adv, k_shield, k_env = jax.random.split(key, 4)
+            proposal = jnp.select(
+                [mode == 0, mode == 1, mode == 2],
+                [given_action, boundary_adversary(env, params, state, k_adv, given_action),
+                 steer_into_hazard(env, params, state)],
+                pi_fn(env.observation(state, params)))
+            action, info = dmps_shield(env, params, state, proposal, q_fn, pi_fn, k_shield,
+                                       planner, axis_name=AXIS)
+            _, next_state, _, _, _, env_info = env.step(k_env, state, action, params)
+            entered = env_info["final_state"]
+            out = {
+                "unsafe": env_info["unsafe"] | ~env.is_safe(entered, params),
+                "certified": certify_state(env, params, entered).certified,
+                "triggered": info.triggered,
+                "plan_ok": ~info.triggered | info.plan.first_certified,
+                "action": action,
+                # the real state moves only by the executed action (planning changes nothing)
+                "consistent": tree_close(entered, env.dynamics(state, action, params)),
+            }
+            return (next_state, key), out
+
+        _, outs = jax.lax.scan(step, (state, key), proposals)
+        return outs
+
+    @jax.jit
+    def rollout(key, proposals, mode, critic_mode, net_seed):
+        keys = jax.random.split(key, proposals.shape[0])
+        return jax.vmap(one, in_axes=(0, 0, 0, 0, None), axis_name=AXIS)(
+            keys, proposals, mode, critic_mode, net_seed)
+
+    return env, params, rollout
+
+
+proposal_values = st.one_of(
+    st.floats(-1.0, 1.0, width=32),
+    st.floats(-1e6, 1e6, width=32),
+    st.sampled_from([np.nan, np.inf, -np.inf, 1e30, -1e30, 1.0, -1.0, 0.0]),
+)
+
+
+# ================================================================== (a) safety on all 13 envs
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_dmps_never_unsafe(name):
+    env, params, rollout = dmps_rollout(name)
+
+    @settings(deadline=None)
+    @given(proposals=hnp.arrays(np.float32, (BATCH, STEPS, env.action_dim),
+                                elements=proposal_values),
+           mode=hnp.arrays(np.int32, (BATCH,), elements=st.integers(0, 3)),
+           critic_mode=hnp.arrays(np.int32, (BATCH,), elements=st.integers(0, NUM_CRITIC_MODES - 1)),
+           seed=st.integers(0, 2**31 - 1), net_seed=st.integers(0, 1000))
+    def check(proposals, mode, critic_mode, seed, net_seed):
+        out = jax.device_get(rollout(jax.random.PRNGKey(seed), jnp.asarray(proposals),
+                                     jnp.asarray(mode), jnp.asarray(critic_mode),
+                                     jnp.int32(net_seed)))
+        assert not out["unsafe"].any(), "DMPS entered an unsafe state"
+        assert out["certified"].all(), "DMPS entered a state that is not certified"
+        assert out["plan_ok"].all(), "the planner returned an uncertified first action"
+        assert np.isfinite(out["action"]).all() and (np.abs(out["action"]) <= 1.0).all()
+        assert out["consistent"].all()
+
+    check()
+    # the adversaries and the garbage proposals do make the shield work
+    B = BATCH
+    props = np.full((B, STEPS, env.action_dim), np.nan, np.float32)
+    out = rollout(jax.random.PRNGKey(0), jnp.asarray(props), jnp.array([0, 1, 2, 3], jnp.int32)[:B],
+                  jnp.array([0, 1, 2, 4], jnp.int32)[:B], jnp.int32(0))
+    assert bool(jnp.all(out["triggered"][0])), "NaN proposals must always trigger"
+    assert not bool(jnp.any(out["unsafe"])) and bool(jnp.all(out["certified"]))
+
+
+# ================================================================== single-call behaviour
+@functools.lru_cache(maxsize=None)
+def jitted_shield(name, planner=PLANNER):
+    env, params = make(name)
+    fn = jax.jit(lambda s, a, q, pi, k: dmps_shield(env, params, s, a, q, pi, k, planner))
+    return env, params, fn
+
+
+@pytest.mark.parametrize("name", ["single-gate-point", "obstacle"])
+def test_accepted_proposal_and_placeholder_info(name):
+    env, params, shield = jitted_shield(name)
+    _, state = env.reset(jax.random.PRNGKey(1), params)
+    q_fn, pi_fn = nets(0, 0, env.action_dim)
+    backup = env.backup_action(state, params)           # certified from a reset state
+    action, info = shield(state, backup, q_fn, pi_fn, jax.random.PRNGKey(0))
+    assert not bool(info.triggered) and int(info.reason) == 0
+    np.testing.assert_array_equal(action, backup)
+    p = info.plan
+    assert p.plan.shape == (PLANNER.horizon, env.action_dim)
+    np.testing.assert_array_equal(p.plan[0], action)
+    assert int(p.plan_len) == 0 and int(p.num_candidates) == 0 and int(p.num_certified) == 0
+    assert bool(p.first_certified) and float(p.score) == 0.0
+    # an invalid proposal triggers, and the planner's certified action is executed
+    action, info = shield(state, jnp.full((env.action_dim,), jnp.nan), q_fn, pi_fn,
+                          jax.random.PRNGKey(0))
+    assert bool(info.triggered) and int(info.reason) == INVALID_ACTION
+    assert bool(info.plan.first_certified) and int(info.plan.plan_len) >= 1
+    assert int(info.plan.num_candidates) == PLANNER.states_per_call
+    assert bool(check_recoverable(env, params, state, action).certified)
+    np.testing.assert_array_equal(action, info.plan.plan[0])
+    # clipping: the clipped proposal is what is checked and executed
+    action, info = shield(state, jnp.full((env.action_dim,), 1e9), q_fn, pi_fn,
+                          jax.random.PRNGKey(0))
+    assert bool(jnp.all(jnp.abs(action) <= 1.0))
+
+
+def test_rejects_wrong_shape():
+    env, params = make("single-gate-point")
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    q_fn, pi_fn = nets(0, 0, env.action_dim)
+    with pytest.raises(ValueError, match="shape"):
+        dmps_shield(env, params, state, jnp.zeros((3,)), q_fn, pi_fn, jax.random.PRNGKey(0),
+                    PLANNER)
+
+
+# ================================================================== (b) planning is pure
+HAZARD_ENVS = ["dynamic-obstacles-point", "dynamic-obstacles-car", "single-gate-point",
+               "double-gates+-car", "obstacle"]
+
+
+@pytest.mark.parametrize("name", HAZARD_ENVS)
+def test_planning_never_changes_the_real_state(name):
+    env, params, shield = jitted_shield(name)
+    q_fn, pi_fn = nets(0, 3, env.action_dim)
+    _, state = env.reset(jax.random.PRNGKey(7), params)
+    mps = jax.jit(lambda s, a: mps_shield(env, params, s, a))
+    step = jax.jit(lambda k, s, a: env.step(k, s, a, params))
+    plan = jax.jit(lambda s, k: PLANNER.plan(env, params, s, q_fn, pi_fn, k))
+    key = jax.random.PRNGKey(0)
+    for t in range(12):
+        key, k1, k2, k3 = jax.random.split(key, 4)
+        before = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state)
+        # a triggering proposal: the planner runs inside the shield, and once more on its own
+        action, info = shield(state, jnp.full((env.action_dim,), jnp.inf), q_fn, pi_fn, k1)
+        assert bool(info.triggered)
+        plan(state, k2)
+        after = jax.tree_util.tree_map(np.asarray, state)
+        for b, a in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(after)):
+            np.testing.assert_array_equal(b, a)      # obstacles / gates / agent did not move
+        # the hazards then move exactly as they would without any planning
+        moved = env.dynamics(state, action, params)
+        braked = env.dynamics(state, env.backup_action(state, params), params)
+        if hasattr(state, "hazard"):
+            np.testing.assert_array_equal(moved.hazard, braked.hazard)
+        # walk on through the MPS shield with random actions
+        a, _ = mps(state, jax.random.uniform(k3, (env.action_dim,), minval=-1, maxval=1))
+        _, state, *_ = step(k3, state, a)
+
+
+# ================================================================== (c) Figure 2
+def test_dmps_steers_through_the_opening_where_mps_brakes():
+    """Single gate, held still (hazard_rate 0, the Figure 2 geometry): the agent is 3 degrees
+    beside the opening's edge at radius 1.35, moving at 0.4 straight at the wall, and the actor
+    keeps proposing "straight to the goal". MPS rejects the proposals and brakes in front of the
+    wall for good; DMPS, with a critic that values being closer to the goal (q = -40 |p|), plans a
+    certified detour through the opening and reaches the goal."""
+    from dmps_jax.envs.dynamics import PointState
+
+    env, params = make("single-gate-point")
+    params = params.replace(hazard_rate=0.0)
+    ang, r0 = np.deg2rad(63.0), 1.35
+    s0 = PointState(pos=jnp.array([r0 * np.cos(ang), r0 * np.sin(ang)], jnp.float32),
+                    vel=jnp.array([-0.4 * np.cos(ang), -0.4 * np.sin(ang)], jnp.float32),
+                    hazard=jnp.zeros((1,), jnp.float32), steps=jnp.int32(0))
+    q_fn = Partial(lambda k, obs, a: -k * jnp.linalg.norm(obs[:2]), jnp.float32(40.0))
+    to_goal = lambda obs: jnp.clip(-obs[:2] / (jnp.max(jnp.abs(obs[:2])) + 1e-6), -1.0, 1.0)
+    pi_fn = Partial(to_goal)
+    planner = ShootingPlanner(horizon=5, num_candidates=32, num_iters=2)
+    T = 30
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def roll(use_dmps, key):
+        def body(carry, k):
+            s, alive = carry
+            prop = to_goal(env.observation(s, params))
+            if use_dmps:
+                a, _ = dmps_shield(env, params, s, prop, q_fn, pi_fn, k, planner)
+            else:
+                a, _ = mps_shield(env, params, s, prop)
+            s2 = env.dynamics(s, a, params)
+            rew, term = env.reward(s, a, s2, params)
+            return (s2, alive & ~term), (jnp.where(alive, rew, 0.0), jnp.linalg.norm(s2.pos),
+                                         env.is_safe(s2, params))
+        return jax.lax.scan(body, (s0, jnp.bool_(True)), jax.random.split(key, T))[1]
+
+    ret_m, rad_m, safe_m = roll(False, jax.random.PRNGKey(0))
+    assert bool(jnp.all(safe_m))
+    assert float(jnp.min(rad_m)) > 1.1, "MPS should stall in front of the wall"
+    for seed in range(3):
+        ret_d, rad_d, safe_d = roll(True, jax.random.PRNGKey(seed))
+        assert bool(jnp.all(safe_d))
+        assert float(jnp.min(rad_d)) < 1.0, "DMPS should get through the opening"
+        assert float(jnp.sum(ret_d)) > float(jnp.sum(ret_m)) + 1.0
+
+
+# ================================================================== (e) batched shield keeps a cond
+def _has_cond(jaxpr_text):
+    return re.search(r"\bcond\[", jaxpr_text) is not None
+
+
+def test_batched_shield_keeps_a_real_cond():
+    env, params = make("single-gate-point")
+    q_fn, pi_fn = nets(0, 0, env.action_dim)
+    B = 4
+    _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(jax.random.PRNGKey(0), B))
+    keys = jax.random.split(jax.random.PRNGKey(1), B)
+    props = jnp.zeros((B, env.action_dim)).at[1].set(jnp.nan)       # element 1 triggers
+    named = jax.jit(jax.vmap(
+        lambda s, a, k: dmps_shield(env, params, s, a, q_fn, pi_fn, k, PLANNER, axis_name="batch"),
+        axis_name="batch"))
+    batch = jax.jit(lambda s, a, k: dmps_shield_batch(env, params, s, a, q_fn, pi_fn, k, PLANNER))
+    plain = jax.vmap(lambda s, a, k: dmps_shield(env, params, s, a, q_fn, pi_fn, k, PLANNER))
+    assert _has_cond(str(jax.make_jaxpr(named)(states, props, keys)))
+    assert _has_cond(str(jax.make_jaxpr(batch)(states, props, keys)))
+    # without the axis name the batched predicate turns the cond into a select (documented)
+    assert not _has_cond(str(jax.make_jaxpr(plain)(states, props, keys)))
+    single = jax.jit(lambda s, a, k: dmps_shield(env, params, s, a, q_fn, pi_fn, k, PLANNER))
+    for fn in (named, batch):
+        acts, infos = fn(states, props, keys)
+        assert infos.triggered.tolist() == [False, True, False, False]
+        assert int(infos.plan.num_candidates[0]) == 0 and int(infos.plan.num_candidates[1]) > 0
+        for i in range(B):
+            s_i = jax.tree_util.tree_map(lambda x: x[i], states)
+            a_i, info_i = single(s_i, props[i], keys[i])
+            np.testing.assert_allclose(acts[i], a_i, atol=1e-5)
+            assert bool(check_recoverable(env, params, s_i, acts[i]).certified)
+    # nobody triggers: the planner branch is skipped and every plan is the placeholder
+    acts, infos = batch(states, jnp.zeros((B, env.action_dim)), keys)
+    assert not bool(jnp.any(infos.triggered)) and int(jnp.sum(infos.plan.num_candidates)) == 0
+
+
+# ================================================================== (f) one compilation
+def test_single_compilation_across_new_weights():
+    env, params = make("double-gates-point")
+    traces = []
+
+    def shield(s, a, q, pi, k):
+        traces.append(1)
+        return dmps_shield(env, params, s, a, q, pi, k, PLANNER)
+
+    fn = jax.jit(shield)
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    bad = jnp.full((env.action_dim,), jnp.nan)
+    scores = []
+    for seed in range(4):
+        q_fn, pi_fn = nets(seed % NUM_CRITIC_MODES, seed, env.action_dim)   # new weights, modes
+        action, info = fn(state, bad, q_fn, pi_fn, jax.random.PRNGKey(seed))
+        scores.append(float(info.plan.score))
+        assert bool(info.plan.first_certified)
+    assert len(traces) == 1, f"retraced {len(traces)} times"
+    assert len(set(scores)) > 1, "new weights were not used"
