@@ -1,0 +1,301 @@
+"""Training throughput of td3, mps and dmps at the paper's network and update sizes, and the
+bound that sets: 256-256 TD3 updates per second at batch 256 alone.
+
+    python benchmarks/bench_train.py [--env double-gates-point] [--steps 3000] [--seeds 1]
+                                     [--methods td3,mps,dmps] [--warmup 1000] [--chunk 1000]
+                                     [--seed-mode vmap|map|both] [--json out.json]
+
+Setup: ``make_config(env, method, "paper", ...)`` (256-256 MLPs, batch 256, 250 updates every
+250 env steps, buffer 1e6, the paper's planner), but with a SHORT WARM-UP (``--warmup``, default
+1,000 steps instead of 25,000) so that the measured steps do the real updates. Each
+(method, seeds) runs in its own subprocess (clean peak RSS, no shared compile cache). The chunk
+function is compiled ahead of time (``run_chunk.lower(state).compile()``, timed as "compile");
+then the warm-up chunk runs, then ``--steps`` env steps per seed are timed chunk by chunk after
+warm-up (``block_until_ready`` per chunk). Evaluation is excluded from the rate: the schedule
+evaluates only after the last step, in one extra chunk timed separately ("final chunk with eval").
+
+env-steps/s counts one env step of every seed (S seeds x steps / s); updates (one per env step
+per seed after warm-up) are included. ``--seeds 5`` runs each method with 1 and with 5 seeds and
+reports both, so the cost of batched seeds shows. The bound is measured in the same run: a jitted
+``lax.scan`` of 250 `dmps_jax.agents.td3.TD3.update` calls (policy delay 2) on batches of 256
+drawn from a filled 100k buffer; its updates/s is the most env-steps/s any method can reach.
+Prints a markdown table and the provenance (machine, versions, git commit).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+
+# ------------------------------------------------------------------------------------------
+# workers (run in a subprocess; print one JSON line)
+# ------------------------------------------------------------------------------------------
+def _block(tree):
+    import jax
+    return jax.block_until_ready(tree)
+
+
+def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chunk: int,
+                 seed_mode: str | None) -> dict:
+    import jax
+    import numpy as np
+
+    from dmps_jax.train import results as R
+    from dmps_jax.train.config import make_config
+    from dmps_jax.train.loop import make_train
+    from dmps_jax.train.runner import seed_keys
+
+    timed_chunks = max(1, steps // chunk)
+    total = warmup + timed_chunks * chunk + chunk       # + one final chunk that evaluates
+    overrides = dict(total_steps=total, warmup_steps=warmup, chunk_steps=chunk,
+                     eval_every=total)
+    if seed_mode:
+        overrides["seed_mode"] = seed_mode
+    config = make_config(env, method=method, profile="paper", **overrides)
+    trainer = make_train(config)
+    state = _block(trainer.init(seed_keys(list(range(seeds)))))
+
+    fn = trainer.run_chunk
+    t0 = time.perf_counter()
+    aot = hasattr(fn, "lower")
+    if aot:
+        try:
+            fn = fn.lower(state).compile()
+        except Exception:   # not a plain jit object: fall back to the first call
+            aot, fn = False, trainer.run_chunk
+    compile_s = time.perf_counter() - t0 if aot else None
+
+    def chunk_call(s):
+        t = time.perf_counter()
+        s, m = fn(s)
+        m = _block(m)
+        return s, m, time.perf_counter() - t
+
+    # warm-up chunks (no updates), then the timed chunks, then the final (evaluating) chunk
+    n_warm = -(-warmup // chunk)
+    warm_times = []
+    for _ in range(n_warm):
+        state, m, dt = chunk_call(state)
+        warm_times.append(dt)
+    if not aot:
+        compile_s = warm_times[0]          # compile + one warm-up chunk
+    times, triggers, unsafe = [], 0, 0
+    for _ in range(timed_chunks):
+        state, m, dt = chunk_call(state)
+        times.append(dt)
+        triggers += int(np.sum(m["train_triggers"]))
+        unsafe += int(np.sum(m["train_unsafe"]))
+        assert not bool(m["eval_ran"]), "an evaluation ran inside the timed window"
+    state, m, eval_chunk_s = chunk_call(state)
+    times = np.asarray(times)
+    return {
+        "env": config.env, "method": method, "seeds": seeds,
+        "seed_mode": getattr(config, "seed_mode", None), "chunk": chunk,
+        "timed_steps": int(timed_chunks * chunk), "warmup": warmup,
+        "compile_s": compile_s, "compile_is_aot": aot,
+        "warmup_chunk_s": float(np.median(warm_times[1:] if len(warm_times) > 1 else warm_times)),
+        "chunk_s_median": float(np.median(times)), "chunk_s_min": float(times.min()),
+        "env_steps_per_s": float(seeds * chunk / np.median(times)),
+        "env_steps_per_s_per_seed": float(chunk / np.median(times)),
+        "final_eval_chunk_s": eval_chunk_s,
+        "train_triggers_per_1k_steps": 1000.0 * triggers / (seeds * timed_chunks * chunk),
+        "train_unsafe": unsafe,
+        "peak_rss_mb": R.peak_rss_mb(),
+        "hidden": list(config.hidden), "batch_size": config.batch_size,
+        "update_every": config.update_every, "buffer_size": config.buffer_size,
+        "planner": getattr(config, "planner", None),
+        "backend": jax.default_backend(),
+    }
+
+
+def worker_bound(obs_dim: int, action_dim: int, seeds: int, repeats: int = 5) -> dict:
+    """256-256 TD3 updates/s at batch 256: a scan of 250 updates on a filled 100k buffer."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dmps_jax.agents.buffer import ReplayBuffer, sample
+    from dmps_jax.agents.td3 import TD3
+    from dmps_jax.train import results as R
+
+    td3 = TD3(obs_dim=obs_dim, action_dim=action_dim, hidden=(256, 256))
+    n, B, U = 100_000, 256, 250
+
+    def make(key):
+        ks = jax.random.split(key, 6)
+        buf = ReplayBuffer(
+            obs=jax.random.normal(ks[0], (n, obs_dim)),
+            action=jax.random.uniform(ks[1], (n, action_dim), minval=-1, maxval=1),
+            reward=jax.random.normal(ks[2], (n,)),
+            next_obs=jax.random.normal(ks[3], (n, obs_dim)),
+            done=(jax.random.uniform(ks[4], (n,)) < 0.01).astype(jnp.float32),
+            ptr=jnp.int32(0), size=jnp.int32(n))
+        return td3.init(ks[5]), buf, key
+
+    def updates(carry):
+        agent, buf, key = carry
+
+        def body(c, i):
+            agent, key = c
+            key, kb, kn = jax.random.split(key, 3)
+            agent, closs, aloss = td3.update(agent, sample(buf, kb, B), kn, i % 2 == 0)
+            return (agent, key), closs
+        (agent, key), losses = jax.lax.scan(body, (agent, key), jnp.arange(U))
+        return (agent, buf, key), losses
+
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    # jitted so that every leaf is its own buffer (targets start equal to the nets; donated)
+    carry = jax.jit(jax.vmap(make))(keys) if seeds > 1 else jax.jit(make)(keys[0])
+    f = jax.jit(jax.vmap(updates) if seeds > 1 else updates, donate_argnums=0)
+    t0 = time.perf_counter()
+    f = f.lower(carry).compile()
+    compile_s = time.perf_counter() - t0
+    carry, _ = f(carry)
+    _block(carry)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        carry, loss = f(carry)
+        _block(loss)
+        times.append(time.perf_counter() - t)
+    med = float(np.median(times))
+    return {"method": "td3 updates alone (bound)", "seeds": seeds, "compile_s": compile_s,
+            "updates_per_s": seeds * U / med, "updates_per_s_per_seed": U / med,
+            "peak_rss_mb": R.peak_rss_mb(), "backend": jax.default_backend()}
+
+
+def _run_worker(spec: dict, timeout: float) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--_worker", json.dumps(spec)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        tail = (proc.stderr or proc.stdout)[-3000:]
+        return {**spec, "error": f"worker failed (rc {proc.returncode}):\n{tail}"}
+    out = json.loads(lines[-1])
+    out["process_wall_s"] = wall
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# driver
+# ------------------------------------------------------------------------------------------
+def _fmt(v, f="{:.0f}"):
+    return "-" if v is None else f.format(v)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="double-gates-point")
+    parser.add_argument("--methods", default="td3,mps,dmps")
+    parser.add_argument("--steps", type=int, default=3000,
+                        help="timed env steps per seed after warm-up (rounded to chunks)")
+    parser.add_argument("--warmup", type=int, default=1000,
+                        help="warm-up steps (short for the benchmark; the paper uses 25,000)")
+    parser.add_argument("--chunk", type=int, default=1000, help="chunk_steps (multiple of 250)")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="also run every method with this many seeds (batched)")
+    parser.add_argument("--seed-mode", default=None, choices=("vmap", "map", "both"),
+                        help="TrainConfig.seed_mode for the multi-seed runs (default: the "
+                             "config's choice)")
+    parser.add_argument("--no-bound", action="store_true", help="skip the TD3-updates bound")
+    parser.add_argument("--timeout", type=float, default=1800, help="per worker, seconds")
+    parser.add_argument("--json", default=None, help="also write all numbers here")
+    parser.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args._worker:
+        spec = json.loads(args._worker)
+        kind = spec.pop("kind")
+        out = worker_train(**spec) if kind == "train" else worker_bound(**spec)
+        print(json.dumps(out))
+        return 0
+
+    from dmps_jax.envs.registry import canonical_name, make
+    from dmps_jax.train import results as R
+    from dmps_jax.train.config import make_config
+
+    env_name = canonical_name(args.env)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:          # validate before spawning anything
+        make_config(env_name, method=m, profile="paper", warmup_steps=args.warmup,
+                    chunk_steps=args.chunk,
+                    total_steps=args.warmup + (max(1, args.steps // args.chunk) + 1) * args.chunk,
+                    eval_every=args.warmup + (max(1, args.steps // args.chunk) + 1) * args.chunk)
+    env, _ = make(env_name)
+    seed_counts = [1] if args.seeds <= 1 else [1, args.seeds]
+    modes = [None] if args.seed_mode in (None,) else (
+        ["vmap", "map"] if args.seed_mode == "both" else [args.seed_mode])
+
+    rows, bounds = [], []
+    for S in seed_counts:
+        if not args.no_bound:
+            b = _run_worker({"kind": "bound", "obs_dim": env.obs_dim,
+                             "action_dim": env.action_dim, "seeds": S}, args.timeout)
+            bounds.append(b)
+            print(f"# bound S={S}: {_fmt(b.get('updates_per_s'))} updates/s", file=sys.stderr)
+        for mode in (modes if S > 1 else [None]):
+            for m in methods:
+                r = _run_worker({"kind": "train", "env": env_name, "method": m, "seeds": S,
+                                 "steps": args.steps, "warmup": args.warmup, "chunk": args.chunk,
+                                 "seed_mode": mode}, args.timeout)
+                rows.append(r)
+                print(f"# {m} S={S} mode={mode}: {_fmt(r.get('env_steps_per_s'))} env-steps/s"
+                      + (f"  ERROR {r['error'][:200]}" if "error" in r else ""), file=sys.stderr)
+
+    prov = R.provenance()
+    print(f"\n### bench_train: {env_name}, paper network/update sizes (256-256, batch 256, 250 "
+          f"updates every 250 steps), warm-up shortened to {args.warmup} steps\n")
+    print(f"machine: {prov['cpu_model']} ({prov['cpu_usable']} usable CPUs), backend "
+          f"{prov['backend']} {prov['devices']}, jax {prov['packages']['jax']}, git "
+          f"{(prov['git']['commit'] or '?')[:10]}{' (dirty)' if prov['git']['dirty'] else ''}\n")
+    print("| method | seeds | seed mode | env-steps/s (all seeds) | per seed | vs td3 | "
+          "compile s | final chunk w/ eval s | triggers/1k steps | peak RSS MiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['method']} | {r['seeds']} | {r.get('seed_mode') or '-'} | error | | | | "
+                  "| | |")
+            continue
+        base = next((x for x in rows if x["method"] == "td3" and x["seeds"] == r["seeds"]
+                     and x.get("seed_mode") == r.get("seed_mode") and "error" not in x), None)
+        ratio = r["env_steps_per_s"] / base["env_steps_per_s"] if base else None
+        print(f"| {r['method']} | {r['seeds']} | {r.get('seed_mode') or '-'} | "
+              f"{_fmt(r['env_steps_per_s'])} | {_fmt(r['env_steps_per_s_per_seed'])} | "
+              f"{_fmt(ratio, '{:.2f}')} | {_fmt(r['compile_s'], '{:.1f}')}"
+              f"{'' if r['compile_is_aot'] else '*'} | {_fmt(r['final_eval_chunk_s'], '{:.2f}')} | "
+              f"{_fmt(r['train_triggers_per_1k_steps'], '{:.1f}')} | "
+              f"{_fmt(r['peak_rss_mb'])} |")
+    for b in bounds:
+        if "error" in b:
+            print(f"| td3 updates alone (bound) | {b['seeds']} | | error | | | | | | |")
+            continue
+        print(f"| td3 updates alone (bound) | {b['seeds']} | vmap | {_fmt(b['updates_per_s'])} "
+              f"updates/s | {_fmt(b['updates_per_s_per_seed'])} | | "
+              f"{_fmt(b['compile_s'], '{:.1f}')} | | | {_fmt(b['peak_rss_mb'])} |")
+    print("\nvs td3: env-steps/s ratio to td3 at the same seed count, measured in this run. "
+          "compile: ahead-of-time compile of run_chunk (* = first warm-up chunk incl. compile). "
+          "The bound is the updates/s of the 256-256 TD3 update alone; one update per env step "
+          "per seed makes it the ceiling of env-steps/s.")
+    for r in rows + bounds:
+        if "error" in r:
+            print(f"\nERROR {r.get('method') or r.get('kind')} S={r.get('seeds')}:\n{r['error']}")
+    if args.json:
+        R.write_json(args.json, {"rows": rows, "bounds": bounds, "provenance": prov,
+                                 "args": vars(args)})
+        print(f"\nwrote {args.json}")
+    return 0 if all("error" not in r for r in rows + bounds) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""TD3 (Fujimoto et al. 2018) as pure functions, with the reference code's details.
+
+- critic target ``y = r + gamma (1 - done) min(Q1'(s', a'), Q2'(s', a'))`` with
+  ``a' = clip(pi'(s') + clip(N(0, target_noise), -noise_clip, noise_clip), -1, 1)``;
+- both critics regress on ``y`` (MSE; one Adam on the stacked twin parameters is exactly two
+  independent Adams, Adam being element-wise and the two losses touching disjoint parameters);
+- actor loss ``-mean Q1(s, pi(s))`` with the freshly updated critic, on the same batch;
+- policy delay: the actor and all three targets (polyak ``tau``) are updated on critic updates
+  number 0, d, 2d, ... (the reference's ``num_updates % policy_delay == 0``).
+
+`TD3` is a frozen (static, hashable) dataclass of hyper-parameters; `TD3State` the pytree.
+`TD3.update(state, batch, key, do_actor)` is one full update; ``do_actor`` may be traced (the
+trainer derives it from the unbatched global step so that it stays a real ``cond``).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dmps_jax.agents.networks import (
+    ActorApply, CriticApply, first_critic, init_actor, init_twin_critic, twin_q,
+)
+
+
+@struct.dataclass
+class TD3State:
+    actor: object            # actor parameters
+    critic: object           # twin critic parameters (stacked, leading axis 2)
+    actor_target: object
+    critic_target: object
+    actor_opt: object
+    critic_opt: object
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3:
+    obs_dim: int
+    action_dim: int
+    hidden: tuple = (256, 256)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_delay: int = 2
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+
+    # ---- networks ---------------------------------------------------------------------------
+    @property
+    def actor_apply(self) -> ActorApply:
+        return ActorApply(tuple(self.hidden), self.action_dim)
+
+    @property
+    def critic_apply(self) -> CriticApply:
+        return CriticApply(tuple(self.hidden))
+
+    def actor_opt(self):
+        return optax.adam(self.actor_lr)
+
+    def critic_opt(self):
+        return optax.adam(self.critic_lr)
+
+    def init(self, key) -> TD3State:
+        ka, kc = jax.random.split(key)
+        actor = init_actor(ka, self.hidden, self.obs_dim, self.action_dim)
+        critic = init_twin_critic(kc, self.hidden, self.obs_dim, self.action_dim)
+        return TD3State(
+            actor=actor, critic=critic, actor_target=actor, critic_target=critic,
+            actor_opt=self.actor_opt().init(actor), critic_opt=self.critic_opt().init(critic),
+        )
+
+    def act(self, state: TD3State, obs):
+        """The deterministic policy ``pi(obs)`` in [-1, 1]^d."""
+        return self.actor_apply(state.actor, obs)
+
+    def q1(self, state: TD3State, obs, action):
+        return self.critic_apply(first_critic(state.critic), obs, action)
+
+    def pi_fn(self, state: TD3State) -> jax.tree_util.Partial:
+        """``pi_fn(obs) -> action`` as a pytree (weights are leaves)."""
+        return jax.tree_util.Partial(self.actor_apply, state.actor)
+
+    def q_fn(self, state: TD3State) -> jax.tree_util.Partial:
+        """``q_fn(obs, action) -> scalar``: the first critic, as a pytree."""
+        return jax.tree_util.Partial(self.critic_apply, first_critic(state.critic))
+
+    # ---- losses -----------------------------------------------------------------------------
+    def critic_target_value(self, state: TD3State, batch, key):
+        next_obs = batch["next_obs"]
+        a = self.actor_apply(state.actor_target, next_obs)
+        noise = jnp.clip(self.target_noise * jax.random.normal(key, a.shape, a.dtype),
+                         -self.target_noise_clip, self.target_noise_clip)
+        a = jnp.clip(a + noise, -1.0, 1.0)
+        q = twin_q(self.hidden, state.critic_target, next_obs, a)
+        return batch["reward"] + self.gamma * (1.0 - batch["done"]) * jnp.min(q, axis=0)
+
+    def critic_loss(self, critic_params, batch, target):
+        q = twin_q(self.hidden, critic_params, batch["obs"], batch["action"])   # (2, B)
+        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1))
+
+    def actor_loss(self, actor_params, critic_params, batch):
+        a = self.actor_apply(actor_params, batch["obs"])
+        return -jnp.mean(self.critic_apply(first_critic(critic_params), batch["obs"], a))
+
+    # ---- updates ----------------------------------------------------------------------------
+    def update_critic(self, state: TD3State, batch, key):
+        """One critic step; returns ``(state, loss)`` (loss = Q1 MSE + Q2 MSE)."""
+        target = jax.lax.stop_gradient(self.critic_target_value(state, batch, key))
+        loss, grads = jax.value_and_grad(self.critic_loss)(state.critic, batch, target)
+        updates, opt = self.critic_opt().update(grads, state.critic_opt, state.critic)
+        return state.replace(critic=optax.apply_updates(state.critic, updates),
+                             critic_opt=opt), loss
+
+    def update_actor_and_targets(self, state: TD3State, batch):
+        """One actor step, then polyak averaging of all targets; returns ``(state, loss)``."""
+        loss, grads = jax.value_and_grad(self.actor_loss)(state.actor, state.critic, batch)
+        updates, opt = self.actor_opt().update(grads, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, updates)
+        tau = self.tau
+        soft = lambda t, p: jax.tree_util.tree_map(lambda x, y: (1.0 - tau) * x + tau * y, t, p)
+        return state.replace(
+            actor=actor, actor_opt=opt,
+            actor_target=soft(state.actor_target, actor),
+            critic_target=soft(state.critic_target, state.critic),
+        ), loss
+
+    def update(self, state: TD3State, batch, key, do_actor):
+        """Critic step, then (if ``do_actor``) actor step + targets.
+        Returns ``(state, critic_loss, actor_loss)`` (actor_loss is 0 when skipped)."""
+        state, closs = self.update_critic(state, batch, key)
+        state, aloss = jax.lax.cond(
+            do_actor,
+            lambda s: self.update_actor_and_targets(s, batch),
+            lambda s: (s, jnp.zeros((), jnp.float32)),
+            state)
+        return state, closs, aloss

@@ -1,0 +1,308 @@
+"""Agent dynamics and state types shared by the 8 dynamic benchmarks (gates and obstacles).
+
+Units: lengths in world units ("metres"), time in seconds, angles in radians. Both models are one
+explicit Euler step of length ``dt`` that uses only the *old* state on the right-hand side (the
+position moves with the previous, already clipped velocity), exactly as the reference code
+(GitHub ``arkobnrjee/dmps``, ``envs/*.py``). The functions are pure and jittable and take the
+*physical* input (the policy action in [-1, 1]^2 times ``max_act``); they never clip the input.
+
+State pytrees (``flax.struct``; every field a JAX array, float32 except ``steps``):
+
+- `PointState` (double integrator): ``pos`` (2,) position, ``vel`` (2,) velocity [1/s],
+  ``hazard`` (k,) hazard angles [rad], ``steps`` int32 steps taken this episode.
+- `CarState` (differential drive): ``pose`` (5,) = (x, y, theta, v, omega): position, heading
+  [rad, never wrapped], forward speed [1/s], turn rate [rad/s]; ``hazard``, ``steps`` as above.
+
+``hazard`` holds the gate angles (k = 1 single gate, k = 2 double gates; the centre of each ring's
+opening) or the 6 obstacle angles on their orbits (dynamic-obstacles).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dmps_jax.envs.base import EnvParams, SafeEnv, all_finite
+
+Array = jax.Array
+
+
+@struct.dataclass
+class PointState:
+    """Double-integrator agent plus hazards. ``pos`` (2,) [m], ``vel`` (2,) [m/s] (each component
+    in [-max_vel, max_vel]), ``hazard`` (k,) [rad], ``steps`` int32."""
+
+    pos: Array
+    vel: Array
+    hazard: Array
+    steps: Array
+
+
+@struct.dataclass
+class CarState:
+    """Differential-drive agent plus hazards. ``pose`` (5,) = (x [m], y [m], theta [rad, heading,
+    not wrapped], v [m/s, forward speed in [-max_vel, max_vel]], omega [rad/s, in
+    [-max_omega, max_omega]]), ``hazard`` (k,) [rad], ``steps`` int32."""
+
+    pose: Array
+    hazard: Array
+    steps: Array
+
+
+def double_integrator(pos: Array, vel: Array, a: Array, dt, max_v) -> tuple[Array, Array]:
+    """One step of the point agent.
+
+    ``pos`` (2,) [m], ``vel`` (2,) [m/s], ``a`` (2,) acceleration [m/s^2] (physical, not clipped),
+    ``dt`` [s], ``max_v`` [m/s] per-component speed limit. Returns ``(pos', vel')`` with
+    ``pos' = pos + vel dt`` (the old velocity) and ``vel' = clip(vel + a dt, -max_v, max_v)``
+    component-wise (so the speed is at most ``sqrt(2) max_v``)."""
+    new_pos = pos + vel * dt
+    new_vel = jnp.clip(vel + a * dt, -max_v, max_v)
+    return new_pos, new_vel
+
+
+def differential_drive(pose5: Array, a: Array, dt, max_v, max_omega, turn_gain=3.0) -> Array:
+    """One step of the car (unicycle driven by two wheel accelerations).
+
+    ``pose5`` = (x [m], y [m], theta [rad], v [m/s], omega [rad/s]); ``a`` (2,) = (left, right)
+    wheel inputs [m/s^2] (physical, not clipped); ``dt`` [s]; ``max_v`` [m/s] and ``max_omega``
+    [rad/s] the limits of v and omega; ``turn_gain`` [1/m] turns the wheel difference into angular
+    acceleration. Explicit Euler with the old values, as the reference:
+
+        x += v cos(theta) dt;  y += v sin(theta) dt;  theta += omega dt;
+        v += (a0 + a1)/2 dt;   omega += turn_gain (a0 - a1) dt
+
+    then ``v`` is clipped to [-max_v, max_v] and ``omega`` to [-max_omega, max_omega]; ``theta`` is
+    never wrapped. Braking with equal wheel inputs leaves ``omega`` unchanged."""
+    x, y, theta, v, omega = pose5[0], pose5[1], pose5[2], pose5[3], pose5[4]
+    delta = jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), omega,
+                       0.5 * (a[0] + a[1]), turn_gain * (a[0] - a[1])])
+    nxt = pose5 + delta * dt
+    v_new = jnp.clip(nxt[3], -max_v, max_v)
+    omega_new = jnp.clip(nxt[4], -max_omega, max_omega)
+    return jnp.stack([nxt[0], nxt[1], nxt[2], v_new, omega_new])
+
+
+def wrap_angle(theta: Array) -> Array:
+    """The reference hazard wrap: ``if t > pi: t -= 2 pi``, then ``if t < -pi: t += 2 pi``, per
+    element, with strict comparisons (so +-pi themselves are kept) and one correction each way
+    (it assumes the angle moved by less than 2 pi since the last wrap). In float32, "pi" is
+    ``float32(pi)`` (slightly above the real pi)."""
+    theta = jnp.where(theta > jnp.pi, theta - 2 * jnp.pi, theta)
+    return jnp.where(theta < -jnp.pi, theta + 2 * jnp.pi, theta)
+
+
+def f32(x) -> Array:
+    """``x`` as a float32 array. Arithmetic that combines parameters with each other (``rate * dt``,
+    ``0.85 - 0.2``) goes through this, so that it is done in float32 whether the parameters are
+    traced or concrete Python floats (which Python would combine in float64: ``0.85 - 0.2`` is
+    0.6499999999999999, rounding to float32 0.65 instead of float32's own 0.65000004; a closed-over
+    and a traced ``params`` would then disagree at a border)."""
+    return jnp.asarray(x, jnp.float32)
+
+
+def advance_hazard(theta: Array, rate, dt, double_update: bool = False) -> Array:
+    """Move hazard angles by ``rate dt`` [rad] and wrap (`wrap_angle`). With ``double_update``
+    (the reference ObstaclesCar), ``rate dt`` is added a second time *after* the wrap, so the
+    returned angle can exceed pi by up to ``rate dt`` and the effective rate is ``2 rate``.
+    ``rate dt`` is computed in float32."""
+    step = f32(rate) * f32(dt)
+    theta = wrap_angle(theta + step)
+    if double_update:
+        theta = theta + step
+    return theta
+
+
+def point_speed_small(vel: Array, tol) -> Array:
+    """The reference ``stable`` speed test of the point: ``not max|v_i| > tol``."""
+    return ~(jnp.max(jnp.abs(vel)) > tol)
+
+
+def car_speed_small(pose5: Array, tol) -> Array:
+    """The reference ``stable`` speed test of the car: ``not |v| > tol`` (omega ignored)."""
+    return ~(jnp.abs(pose5[3]) > tol)
+
+
+def point_move_out(pos: Array, dt, max_act) -> Array:
+    """Backup action "move out" of the point, in [-1, 1]^2: ``clip(pos/dt, -max_act, max_act) /
+    max_act`` (per axis away from the world origin)."""
+    return jnp.clip(pos / dt, -max_act, max_act) / max_act
+
+
+def point_brake(vel: Array, dt, max_act) -> Array:
+    """Backup action "brake" of the point, in [-1, 1]^2: ``clip(-vel/dt, -max_act, max_act) /
+    max_act`` (stops a component within one step when ``|v_i| <= max_act dt``)."""
+    return jnp.clip(-vel / dt, -max_act, max_act) / max_act
+
+
+def car_brake(pose5: Array, dt, max_act) -> Array:
+    """Backup action "brake" of the car: both wheels ``clip(-v/dt, -max_act, max_act) / max_act``
+    (omega is left as it is)."""
+    u = jnp.clip(-pose5[3] / dt, -max_act, max_act) / max_act
+    return jnp.stack([u, u])
+
+
+# ------------------------------------------------------------------ shared env machinery
+
+
+@struct.dataclass
+class DynamicParams(EnvParams):
+    """Numeric constants shared by the 8 dynamic benchmarks (traced; vary them freely).
+
+    ``max_steps`` episode length (500); ``dt`` [s] step length (0.1); ``init_dist`` [m] start
+    radius; ``hazard_rate`` [rad/s] angular speed of the gates/obstacles; ``step_cost`` c
+    subtracted every step; ``success_bonus`` the reward of the success step (alone);
+    ``success_threshold`` [m] success iff ``norm(p) < success_threshold``; ``rew_factor`` scale of
+    the distance term; ``high_pos`` [m] position scale of the observation; ``max_act`` physical
+    action = ``a * max_act``; ``max_vel`` [m/s] speed limit (per component for the point, of v for
+    the car); ``max_omega`` [rad/s], ``turn_gain`` (car only) limit of omega and the wheel-difference
+    gain; ``stable_speed`` [m/s] the reference ``stable`` speed tolerance (1e-3)."""
+
+    dt: float = 0.1
+    init_dist: float = 4.0
+    hazard_rate: float = 2 * jnp.pi / 3
+    step_cost: float = 0.005
+    success_bonus: float = 10.0
+    success_threshold: float = 0.1
+    rew_factor: float = 1.0
+    high_pos: float = 4.0
+    max_act: float = 1.0
+    max_vel: float = 1.0
+    max_omega: float = 2 * jnp.pi
+    turn_gain: float = 3.0
+    stable_speed: float = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicEnv(SafeEnv):
+    """Common part of the gate and obstacle envs: the agent (point or car), the hazard motion, the
+    reward, the observation head and the drawing of agent and goal.
+
+    Subclasses set ``car`` (point vs car dynamics), ``n_hazards`` (k), ``double_hazard_update``
+    (the ObstaclesCar quirk) and implement ``_features``, ``is_safe``, ``reference_stable``,
+    ``backup_action``, ``default_params`` and ``_draw_hazards``.
+
+    Out-of-range actions: ``dynamics`` uses ``a * max_act`` as given (no clip, as the reference);
+    ``step`` sanitises first (NaN -> 0, clip to [-1, 1], see `base.sanitize_action`).
+
+    Known limit (as in the paper): safety is checked at the sample times only. A point moves up to
+    ``sqrt(2) * 0.1 = 0.141`` per step and a car 0.1, while a gate wall is 0.1 (double-gates+: 0.2)
+    thick, and ObstaclesPoint obstacles move ``0.85 * 2 pi * 0.1 = 0.534`` (chord 0.525) per step,
+    ObstaclesCar 1.0 (chord; rate doubled), against a 0.4 diameter: a trajectory can pass through
+    a wall or an obstacle between two samples without any state being unsafe."""
+
+    car: ClassVar[bool]
+    n_hazards: ClassVar[int]
+    double_hazard_update: ClassVar[bool] = False
+    action_dim: ClassVar[int] = 2
+
+    # ---- agent helpers
+    def _pos(self, state) -> Array:
+        return state.pose[:2] if self.car else state.pos
+
+    def _speed_small(self, state, params) -> Array:
+        if self.car:
+            return car_speed_small(state.pose, params.stable_speed)
+        return point_speed_small(state.vel, params.stable_speed)
+
+    def _brake(self, state, params) -> Array:
+        if self.car:
+            return car_brake(state.pose, params.dt, params.max_act)
+        return point_brake(state.vel, params.dt, params.max_act)
+
+    def _features(self, state, params) -> Array:
+        raise NotImplementedError
+
+    # ---- contract
+    def initial_state(self, key: Array, params):
+        """Agent at radius ``init_dist``, polar angle U[-pi, pi), at rest (car: heading
+        U[-pi, pi), omega 0); every hazard angle U[-pi, pi); ``steps`` 0."""
+        k_pos, k_head, k_haz = jax.random.split(key, 3)
+        phi = jax.random.uniform(k_pos, (), jnp.float32, -jnp.pi, jnp.pi)
+        hazard = jax.random.uniform(k_haz, (self.n_hazards,), jnp.float32, -jnp.pi, jnp.pi)
+        pos = params.init_dist * jnp.stack([jnp.cos(phi), jnp.sin(phi)])
+        pos = pos.astype(jnp.float32)
+        steps = jnp.zeros((), jnp.int32)
+        if self.car:
+            heading = jax.random.uniform(k_head, (), jnp.float32, -jnp.pi, jnp.pi)
+            zero = jnp.zeros((), jnp.float32)
+            pose = jnp.stack([pos[0], pos[1], heading, zero, zero])
+            return CarState(pose=pose, hazard=hazard, steps=steps)
+        return PointState(pos=pos, vel=jnp.zeros(2, jnp.float32), hazard=hazard, steps=steps)
+
+    def dynamics(self, state, action: Array, params):
+        """New agent state from the old values (position with the old velocity), then the speed
+        clips, then the hazards move (`advance_hazard`), then ``steps + 1``. ``action`` is not
+        clipped (physical input ``action * max_act``)."""
+        self.check_action_shape(action)
+        act = jnp.asarray(action, jnp.float32) * params.max_act
+        hazard = advance_hazard(state.hazard, params.hazard_rate, params.dt,
+                                self.double_hazard_update)
+        steps = state.steps + 1
+        if self.car:
+            pose = differential_drive(state.pose, act, params.dt, params.max_vel,
+                                      params.max_omega, params.turn_gain)
+            return CarState(pose=pose, hazard=hazard, steps=steps)
+        pos, vel = double_integrator(state.pos, state.vel, act, params.dt, params.max_vel)
+        return PointState(pos=pos, vel=vel, hazard=hazard, steps=steps)
+
+    def reward(self, state, action, next_state, params):
+        """``rew_factor (norm(p) - norm(p')) - step_cost``, or ``success_bonus`` alone on success
+        (``norm(p') < success_threshold``, which terminates)."""
+        d_old = jnp.sqrt(jnp.sum(jnp.square(self._pos(state))))
+        d_new = jnp.sqrt(jnp.sum(jnp.square(self._pos(next_state))))
+        terminated = d_new < params.success_threshold
+        dense = params.rew_factor * (d_old - d_new) - params.step_cost
+        reward = jnp.where(terminated, params.success_bonus, dense).astype(jnp.float32)
+        return reward, terminated
+
+    def observation(self, state, params) -> Array:
+        """Point ``[p/high_pos, v/max_vel, features]``; car ``[x/high_pos, y/high_pos, cos theta,
+        sin theta, v/max_vel, omega/max_omega, features]``. Never clipped."""
+        if self.car:
+            x, y, th, v, om = (state.pose[i] for i in range(5))
+            head = jnp.stack([x / params.high_pos, y / params.high_pos, jnp.cos(th), jnp.sin(th),
+                              v / params.max_vel, om / params.max_omega])
+        else:
+            head = jnp.concatenate([state.pos / params.high_pos, state.vel / params.max_vel])
+        return jnp.concatenate([head, self._features(state, params)]).astype(jnp.float32)
+
+    def _finite(self, state) -> Array:
+        return all_finite(state)
+
+    # ---- drawing (host side)
+    def draw(self, ax, state, params):
+        """Draw ``state`` on a matplotlib ``ax``: the hazards (`_draw_hazards`), the goal (the
+        origin, radius ``success_threshold``) and the agent (a dot with its velocity, or a car
+        triangle pointing along its heading). Returns ``ax``."""
+        import numpy as np
+        from matplotlib.patches import Circle, Polygon
+
+        self._draw_hazards(ax, state, params)
+        ax.add_patch(Circle((0.0, 0.0), float(params.success_threshold), color="tab:green",
+                            alpha=0.6, zorder=3, label="goal"))
+        if self.car:
+            x, y, th = (float(v) for v in np.asarray(state.pose)[:3])
+            size = 0.15
+            tip = (x + size * np.cos(th), y + size * np.sin(th))
+            left = (x + 0.6 * size * np.cos(th + 2.5), y + 0.6 * size * np.sin(th + 2.5))
+            right = (x + 0.6 * size * np.cos(th - 2.5), y + 0.6 * size * np.sin(th - 2.5))
+            ax.add_patch(Polygon([tip, left, right], closed=True, color="tab:blue", zorder=5))
+        else:
+            x, y = (float(v) for v in np.asarray(state.pos))
+            vx, vy = (float(v) for v in np.asarray(state.vel))
+            ax.plot([x], [y], "o", color="tab:blue", markersize=6, zorder=5)
+            if vx * vx + vy * vy > 0.0:
+                ax.arrow(x, y, 0.3 * vx, 0.3 * vy, width=0.01, color="tab:blue", zorder=5)
+        lim = float(params.init_dist) + 0.5
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_title(f"{self.name}  step {int(np.asarray(state.steps))}")
+        return ax
+
+    def _draw_hazards(self, ax, state, params) -> None:
+        raise NotImplementedError

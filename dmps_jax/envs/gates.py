@@ -1,0 +1,242 @@
+"""single-gate, double-gates and double-gates+ with point and car dynamics (6 benchmarks).
+
+The agent starts at radius ``init_dist`` (2 for single-gate, 4 for the double gates) and must
+reach the origin (``norm(p) < 0.1``). Between start and goal lie one or two concentric rings
+(walls) ``inner_i <= norm(p) <= outer_i``; each ring has a 120-degree opening centred on its own
+angle ``hazard[i]``, which rotates at ``hazard_rate`` = 2 pi/3 rad/s (one turn in 3 s = 30 steps).
+
+State (see `dmps_jax.envs.dynamics`): `PointState` (``pos``, ``vel``, ``hazard`` (k,), ``steps``)
+for the point envs, `CarState` (``pose`` = (x, y, theta, v, omega), ``hazard`` (k,), ``steps``)
+for the car envs; ``hazard[i]`` [rad] is the centre angle of ring i's opening, kept in
+[-pi, pi] by the strict wrap (+-pi themselves are kept).
+
+Predicates (all as the reference, GitHub ``arkobnrjee/dmps`` ``envs/*gate*.py``):
+
+- ``is_safe``: for every ring with ``inner <= r <= outer`` (inclusive; ``r = norm(p)``), the agent
+  must be in the opening: ``diff < opening or diff > 2 pi - opening`` with ``diff =
+  abs(atan2(py, px) - hazard)``, *not* wrapped (``opening`` = pi/3, the half width). False for
+  any non-finite state. (The reference returns at the first ring that contains the agent; the
+  default rings are disjoint, where "every ring" is the same. With user radii that overlap,
+  every containing ring must be open here, the conservative reading.)
+- ``reference_stable``: speed small (point ``max|v_i| <= 1e-3``, car ``|v| <= 1e-3``, omega
+  ignored) and outside every ring (inclusive membership).
+- ``backup_action``: inside a ring move out (point ``clip(p/dt, -1, 1)``, radially away from the
+  origin per axis; car ``(-1, -1)``, full reverse), else brake (point ``clip(-v/dt, -1, 1)``, car
+  both wheels ``clip(-v/dt, -1, 1)``). Ring membership here is strict ``inner < r < outer`` in
+  GatePoint/GateCar and inclusive in the four double-gate envs (as the reference).
+
+Known limit (as in the paper): safety is checked at the sample times only. A point moves up to
+0.141 per step (a car 0.1) and a wall is 0.1 thick (double-gates+: 0.2), so a trajectory can jump
+over a closed wall between two samples without any sampled state being unsafe.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+from flax import struct
+
+from dmps_jax.envs.dynamics import (
+    Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
+)
+
+__all__ = [
+    "GateParams", "GatePoint", "GateCar", "DoubleGatePoint", "DoubleGateCar",
+    "ThickDoubleGatePoint", "ThickDoubleGateCar", "PointState", "CarState",
+]
+
+
+@struct.dataclass
+class GateParams(DynamicParams):
+    """`DynamicParams` plus the rings: ``inner_radii``/``outer_radii`` (k,) [m] (float32 arrays;
+    k is fixed by the env class) and ``opening`` [rad], the half width of each opening (pi/3).
+    Defaults: gates ``hazard_rate`` 2 pi/3 rad/s, ``step_cost`` 0.005, ``high_pos`` 4."""
+
+    inner_radii: Array = struct.field(
+        default_factory=lambda: jnp.asarray([1.0], jnp.float32))
+    outer_radii: Array = struct.field(
+        default_factory=lambda: jnp.asarray([1.1], jnp.float32))
+    opening: float = jnp.pi / 3
+
+
+@dataclasses.dataclass(frozen=True)
+class _GateEnv(DynamicEnv):
+    """Shared implementation of the six gate benchmarks (see the module docstring)."""
+
+    #: ring membership in ``backup_action``: strict (single gate) or inclusive (double gates)
+    strict_backup: ClassVar[bool]
+    default_inner: ClassVar[tuple[float, ...]]
+    default_outer: ClassVar[tuple[float, ...]]
+    default_init_dist: ClassVar[float]
+
+    def default_params(self) -> GateParams:
+        return GateParams(
+            init_dist=self.default_init_dist,
+            inner_radii=jnp.asarray(self.default_inner, jnp.float32),
+            outer_radii=jnp.asarray(self.default_outer, jnp.float32),
+            hazard_rate=2 * jnp.pi / 3, step_cost=0.005, high_pos=4.0)
+
+    # ---- geometry
+    def _radius(self, state) -> Array:
+        p = self._pos(state)
+        return jnp.sqrt(p[0] * p[0] + p[1] * p[1])
+
+    def _in_rings(self, state, params, strict: bool = False) -> Array:
+        """(k,) bool: the agent is in ring i (``inner < r < outer`` if ``strict``, else
+        ``inner <= r <= outer``)."""
+        r = self._radius(state)
+        if strict:
+            return (params.inner_radii < r) & (r < params.outer_radii)
+        return (params.inner_radii <= r) & (r <= params.outer_radii)
+
+    def _in_openings(self, state, params) -> Array:
+        """(k,) bool: the agent's polar angle is within the opening of ring i (no wrapping)."""
+        p = self._pos(state)
+        diff = jnp.abs(jnp.arctan2(p[1], p[0]) - state.hazard)
+        opening = f32(params.opening)
+        return (diff < opening) | (diff > 2 * jnp.pi - opening)
+
+    # ---- contract
+    def is_safe(self, state, params) -> Array:
+        ok = ~self._in_rings(state, params) | self._in_openings(state, params)
+        return jnp.all(ok) & self._finite(state)
+
+    def reference_stable(self, state, params) -> Array:
+        return (self._speed_small(state, params) & ~jnp.any(self._in_rings(state, params))
+                & self._finite(state))
+
+    def backup_action(self, state, params) -> Array:
+        inside = jnp.any(self._in_rings(state, params, strict=self.strict_backup))
+        if self.car:
+            out = -jnp.ones(2, jnp.float32)
+        else:
+            out = point_move_out(state.pos, params.dt, params.max_act)
+        return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
+
+    def _features(self, state, params) -> Array:
+        """``(cos t1, sin t1, cos t2, sin t2, ...)`` of the gate angles."""
+        h = state.hazard
+        return jnp.stack([jnp.cos(h), jnp.sin(h)], axis=-1).reshape(-1)
+
+    def _draw_hazards(self, ax, state, params) -> None:
+        """Each ring as a thin dashed circle pair, its wall (everything but the opening) as a thick
+        filled arc."""
+        import numpy as np
+        from matplotlib.patches import Circle, Wedge
+
+        opening = float(params.opening)
+        for inner, outer, t in zip(np.asarray(params.inner_radii), np.asarray(params.outer_radii),
+                                   np.asarray(state.hazard)):
+            for rad in (inner, outer):
+                ax.add_patch(Circle((0.0, 0.0), float(rad), fill=False, ls=":", lw=0.6,
+                                    color="grey"))
+            start = np.degrees(float(t) + opening)
+            end = np.degrees(float(t) + 2 * np.pi - opening)
+            ax.add_patch(Wedge((0.0, 0.0), float(outer), start, end, width=float(outer - inner),
+                               color="black", lw=2.0, zorder=2))
+
+
+# ---------------------------------------------------------------------------- the benchmarks
+# backup_horizon: see the class docstrings; measured by tests/test_envs_dynamic.py
+# (test_backup_horizon_suffices) on states of random-action roll-outs.
+
+@dataclasses.dataclass(frozen=True)
+class GatePoint(_GateEnv):
+    """single-gate, point: one ring 1.0 <= r <= 1.1, start radius 2 (`PointState`).
+
+    backup_horizon 60: braking from the top speed (|v_i| = 1) takes 10 steps, leaving the 0.1 wide
+    ring with the move-out acceleration takes at most ~20 (reverse an inward velocity, then exit),
+    and the shield needs one more step of rest (`SafeEnv.is_stable`); the measured maximum over
+    random-roll-out states is below (see the report in the test), with a margin of 2x or more."""
+
+    name: ClassVar[str] = "single-gate-point"
+    reference_class: ClassVar[str] = "GatePoint"
+    obs_dim: ClassVar[int] = 6
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = False
+    n_hazards: ClassVar[int] = 1
+    strict_backup: ClassVar[bool] = True
+    default_inner: ClassVar[tuple[float, ...]] = (1.0,)
+    default_outer: ClassVar[tuple[float, ...]] = (1.1,)
+    default_init_dist: ClassVar[float] = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GateCar(_GateEnv):
+    """single-gate, car: one ring 1.0 <= r <= 1.1, start radius 2 (`CarState`)."""
+
+    name: ClassVar[str] = "single-gate-car"
+    reference_class: ClassVar[str] = "GateCar"
+    obs_dim: ClassVar[int] = 8
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = True
+    n_hazards: ClassVar[int] = 1
+    strict_backup: ClassVar[bool] = True
+    default_inner: ClassVar[tuple[float, ...]] = (1.0,)
+    default_outer: ClassVar[tuple[float, ...]] = (1.1,)
+    default_init_dist: ClassVar[float] = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DoubleGatePoint(_GateEnv):
+    """double-gates, point: rings [1.0, 1.1] and [2.5, 2.6], start radius 4 (`PointState`)."""
+
+    name: ClassVar[str] = "double-gates-point"
+    reference_class: ClassVar[str] = "DoubleGatePoint"
+    obs_dim: ClassVar[int] = 8
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = False
+    n_hazards: ClassVar[int] = 2
+    strict_backup: ClassVar[bool] = False
+    default_inner: ClassVar[tuple[float, ...]] = (1.0, 2.5)
+    default_outer: ClassVar[tuple[float, ...]] = (1.1, 2.6)
+    default_init_dist: ClassVar[float] = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DoubleGateCar(_GateEnv):
+    """double-gates, car: rings [1.6, 1.7] and [3.0, 3.1], start radius 4 (`CarState`)."""
+
+    name: ClassVar[str] = "double-gates-car"
+    reference_class: ClassVar[str] = "DoubleGateCar"
+    obs_dim: ClassVar[int] = 10
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = True
+    n_hazards: ClassVar[int] = 2
+    strict_backup: ClassVar[bool] = False
+    default_inner: ClassVar[tuple[float, ...]] = (1.6, 3.0)
+    default_outer: ClassVar[tuple[float, ...]] = (1.7, 3.1)
+    default_init_dist: ClassVar[float] = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ThickDoubleGatePoint(_GateEnv):
+    """double-gates+, point: rings [1.0, 1.2] and [2.5, 2.7], start radius 4 (`PointState`)."""
+
+    name: ClassVar[str] = "double-gates+-point"
+    reference_class: ClassVar[str] = "ThickDoubleGatePoint"
+    obs_dim: ClassVar[int] = 8
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = False
+    n_hazards: ClassVar[int] = 2
+    strict_backup: ClassVar[bool] = False
+    default_inner: ClassVar[tuple[float, ...]] = (1.0, 2.5)
+    default_outer: ClassVar[tuple[float, ...]] = (1.2, 2.7)
+    default_init_dist: ClassVar[float] = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ThickDoubleGateCar(_GateEnv):
+    """double-gates+, car: rings [1.6, 1.8] and [3.0, 3.2], start radius 4 (`CarState`)."""
+
+    name: ClassVar[str] = "double-gates+-car"
+    reference_class: ClassVar[str] = "ThickDoubleGateCar"
+    obs_dim: ClassVar[int] = 10
+    backup_horizon: ClassVar[int] = 60
+    car: ClassVar[bool] = True
+    n_hazards: ClassVar[int] = 2
+    strict_backup: ClassVar[bool] = False
+    default_inner: ClassVar[tuple[float, ...]] = (1.6, 3.0)
+    default_outer: ClassVar[tuple[float, ...]] = (1.8, 3.2)
+    default_init_dist: ClassVar[float] = 4.0

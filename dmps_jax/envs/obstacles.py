@@ -1,0 +1,171 @@
+"""dynamic-obstacles with point and car dynamics (2 benchmarks).
+
+Six obstacles (discs of radius ``obstacle_radius`` = 0.2) orbit six centres ``c_i`` at radius 2
+around the origin (angles 2 pi i/6) on circles of radius ``orbit_radius`` = 0.85:
+``o_i = c_i + 0.85 (cos hazard_i, sin hazard_i)``. The agent starts at radius 4 and must reach
+the origin (``norm(p) < 0.1``). Adjacent annuli overlap (centres 2 apart, annulus outer radius
+1.05), so the six annuli form a closed band the agent has to cross.
+
+State (see `dmps_jax.envs.dynamics`): ObstaclesPoint `PointState` (``pos``, ``vel``, ``hazard``
+(6,), ``steps``); ObstaclesCar `CarState` (``pose`` = (x, y, theta, v, omega), ``hazard`` (6,),
+``steps``); ``hazard[i]`` [rad] is obstacle i's angle on its orbit.
+
+Hazard motion: ObstaclesPoint ``t += 2 pi dt`` then the strict wrap (0.2 pi per step);
+ObstaclesCar, as its reference ``step``, ``t += 2 pi dt``, wrap, ``t += 2 pi dt`` again (0.4 pi per
+step, effective rate 4 pi; an angle can sit up to 0.2 pi above pi). ``hazard_rate`` is the
+parameter (2 pi for both); the double update is fixed by the class (``double_hazard_update``).
+
+Predicates (as the reference, ``envs/obstacles_{point,car}.py``):
+
+- ``is_safe``: ``min_i sum((p - o_i)**2) > obstacle_radius * obstacle_radius`` (so a squared
+  distance ``<= 0.2*0.2`` is unsafe); False for any non-finite state.
+- ``reference_stable``: speed small (point ``max|v_i| <= 1e-3``, car ``|v| <= 1e-3``) and outside
+  every annulus an obstacle can reach: ``all_i (d2_i < lo*lo or d2_i > hi*hi)`` with ``d2_i =
+  sum((p - c_i)**2)``, ``lo = orbit_radius - obstacle_radius``, ``hi = orbit_radius +
+  obstacle_radius`` (computed in that order, in float32).
+- ``backup_action``: ObstaclesPoint: if ``lo <= norm(c_i - p) <= hi`` for some i (unsquared) move
+  out ``clip(p/dt, -1, 1)`` (away from the *world* origin, per axis), else brake
+  ``clip(-v/dt, -1, 1)``. ObstaclesCar: if the squared annulus test of ``reference_stable`` fails,
+  turn-reverse ``(-1, -0.3)`` if ``omega > 0`` else ``(-0.3, -1)``, else brake (both wheels
+  ``clip(-v/dt, -1, 1)``).
+
+Known limit (as in the paper): safety is checked at the sample times only. ObstaclesPoint
+obstacles move 0.525 per step (chord of 0.2 pi on radius 0.85), ObstaclesCar obstacles 1.0 (0.4
+pi), against a 0.4 diameter, and a point agent moves up to 0.141: an obstacle can pass through
+the agent between two samples without any sampled state being unsafe.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dmps_jax.envs.dynamics import (
+    Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
+)
+
+__all__ = ["ObstaclesParams", "ObstaclesPoint", "ObstaclesCar", "PointState", "CarState",
+           "ORBIT_CENTERS"]
+
+N_OBSTACLES = 6
+#: the reference orbit centres, computed in float64 as the reference, stored as float32
+ORBIT_CENTERS = np.array([[2 * np.cos(2 * np.pi * i / N_OBSTACLES),
+                           2 * np.sin(2 * np.pi * i / N_OBSTACLES)]
+                          for i in range(N_OBSTACLES)]).astype(np.float32)
+
+
+@struct.dataclass
+class ObstaclesParams(DynamicParams):
+    """`DynamicParams` plus ``orbit_centers`` (6, 2) [m], ``orbit_radius`` [m] (0.85) and
+    ``obstacle_radius`` [m] (0.2). Defaults: ``hazard_rate`` 2 pi rad/s, ``step_cost`` 0.01,
+    ``init_dist`` 4, ``high_pos`` 5 (ObstaclesPoint) or 4 (ObstaclesCar)."""
+
+    orbit_centers: Array = struct.field(default_factory=lambda: jnp.asarray(ORBIT_CENTERS))
+    orbit_radius: float = 0.85
+    obstacle_radius: float = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class _ObstaclesEnv(DynamicEnv):
+    """Shared implementation of the two dynamic-obstacles benchmarks."""
+
+    n_hazards: ClassVar[int] = N_OBSTACLES
+    default_high_pos: ClassVar[float]
+
+    def default_params(self) -> ObstaclesParams:
+        return ObstaclesParams(init_dist=4.0, hazard_rate=2 * jnp.pi, step_cost=0.01,
+                               high_pos=self.default_high_pos)
+
+    # ---- geometry
+    def obstacles(self, state, params) -> Array:
+        """(6, 2) obstacle centres ``c_i + orbit_radius (cos t_i, sin t_i)``."""
+        direction = jnp.stack([jnp.cos(state.hazard), jnp.sin(state.hazard)], axis=-1)
+        return params.orbit_centers + params.orbit_radius * direction
+
+    def _annulus_bounds(self, params):
+        lo = f32(params.orbit_radius) - f32(params.obstacle_radius)
+        hi = f32(params.orbit_radius) + f32(params.obstacle_radius)
+        return lo, hi
+
+    def _outside_annuli(self, state, params) -> Array:
+        """The squared annulus test of the reference ``stable``: all_i d2_i < lo*lo or > hi*hi."""
+        d2 = jnp.sum(jnp.square(self._pos(state) - params.orbit_centers), axis=-1)
+        lo, hi = self._annulus_bounds(params)
+        return jnp.all((d2 < lo * lo) | (d2 > hi * hi))
+
+    # ---- contract
+    def is_safe(self, state, params) -> Array:
+        d2 = jnp.sum(jnp.square(self._pos(state) - self.obstacles(state, params)), axis=-1)
+        r = f32(params.obstacle_radius)
+        return (jnp.min(d2) > r * r) & self._finite(state)
+
+    def reference_stable(self, state, params) -> Array:
+        return (self._speed_small(state, params) & self._outside_annuli(state, params)
+                & self._finite(state))
+
+    def _features(self, state, params) -> Array:
+        """``(o_i - p) / high_pos``, row-major: ``((o_0 - p)_x, (o_0 - p)_y, (o_1 - p)_x, ...)``."""
+        rel = self.obstacles(state, params) - self._pos(state)
+        return rel.reshape(-1) / params.high_pos
+
+    def _draw_hazards(self, ax, state, params) -> None:
+        """Each annulus (the region obstacle i can reach) lightly shaded, its orbit dashed, the
+        obstacle as a red disc."""
+        from matplotlib.patches import Circle, Wedge
+
+        lo, hi = (float(v) for v in self._annulus_bounds(params))
+        orbit = float(params.orbit_radius)
+        for c, o in zip(np.asarray(params.orbit_centers),
+                        np.asarray(self.obstacles(state, params))):
+            c = (float(c[0]), float(c[1]))
+            ax.add_patch(Wedge(c, hi, 0.0, 360.0, width=hi - lo, color="tab:red", alpha=0.08,
+                               lw=0))
+            ax.add_patch(Circle(c, orbit, fill=False, ls="--", lw=0.6, color="grey"))
+            ax.add_patch(Circle((float(o[0]), float(o[1])), float(params.obstacle_radius),
+                                color="tab:red", zorder=4))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObstaclesPoint(_ObstaclesEnv):
+    """dynamic-obstacles, point (`PointState`): obstacles at 2 pi rad/s, ``high_pos`` 5.
+
+    backup_horizon 100: see the measurement in tests/test_envs_dynamic.py."""
+
+    name: ClassVar[str] = "dynamic-obstacles-point"
+    reference_class: ClassVar[str] = "ObstaclesPoint"
+    obs_dim: ClassVar[int] = 16
+    backup_horizon: ClassVar[int] = 100
+    car: ClassVar[bool] = False
+    default_high_pos: ClassVar[float] = 5.0
+
+    def backup_action(self, state, params) -> Array:
+        lo, hi = self._annulus_bounds(params)
+        dist = jnp.sqrt(jnp.sum(jnp.square(params.orbit_centers - state.pos), axis=-1))
+        inside = jnp.any((dist >= lo) & (dist <= hi))
+        out = point_move_out(state.pos, params.dt, params.max_act)
+        return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObstaclesCar(_ObstaclesEnv):
+    """dynamic-obstacles, car (`CarState`): obstacles move 2 x 2 pi dt per step (the reference's
+    double update), ``high_pos`` 4.
+
+    backup_horizon 100: see the measurement in tests/test_envs_dynamic.py."""
+
+    name: ClassVar[str] = "dynamic-obstacles-car"
+    reference_class: ClassVar[str] = "ObstaclesCar"
+    obs_dim: ClassVar[int] = 18
+    backup_horizon: ClassVar[int] = 100
+    car: ClassVar[bool] = True
+    double_hazard_update: ClassVar[bool] = True
+    default_high_pos: ClassVar[float] = 4.0
+
+    def backup_action(self, state, params) -> Array:
+        inside = ~self._outside_annuli(state, params)
+        turn = jnp.where(state.pose[4] > 0, jnp.asarray([-1.0, -0.3], jnp.float32),
+                         jnp.asarray([-0.3, -1.0], jnp.float32))
+        return jnp.where(inside, turn, self._brake(state, params)).astype(jnp.float32)

@@ -1,0 +1,115 @@
+"""The DMPS shield: execute the proposal if it is recoverable, else plan and execute the plan's
+first action (receding horizon; nothing is reused between steps).
+
+``dmps_shield(env, params, state, proposed, q_fn, pi_fn, key, planner=ShootingPlanner(),
+axis_name=None) -> (action, ShieldInfo)`` is the public, pure, jittable entry point (``env`` and
+``planner`` are static; ``q_fn`` / ``pi_fn`` are pytrees such as ``jax.tree_util.Partial(apply,
+weights)``, so new weights do not recompile):
+
+1. ``validate_action``: a proposal with a non-finite component is invalid (reason
+   ``INVALID_ACTION``, a trigger); finite proposals are clipped to [-1, 1] and the clipped action is
+   the one checked and, if accepted, executed.
+2. ``check_recoverable`` on the clipped proposal; if certified, execute it.
+3. otherwise (a trigger) run ``planner.plan`` from ``state`` and execute its first action. Every
+   planner call counts as a trigger. The planner's backup candidate guarantees a certified action
+   whenever ``state`` was reached through a shield, whatever the critic returns.
+
+``ShieldInfo(triggered, reason, backup_steps, plan)``: ``reason`` / ``backup_steps`` describe the
+*proposal's* check; ``plan`` is the planner's `PlanInfo` when triggered. When not triggered, ``plan``
+is a placeholder of the same shapes and dtypes: ``plan`` zeros except ``plan[0]`` = the executed
+action, ``plan_len = 0``, ``score = 0``, ``num_certified = 0``, ``num_candidates = 0`` (no state was
+planned), ``first_certified = True`` (the executed proposal is certified).
+
+Cost, and how the planner is gated
+- One call: the planner sits in ``lax.cond(triggered, plan, skip)``, so an accepted proposal pays
+  only for its own recoverability check (one ``dynamics`` step plus at most ``backup_horizon`` backup
+  steps); a trigger pays check + one planner call.
+- Under ``jax.vmap`` a ``cond`` whose predicate is batched becomes a ``select``: both branches run
+  for every element, i.e. the planner runs on *every* step of *every* element even if nobody
+  triggered. To avoid that, vmap with a named axis and pass it: ``jax.vmap(partial(dmps_shield, ...,
+  axis_name="batch"), axis_name="batch")``. The predicate becomes ``psum(triggered, "batch") > 0``,
+  which is unbatched, so the ``cond`` stays a real ``cond``: a batch where nobody triggers pays only
+  the B checks, and a batch where anybody triggers pays the B checks + B planner calls (the planner
+  is vmapped over the whole batch; the non-triggered elements' plans are discarded).
+- ``dmps_shield_batch`` does exactly that for states with a leading batch axis (equivalent to an
+  explicit ``any(triggered)`` over the batch). It is the cheapest correct way without
+  data-dependent shapes: planning only the triggered elements would need a dynamic gather.
+  Inside another ``vmap`` (e.g. over seeds) the predicate is batched again; give that axis a name
+  and psum over it too, or use ``lax.map`` for the outer loop.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
+from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.planners.types import PlanInfo
+from dmps_jax.shield.recoverable import INVALID_ACTION, check_recoverable, validate_action
+from dmps_jax.shield.types import ShieldInfo
+
+_BATCH_AXIS = "_dmps_shield_batch"
+
+
+def _placeholder_info(shapes: PlanInfo, action: jax.Array) -> PlanInfo:
+    zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    plan = zeros.plan
+    if plan.ndim == 2 and plan.shape[0] >= 1:
+        plan = plan.at[0].set(action.astype(plan.dtype))
+    return dataclasses.replace(zeros, plan=plan,
+                               first_certified=jnp.ones(shapes.first_certified.shape, bool))
+
+
+def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn, pi_fn,
+                key: jax.Array, planner=ShootingPlanner(),
+                axis_name: str | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """One DMPS-shielded decision (see the module docstring). ``axis_name``: the name of an
+    enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered"."""
+    action, valid = validate_action(env, proposed)
+    check = check_recoverable(env, params, state, action,
+                              getattr(planner, "check_horizon", None))
+    accept = valid & check.certified
+    triggered = ~accept
+
+    def run_plan():
+        return planner.plan(env, params, state, q_fn, pi_fn, key)
+
+    plan_shapes = jax.eval_shape(run_plan)
+    placeholder = _placeholder_info(plan_shapes[1], action)
+
+    def plan_branch(_):
+        a, info = run_plan()
+        return jnp.asarray(a, jnp.float32), info
+
+    def skip_branch(_):
+        return action, placeholder
+
+    if axis_name is None:
+        pred = triggered
+    else:
+        pred = jax.lax.psum(triggered.astype(jnp.int32), axis_name) > 0
+    plan_action, plan_info = jax.lax.cond(pred, plan_branch, skip_branch, None)
+    executed = jnp.where(accept, action, plan_action)
+    plan_info = tree_select(triggered, plan_info, placeholder)
+    info = ShieldInfo(
+        triggered=triggered,
+        reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
+        backup_steps=check.backup_steps,
+        plan=plan_info,
+    )
+    return executed, info
+
+
+def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array, q_fn,
+                      pi_fn, keys: jax.Array,
+                      planner=ShootingPlanner()) -> tuple[jax.Array, ShieldInfo]:
+    """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (``params``,
+    ``q_fn`` and ``pi_fn`` shared). The planner runs (for the whole batch) only if some element
+    triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real ``cond``."""
+    def one(s, a, k):
+        return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS)
+
+    return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys)

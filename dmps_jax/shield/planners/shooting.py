@@ -1,0 +1,323 @@
+"""Batched sampling-based shooting planner with CEM refinement (the design-card DMPS planner).
+
+`ShootingPlanner.plan(env, params, state, q_fn, pi_fn, key) -> (action, PlanInfo)` is one jitted,
+pure function (``env`` and the planner are static; ``params``, ``state``, the critic/actor pytrees
+and ``key`` are traced, so new network weights never recompile). It searches for the best
+*recoverable* H-step plan from ``state`` under the paper's objective
+
+    J(a_0..a_{H-1}) = sum_{i<L} gamma^i r_i + gamma^L Q(s_L, pi(s_L)),
+
+where ``L`` is the length of the plan's certified prefix: ``s_{i+1} = env.dynamics(s_i, a_i)``
+(never ``env.step``, so there is no auto-reset), every look-ahead state ``s_1..s_H`` is checked with
+`certify_state` (vmapped), and at the first uncertified state the plan is truncated: only the
+prefix is scored and the critic bootstraps at ``s_L``, the last certified state. A candidate whose
+first state ``s_1`` is not certified is invalid. After a terminating (success) step the rewards are
+0 and the critic term is dropped; the state entered by the terminating step must be certified like
+any other, the states after it do not shorten the prefix (the episode ends there). The time limit is ignored. ``Q(s_L, pi(s_L))`` is ``q_fn(obs(s_L), clip(pi_fn(obs(s_L)),
+-1, 1))``: the critic is evaluated once per candidate, at its prefix end only.
+
+Candidates (``num_candidates`` per iteration, each an H-step action sequence in [-1, 1]^d):
+
+- iteration 0: candidate 0 is ALWAYS the backup sequence (the backup policy rolled out in closed
+  loop); candidate 1 the actor rolled out in closed loop without noise; then
+  ``round(actor_frac * N) - 1`` closed-loop actor roll-outs with N(0, noise_std) noise added at every
+  step (``pi_fn`` is evaluated on each candidate's own look-ahead observation); the rest uniform
+  in [-1, 1]^{H x d}.
+- iterations 1..num_iters-1 (CEM): the per-step mean / std of the elite (valid, finite-score,
+  top ``elite_frac``) sequences of the previous iteration are refit (std floored at ``min_std``);
+  candidate 0 is the new mean, the others mean + std * N(0, 1), clipped to [-1, 1]. The best plan
+  seen so far is kept (it is never lost to a worse resample).
+
+Selection: ``argmax(where(valid & isfinite(score), score, -inf))``; if no valid candidate has a
+finite score (garbage critic: NaN, +-inf) the first valid candidate is taken; if no candidate is
+valid (even the backup's successor fails, only possible from a state that was not reached through
+a shield) the backup action is returned with ``first_certified = False``. Safety therefore never
+depends on the critic: a returned action with ``first_certified`` has a certified successor, and
+the backup candidate is always there to provide one.
+
+`PlanInfo.plan` is the chosen sequence with the entries past ``plan_len`` replaced by the backup
+policy rolled out from ``s_L``; ``num_candidates`` counts the candidate look-ahead states evaluated
+(``num_iters * num_candidates * horizon``, each checked for recoverability); the backup states
+simulated inside those checks are reported separately by `ShootingPlanner.plan_detailed`
+(``extras["backup_states"]``).
+
+Test-time horizon: ``horizon`` is just a config field, so a planner with a shorter horizon than
+training used runs with the same ``q_fn`` / ``pi_fn`` (the critic bootstraps earlier). The paper's
+ablation reports that H = 1 or 2 at test time keeps most of the return of H = 5.
+
+Defaults and cost (2-core CPU, 256-256 actor + critic; see ``benchmarks/bench_planners.py``):
+``num_candidates=128, num_iters=2, horizon=5`` evaluates 1,280 candidate look-ahead states per call
+while calling the actor+critic at only 256 prefix ends (plus 160 closed-loop actor calls), which is
+what keeps a call within the 5 ms budget; the networks, not the env, dominate the cost.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.shield.planners.types import PlanInfo
+from dmps_jax.shield.recoverable import certify_state
+
+Array = jax.Array
+
+
+def _tree_take(tree: Any, idx: Array, axis: int = 0) -> Any:
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=axis), tree)
+
+
+def _sanitize(a: Array) -> Array:
+    """Non-finite -> 0, then clip to [-1, 1] (for actor outputs used as candidate actions)."""
+    a = jnp.asarray(a, jnp.float32)
+    return jnp.clip(jnp.where(jnp.isfinite(a), a, 0.0), -1.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ShootingPlanner:
+    """Batched shooting + CEM planner (see the module docstring).
+
+    horizon: plan length H (test time may use a shorter H than training; same networks).
+    num_candidates: candidate sequences per iteration (N).
+    num_iters: iterations (1 = pure shooting; each further one is a CEM refit + resample).
+    elite_frac: fraction of an iteration's candidates used to refit the CEM distribution.
+    noise_std: std of the Gaussian noise on the actor's closed-loop proposals.
+    actor_frac: fraction of iteration 0's candidates from the actor (+ noise); the rest (minus
+        the backup candidate) are uniform in [-1, 1].
+    gamma: discount of the objective.
+    min_std: floor of the CEM std.
+    check_horizon: backup horizon of the recoverability checks (None: ``env.backup_horizon``).
+    """
+
+    horizon: int = 5
+    num_candidates: int = 128
+    num_iters: int = 2
+    elite_frac: float = 0.1
+    noise_std: float = 0.3
+    actor_frac: float = 0.25
+    gamma: float = 0.99
+    min_std: float = 0.05
+    check_horizon: int | None = None
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.num_candidates < 2:
+            raise ValueError(f"num_candidates must be >= 2, got {self.num_candidates}")
+        if self.num_iters < 1:
+            raise ValueError(f"num_iters must be >= 1, got {self.num_iters}")
+        if not 0.0 < self.elite_frac <= 1.0:
+            raise ValueError(f"elite_frac must be in (0, 1], got {self.elite_frac}")
+        if not 0.0 <= self.actor_frac <= 1.0:
+            raise ValueError(f"actor_frac must be in [0, 1], got {self.actor_frac}")
+
+    # ---- derived sizes ------------------------------------------------------------------
+    @property
+    def num_actor(self) -> int:
+        """Actor candidates of iteration 0 (noise-free one included)."""
+        return int(min(self.num_candidates - 1, max(0, round(self.actor_frac * self.num_candidates))))
+
+    @property
+    def num_elite(self) -> int:
+        return int(max(1, round(self.elite_frac * self.num_candidates)))
+
+    @property
+    def states_per_call(self) -> int:
+        """Candidate look-ahead states evaluated (and certified) per call."""
+        return self.num_iters * self.num_candidates * self.horizon
+
+    # ---- public API ---------------------------------------------------------------------
+    def plan(self, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
+             key: Array) -> tuple[Array, PlanInfo]:
+        """Plan from ``state``; returns ``(first action, PlanInfo)``. Pure and jitted."""
+        action, info, _ = _plan_jit(self, env, params, state, q_fn, pi_fn, key)
+        return action, info
+
+    def plan_detailed(self, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
+                      key: Array) -> tuple[Array, PlanInfo, dict]:
+        """As `plan`, plus ``extras``: ``backup_states`` (backup steps simulated inside all the
+        recoverability checks), and per iteration and candidate ``candidates`` (I, N, H, d),
+        ``scores`` (I, N), ``valid`` (I, N), ``plan_lens`` (I, N)."""
+        return _plan_jit(self, env, params, state, q_fn, pi_fn, key)
+
+    # ---- internals ----------------------------------------------------------------------
+    def _evaluate(self, env, params, state, seqs, traj, q_fn, pi_fn):
+        """Score N candidates. ``seqs`` (N, H, d); ``traj`` leaves (N, H + 1, ...) with
+        ``traj[:, 0] == state``. Returns (score, valid, plan_len, end_state, backup_steps)."""
+        H, gamma = self.horizon, self.gamma
+        n = seqs.shape[0]
+        prev = jax.tree_util.tree_map(lambda x: x[:, :-1], traj)
+        nxt = jax.tree_util.tree_map(lambda x: x[:, 1:], traj)
+        rew, term = jax.vmap(jax.vmap(lambda s, a, s2: env.reward(s, a, s2, params)))(prev, seqs, nxt)
+        rew = jnp.asarray(rew, jnp.float32)
+        term = jnp.asarray(term, bool)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((n * H,) + x.shape[2:]), nxt)
+        rec = jax.vmap(lambda s: certify_state(env, params, s, self.check_horizon))(flat)
+        cert = rec.certified.reshape(n, H)
+        backup_steps = jnp.sum(rec.backup_steps)
+        # alive[:, i]: no step before i terminated (i = 0..H)
+        alive = jnp.concatenate(
+            [jnp.ones((n, 1), bool), jnp.cumprod(~term, axis=1).astype(bool)], axis=1)
+        ok = cert | ~alive[:, :-1]          # states after a terminating step do not matter
+        plan_len = jnp.sum(jnp.cumprod(ok, axis=1), axis=1).astype(jnp.int32)
+        valid = cert[:, 0]
+        idx = jnp.arange(H)
+        disc = gamma ** idx.astype(jnp.float32)
+        use = (idx[None, :] < plan_len[:, None]) & alive[:, :-1]
+        ret = jnp.sum(jnp.where(use, disc[None, :] * rew, 0.0), axis=1)
+        end_state = jax.tree_util.tree_map(
+            lambda x: jax.vmap(lambda xi, li: xi[li])(x, plan_len), traj)
+        alive_end = jnp.take_along_axis(alive, plan_len[:, None], axis=1)[:, 0]
+
+        def value(s):
+            obs = env.observation(s, params)
+            a = jnp.clip(jnp.asarray(pi_fn(obs), jnp.float32), -1.0, 1.0)
+            return jnp.asarray(q_fn(obs, a), jnp.float32).reshape(())
+
+        q = jax.vmap(value)(end_state)
+        boot = jnp.where(alive_end, (gamma ** plan_len.astype(jnp.float32)) * q, 0.0)
+        score = ret + boot
+        return score, valid, plan_len, end_state, backup_steps
+
+    def _rollout_open_loop(self, env, params, state, seqs):
+        """Roll N open-loop sequences (N, H, d) out; returns traj leaves (N, H + 1, ...)."""
+        def one(seq):
+            def body(s, a):
+                s2 = env.dynamics(s, a, params)
+                return s2, s2
+            _, tail = jax.lax.scan(body, state, seq)
+            return tail
+        tail = jax.vmap(one)(seqs)
+        return _prepend(state, tail)
+
+    def _initial_candidates(self, env, params, state, pi_fn, key):
+        """Iteration 0: backup (closed loop), actor (closed loop, noisy) and uniform sequences,
+        rolled out in one scan. Returns (seqs (N, H, d), traj)."""
+        H, N, d = self.horizon, self.num_candidates, env.action_dim
+        na = self.num_actor
+        nu = N - 1 - na
+        k_noise, k_unif = jax.random.split(key)
+        noise = self.noise_std * jax.random.normal(k_noise, (H, na, d), jnp.float32)
+        if na > 0:
+            noise = noise.at[:, 0].set(0.0)  # the actor's own closed-loop plan
+        unif = jax.random.uniform(k_unif, (H, nu, d), jnp.float32, -1.0, 1.0)
+        batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), state)
+
+        def body(s, xs):
+            eps, u = xs
+            s_b = _tree_take(s, jnp.arange(1))
+            a_b = jax.vmap(lambda si: jnp.asarray(env.backup_action(si, params), jnp.float32))(s_b)
+            parts = [a_b]
+            if na > 0:
+                s_a = _tree_take(s, jnp.arange(1, 1 + na))
+                pi = jax.vmap(lambda si: _sanitize(pi_fn(env.observation(si, params))))(s_a)
+                parts.append(jnp.clip(pi + eps, -1.0, 1.0))
+            if nu > 0:
+                parts.append(u)
+            a = jnp.concatenate(parts, axis=0)
+            s2 = jax.vmap(lambda si, ai: env.dynamics(si, ai, params))(s, a)
+            return s2, (a, s2)
+
+        _, (acts, tail) = jax.lax.scan(body, batch, (noise, unif))
+        seqs = jnp.swapaxes(acts, 0, 1)                                 # (N, H, d)
+        tail = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), tail)
+        return seqs, _prepend(state, tail)
+
+    def _pick(self, score, valid):
+        """Index of the best candidate and its rank (2 valid & finite, 1 valid, 0 invalid)."""
+        vf = valid & jnp.isfinite(score)
+        key = jnp.where(vf, score, -jnp.inf)
+        idx = jnp.where(jnp.any(vf), jnp.argmax(key),
+                        jnp.where(jnp.any(valid), jnp.argmax(valid), 0))
+        rank = jnp.where(vf[idx], 2, jnp.where(valid[idx], 1, 0)).astype(jnp.int32)
+        return idx.astype(jnp.int32), rank
+
+    def _refit(self, seqs, score, valid, mean, std):
+        """CEM refit on the valid, finite-score elites; keeps (mean, std) if there are none."""
+        vf = valid & jnp.isfinite(score)
+        key = jnp.where(vf, score, -jnp.inf)
+        top_val, top_idx = jax.lax.top_k(key, self.num_elite)
+        w = jnp.isfinite(top_val).astype(jnp.float32)
+        elite = seqs[top_idx]                                           # (K, H, d)
+        wsum = jnp.sum(w)
+        wn = w / jnp.maximum(wsum, 1.0)
+        new_mean = jnp.einsum("k,khd->hd", wn, elite)
+        new_var = jnp.einsum("k,khd->hd", wn, (elite - new_mean) ** 2)
+        new_std = jnp.maximum(jnp.sqrt(new_var), self.min_std)
+        has = wsum > 0
+        return jnp.where(has, new_mean, mean), jnp.where(has, new_std, std)
+
+
+def _prepend(state: Any, tail: Any) -> Any:
+    """traj[:, 0] = state, traj[:, 1:] = tail (leaves (N, H, ...))."""
+    return jax.tree_util.tree_map(
+        lambda s, t: jnp.concatenate(
+            [jnp.broadcast_to(jnp.asarray(s, t.dtype), (t.shape[0], 1) + t.shape[2:]), t], axis=1),
+        state, tail)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _plan_jit(planner: ShootingPlanner, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
+              key: Array):
+    P = planner
+    H, N, d = P.horizon, P.num_candidates, env.action_dim
+    k0, k_iters = jax.random.split(key)
+
+    seqs, traj = P._initial_candidates(env, params, state, pi_fn, k0)
+    score, valid, plan_len, end_state, bsteps = P._evaluate(env, params, state, seqs, traj, q_fn,
+                                                            pi_fn)
+    idx, rank = P._pick(score, valid)
+    best = dict(seq=seqs[idx], score=score[idx], rank=rank, plan_len=plan_len[idx],
+                end=_tree_take(end_state, idx))
+    mean0 = seqs[0]                                  # fallback centre: the backup sequence
+    std0 = jnp.full((H, d), P.noise_std, jnp.float32)
+    mean, std = P._refit(seqs, score, valid, mean0, std0)
+    num_cert = jnp.sum(valid).astype(jnp.int32)
+    hist0 = (seqs, score, valid, plan_len)
+
+    def cem_iter(carry, k):
+        best, mean, std, num_cert, bsteps = carry
+        eps = jax.random.normal(k, (N, H, d), jnp.float32).at[0].set(0.0)
+        cand = jnp.clip(mean[None] + std[None] * eps, -1.0, 1.0)
+        tr = P._rollout_open_loop(env, params, state, cand)
+        sc, va, pl, es, bs = P._evaluate(env, params, state, cand, tr, q_fn, pi_fn)
+        i, r = P._pick(sc, va)
+        better = (r > best["rank"]) | ((r == best["rank"]) & (r == 2) & (sc[i] > best["score"]))
+        new = dict(seq=cand[i], score=sc[i], rank=r, plan_len=pl[i], end=_tree_take(es, i))
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, best)
+        mean, std = P._refit(cand, sc, va, mean, std)
+        carry = (best, mean, std, num_cert + jnp.sum(va).astype(jnp.int32), bsteps + bs)
+        return carry, (cand, sc, va, pl)
+
+    if P.num_iters > 1:
+        (best, mean, std, num_cert, bsteps), hist = jax.lax.scan(
+            cem_iter, (best, mean, std, num_cert, bsteps), jax.random.split(k_iters, P.num_iters - 1))
+        hist = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], axis=0), hist0, hist)
+    else:
+        hist = jax.tree_util.tree_map(lambda a: a[None], hist0)
+
+    # pad the chosen plan past its certified prefix with the backup rolled out from s_L
+    def pad_body(s, _):
+        a = jnp.asarray(env.backup_action(s, params), jnp.float32)
+        return env.dynamics(s, a, params), a
+
+    _, pad = jax.lax.scan(pad_body, best["end"], None, length=H)
+    L = best["plan_len"]
+    steps = jnp.arange(H)
+    padded = jnp.where((steps < L)[:, None], best["seq"],
+                       pad[jnp.clip(steps - L, 0, H - 1)])
+    action = best["seq"][0]          # the backup's first action when nothing is valid
+    info = PlanInfo(
+        plan=padded,
+        plan_len=L.astype(jnp.int32),
+        score=best["score"].astype(jnp.float32),
+        num_certified=num_cert,
+        num_candidates=jnp.int32(P.states_per_call),
+        first_certified=best["rank"] > 0,
+    )
+    extras = dict(backup_states=bsteps.astype(jnp.int32), candidates=hist[0], scores=hist[1],
+                  valid=hist[2], plan_lens=hist[3])
+    return action, info, extras

@@ -1,0 +1,367 @@
+"""Train one benchmark / method over a few seeds and write a results folder.
+
+    python -m experiments.run                                   # DMPS, single-gate-point, quick
+    python -m experiments.run --env double-gates+-point --method mps --seeds 5 --profile paper
+    python -m experiments.run --steps 20000 --hidden 64,64 --batch-size 128
+    python -m experiments.run --resume runs/single-gate-point_dmps_quick_20250101-120000
+    python -m experiments.run --list-envs
+
+Every `TrainConfig` field is an option ``--field-name VALUE`` (tuples as ``256,256``, booleans as
+``true``/``false``); unset fields take the profile's value. Bad values stop with a message and exit
+code 2 before anything is compiled. The results folder (default ``runs/<env>_<method>_<profile>_
+<timestamp>``, git-ignored) holds config.json, provenance.json, metrics/*.jsonl, summary.json,
+summary.md, plots/*.png and orbax checkpoints; see `dmps_jax.train.results`.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, Sequence
+
+METHODS = ("td3", "mps", "dmps")
+PROFILES = ("paper", "quick")
+DEFAULT_ENV = "single-gate-point"
+DEFAULT_METHOD = "dmps"
+DEFAULT_PROFILE = "quick"
+#: TrainConfig fields that have their own option (or are not settable here)
+OWN_OPTIONS = {"env": "--env", "method": "--method", "profile": "--profile",
+               "total_steps": "--steps"}
+
+_TRUE = {"1", "true", "yes", "y", "on", "t"}
+_FALSE = {"0", "false", "no", "n", "off", "f"}
+
+
+# ------------------------------------------------------------------------------------------
+# dataclass fields -> argparse options
+# ------------------------------------------------------------------------------------------
+def _parse_bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t in _TRUE:
+        return True
+    if t in _FALSE:
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
+
+def _parse_int(text: str) -> int:
+    t = text.strip().replace("_", "")
+    try:
+        return int(t)
+    except ValueError:
+        pass
+    try:
+        f = float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if f.is_integer():
+        return int(f)
+    raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+
+
+def _parse_float(text: str) -> float:
+    try:
+        return float(text.strip().replace("_", ""))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def value_parser(tp: Any):
+    """A ``str -> value`` function for the annotation ``tp`` (bool, int, float, str,
+    ``Literal[...]``, ``tuple[X, ...]`` / ``tuple[X, Y]`` as comma-separated, ``X | None`` with
+    ``none``); it raises ``argparse.ArgumentTypeError`` with a readable message."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        sub = value_parser(inner[0]) if len(inner) == 1 else str
+        def parse_optional(text: str):
+            if text.strip().lower() in ("none", "null"):
+                return None
+            return sub(text)
+        parse_optional.__name__ = getattr(sub, "__name__", "value")
+        return parse_optional
+    if origin is typing.Literal:
+        choices = args
+        def parse_literal(text: str):
+            for c in choices:
+                if str(c) == text or (isinstance(c, str) and c.lower() == text.strip().lower()):
+                    return c
+            raise argparse.ArgumentTypeError(
+                f"expected one of {', '.join(map(str, choices))}, got {text!r}")
+        parse_literal.__name__ = "choice"
+        return parse_literal
+    if origin in (tuple, Sequence, list) or tp in (tuple, list):
+        if args and (len(args) == 2 and args[1] is Ellipsis or len(args) == 1):
+            elems = [value_parser(args[0])]
+            variadic = True
+        elif args:
+            elems = [value_parser(a) for a in args]
+            variadic = False
+        else:
+            elems, variadic = [str], True
+        def parse_tuple(text: str):
+            parts = [p for p in text.replace(" ", "").strip("()[]").split(",") if p != ""]
+            if not variadic and len(parts) != len(elems):
+                raise argparse.ArgumentTypeError(
+                    f"expected {len(elems)} comma-separated values, got {text!r}")
+            if variadic and not parts:
+                raise argparse.ArgumentTypeError(f"expected comma-separated values, got {text!r}")
+            out = []
+            for i, p in enumerate(parts):
+                out.append(elems[0 if variadic else i](p))
+            return tuple(out) if origin is not list else out
+        parse_tuple.__name__ = "tuple"
+        return parse_tuple
+    if tp is bool:
+        return _parse_bool
+    if tp is int:
+        return _parse_int
+    if tp is float:
+        return _parse_float
+    return str
+
+
+def _metavar(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Literal:
+        return "{" + ",".join(map(str, args)) + "}"
+    if origin in (tuple, list) or tp in (tuple, list):
+        inner = args[0].__name__.upper() if args and isinstance(args[0], type) else "V"
+        return f"{inner},{inner},..."
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return (_metavar(inner[0]) if len(inner) == 1 else "VALUE") + "|none"
+    if tp is bool:
+        return "true|false"
+    return getattr(tp, "__name__", "VALUE").upper()
+
+
+def option_name(field_name: str) -> str:
+    return "--" + field_name.replace("_", "-")
+
+
+def add_dataclass_options(parser: argparse.ArgumentParser, cls: type,
+                          skip: Sequence[str] = (), help_map: dict[str, str] | None = None,
+                          title: str | None = None,
+                          choices: dict[str, tuple] | None = None) -> list[str]:
+    """One ``--field-name VALUE`` option per field of the dataclass ``cls`` (default ``None`` =
+    not given), its value parsed by the field's annotation (``choices[name]`` turns a field into
+    a ``Literal`` of those values). Returns the field names added."""
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(title or f"{cls.__name__} fields (default: the profile's)")
+    help_map = help_map or {}
+    names = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip or not f.init:
+            continue
+        tp = hints.get(f.name, str)
+        if tp in (tuple, list) and isinstance(f.default, (tuple, list)) and f.default:
+            # an unparameterised tuple field: parse its elements like the default's
+            tp = tuple[type(f.default[0]), ...]
+        if choices and f.name in choices:
+            tp = typing.Literal[tuple(choices[f.name])]
+        help_text = help_map.get(f.name, "")
+        group.add_argument(option_name(f.name), dest=f.name, type=value_parser(tp),
+                           default=None, metavar=_metavar(tp),
+                           help=help_text.replace("%", "%%") or None)
+        names.append(f.name)
+    return names
+
+
+def overrides_from(args: argparse.Namespace, names: Sequence[str]) -> dict[str, Any]:
+    """The field options that were given on the command line."""
+    return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+
+
+# ------------------------------------------------------------------------------------------
+# help texts
+# ------------------------------------------------------------------------------------------
+def benchmark_table() -> list[tuple[str, str, str]]:
+    """(canonical id, reference class alias, kind) per benchmark, in the paper's order."""
+    from dmps_jax.envs.registry import BENCHMARKS, STATIC_BENCHMARKS
+    rows = []
+    for name in BENCHMARKS:
+        try:
+            from dmps_jax.envs.registry import env_class
+            alias = env_class(name).reference_class
+        except Exception:  # env modules not importable: list the names alone
+            alias = "?"
+        rows.append((name, alias, "static" if name in STATIC_BENCHMARKS else "dynamic"))
+    return rows
+
+
+def benchmarks_help() -> str:
+    lines = ["benchmarks (--env; canonical id, then the reference code's class name, also "
+             "accepted; case-insensitive, '_' = '-', 'plus' = '+'):"]
+    for name, alias, kind in benchmark_table():
+        lines.append(f"  {name:<26} {alias:<22} {kind}")
+    lines.append("")
+    lines.append("methods (--method):")
+    lines.append("  td3   unshielded TD3 (unsafe steps get the benchmark's TD3 unsafe penalty)")
+    lines.append("  mps   TD3 + Model Predictive Shielding (execute the backup on a trigger)")
+    lines.append("  dmps  TD3 + Dynamic MPS (plan the best recoverable action on a trigger)")
+    lines.append("")
+    lines.append("profiles (--profile): paper (the paper's sizes and step counts), quick "
+                 "(minutes on a laptop CPU)")
+    return "\n".join(lines)
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
+    from dmps_jax.train.config import TrainConfig
+
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.run",
+        description="Train TD3 / MPS / DMPS on a DMPS benchmark over several seeds and write a "
+                    "results folder (metrics, summary table, learning curves, checkpoints, "
+                    "provenance).",
+        epilog=benchmarks_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default=None,
+                        help=f"benchmark (canonical id or alias; default {DEFAULT_ENV})")
+    parser.add_argument("--method", default=None, choices=METHODS,
+                        help=f"default {DEFAULT_METHOD}")
+    parser.add_argument("--profile", default=None, choices=PROFILES,
+                        help=f"default {DEFAULT_PROFILE}")
+    parser.add_argument("--seeds", type=_positive_int, default=None,
+                        help="number of seeds, run as seeds 0..N-1 in one program (default 1)")
+    parser.add_argument("--steps", type=_positive_int, default=None,
+                        help="total env steps per seed (TrainConfig.total_steps)")
+    parser.add_argument("--out", default="runs",
+                        help="parent folder of the run folder (default runs/, git-ignored)")
+    parser.add_argument("--run-dir", default=None,
+                        help="the run folder itself (default <out>/<env>_<method>_<profile>_"
+                             "<timestamp>)")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+                        help="continue a run from its latest checkpoint (its stored config; any "
+                             "field given must match it)")
+    parser.add_argument("--checkpoint-every", type=_positive_int, default=None,
+                        help="env steps between checkpoints, a multiple of chunk_steps "
+                             "(default eval_every)")
+    parser.add_argument("--keep-checkpoints", type=_positive_int, default=3,
+                        help="how many recent checkpoints to keep (default 3)")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="also write TensorBoard logs to <run>/tb (needs tensorboardX)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--stop-at-step", type=_positive_int, default=None,
+                        help="stop after this many steps as if killed (resume later)")
+    parser.add_argument("--list-envs", action="store_true",
+                        help="print the benchmarks and their aliases, then exit")
+    try:
+        help_map = TrainConfig.field_help()
+    except Exception:
+        help_map = {}
+    names = add_dataclass_options(parser, TrainConfig, skip=tuple(OWN_OPTIONS),
+                                  help_map=help_map, choices=_field_choices())
+    return parser, names
+
+
+def _field_choices() -> dict[str, tuple]:
+    """Choices of the string fields, where dmps_jax.train.config lists them."""
+    from dmps_jax.train import config as C
+    out = {}
+    for field, const in (("exploration", "EXPLORATIONS"), ("planner", "PLANNERS"),
+                         ("seed_mode", "SEED_MODES")):
+        values = getattr(C, const, None)
+        if isinstance(values, tuple) and values:
+            out[field] = values
+    return out
+
+
+def _positive_int(text: str) -> int:
+    v = _parse_int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+# ------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------
+def resolve(argv: Sequence[str] | None = None):
+    """Parse and validate the command line without compiling anything. Returns
+    ``(args, config, seeds, run_kwargs)``, or exits 2 with a message on bad input (0 for
+    ``--list-envs``)."""
+    from dmps_jax.envs.registry import canonical_name
+    from dmps_jax.train import runner
+    from dmps_jax.train.config import TrainConfig, make_config
+
+    parser, names = build_parser()
+    args = parser.parse_args(argv)
+    if args.list_envs:
+        print(benchmarks_help())
+        parser.exit(0)
+    overrides = overrides_from(args, names)
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    try:
+        if args.resume is not None:
+            run_dir = Path(args.resume)
+            if args.run_dir is not None:
+                parser.error("--resume and --run-dir are exclusive (--resume names the folder)")
+            try:
+                stored = runner.config_from_run(run_dir)
+            except FileNotFoundError as e:
+                parser.error(f"--resume: {e}")
+            d = stored.to_dict()
+            for key, opt in (("env", args.env), ("method", args.method),
+                             ("profile", args.profile)):
+                if opt is not None:
+                    d[key] = canonical_name(opt) if key == "env" else opt
+            d.update(overrides)
+            config = TrainConfig.from_dict(d)
+            diff = runner._config_diff(runner._config_dict(stored), runner._config_dict(config))
+            if diff:
+                parser.error(f"--resume {run_dir}: the options differ from the stored config:"
+                             "\n  " + "\n  ".join(diff))
+            seeds = args.seeds
+            kwargs = dict(run_dir=run_dir, resume=True)
+        else:
+            env = canonical_name(args.env or DEFAULT_ENV)
+            config = make_config(env, method=args.method or DEFAULT_METHOD,
+                                 profile=args.profile or DEFAULT_PROFILE, **overrides)
+            seeds = args.seeds or 1
+            kwargs = dict(out=args.out, run_dir=args.run_dir, resume=False)
+            if args.run_dir is not None and (Path(args.run_dir) / runner.CONFIG_FILE).exists():
+                parser.error(f"--run-dir {args.run_dir} already holds a run (use --resume)")
+        ck = args.checkpoint_every
+        if ck is not None or args.resume is None:
+            runner.validate_checkpoint_every(config, ck)
+        if args.stop_at_step is not None and args.stop_at_step % config.chunk_steps:
+            parser.error(f"--stop-at-step must be a multiple of chunk_steps={config.chunk_steps}")
+        if args.seeds is not None and args.resume is not None:
+            stored_seeds = (runner.R.read_json(Path(args.resume) / runner.RUN_FILE)
+                            .get("seeds") if (Path(args.resume) / runner.RUN_FILE).exists()
+                            else None)
+            if stored_seeds is not None and runner.seed_list(args.seeds) != stored_seeds:
+                parser.error(f"--seeds {args.seeds}: the run has seeds {stored_seeds}")
+    except (ValueError, TypeError) as e:
+        parser.error(str(e))
+    if args.tensorboard:
+        try:
+            import tensorboardX  # noqa: F401
+        except ImportError:
+            parser.error("--tensorboard needs tensorboardX (pip install tensorboardX)")
+    kwargs.update(checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
+                  tensorboard=args.tensorboard, progress=not args.no_progress,
+                  stop_at_step=args.stop_at_step)
+    return args, config, seeds, kwargs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from dmps_jax.train import runner
+
+    _, config, seeds, kwargs = resolve(argv)
+    result = runner.run(config, seeds, **kwargs)
+    print()
+    print(result.summary_markdown)
+    state = "completed" if result.completed else f"stopped at step {result.summary['final_step']}"
+    print(f"results ({state}): {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
