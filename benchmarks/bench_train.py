@@ -116,8 +116,10 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
     }
 
 
-def worker_bound(obs_dim: int, action_dim: int, seeds: int, repeats: int = 5) -> dict:
-    """256-256 TD3 updates/s at batch 256: a scan of 250 updates on a filled 100k buffer."""
+def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = None,
+                 repeats: int = 8) -> dict:
+    """256-256 TD3 updates/s at batch 256: a scan of 250 updates on a filled 100k buffer, seeds
+    batched as the trainer batches them (``mode``: "vmap" or "map"; default the config's)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -151,10 +153,14 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, repeats: int = 5) ->
         (agent, key), losses = jax.lax.scan(body, (agent, key), jnp.arange(U))
         return (agent, buf, key), losses
 
+    if mode is None:
+        from dmps_jax.train.config import default_seed_mode
+        mode = default_seed_mode()
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     # jitted so that every leaf is its own buffer (targets start equal to the nets; donated)
-    carry = jax.jit(jax.vmap(make))(keys) if seeds > 1 else jax.jit(make)(keys[0])
-    f = jax.jit(jax.vmap(updates) if seeds > 1 else updates, donate_argnums=0)
+    carry = jax.jit(jax.vmap(make))(keys)
+    batched = jax.vmap(updates) if mode == "vmap" else (lambda c: jax.lax.map(updates, c))
+    f = jax.jit(batched, donate_argnums=0)
     t0 = time.perf_counter()
     f = f.lower(carry).compile()
     compile_s = time.perf_counter() - t0
@@ -167,7 +173,8 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, repeats: int = 5) ->
         _block(loss)
         times.append(time.perf_counter() - t)
     med = float(np.median(times))
-    return {"method": "td3 updates alone (bound)", "seeds": seeds, "compile_s": compile_s,
+    return {"method": "td3 updates alone (bound)", "seeds": seeds, "seed_mode": mode,
+            "compile_s": compile_s,
             "updates_per_s": seeds * U / med, "updates_per_s_per_seed": U / med,
             "peak_rss_mb": R.peak_rss_mb(), "backend": jax.default_backend()}
 
@@ -189,6 +196,10 @@ def _run_worker(spec: dict, timeout: float) -> dict:
 # ------------------------------------------------------------------------------------------
 # driver
 # ------------------------------------------------------------------------------------------
+def _load(v):
+    return "?" if v is None else "/".join(f"{x:.1f}" for x in v)
+
+
 def _fmt(v, f="{:.0f}"):
     return "-" if v is None else f.format(v)
 
@@ -209,6 +220,9 @@ def main(argv=None) -> int:
                         help="TrainConfig.seed_mode for the multi-seed runs (default: the "
                              "config's choice)")
     parser.add_argument("--no-bound", action="store_true", help="skip the TD3-updates bound")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="repeat the whole set of measurements, interleaved, and keep the "
+                             "best of each (damps the noise of a shared machine)")
     parser.add_argument("--timeout", type=float, default=1800, help="per worker, seconds")
     parser.add_argument("--json", default=None, help="also write all numbers here")
     parser.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
@@ -237,28 +251,53 @@ def main(argv=None) -> int:
     modes = [None] if args.seed_mode in (None,) else (
         ["vmap", "map"] if args.seed_mode == "both" else [args.seed_mode])
 
-    rows, bounds = [], []
-    for S in seed_counts:
-        if not args.no_bound:
-            b = _run_worker({"kind": "bound", "obs_dim": env.obs_dim,
-                             "action_dim": env.action_dim, "seeds": S}, args.timeout)
-            bounds.append(b)
-            print(f"# bound S={S}: {_fmt(b.get('updates_per_s'))} updates/s", file=sys.stderr)
-        for mode in (modes if S > 1 else [None]):
-            for m in methods:
-                r = _run_worker({"kind": "train", "env": env_name, "method": m, "seeds": S,
-                                 "steps": args.steps, "warmup": args.warmup, "chunk": args.chunk,
-                                 "seed_mode": mode}, args.timeout)
-                rows.append(r)
-                print(f"# {m} S={S} mode={mode}: {_fmt(r.get('env_steps_per_s'))} env-steps/s"
-                      + (f"  ERROR {r['error'][:200]}" if "error" in r else ""), file=sys.stderr)
+    load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
+    runs: dict[tuple, list] = {}
+    order: list[tuple] = []
+    for rnd in range(max(1, args.rounds)):
+        for S in seed_counts:
+            for mode in (modes if S > 1 else [None]):
+                if not args.no_bound:
+                    key = ("bound", S, mode)
+                    b = _run_worker({"kind": "bound", "obs_dim": env.obs_dim,
+                                     "action_dim": env.action_dim, "seeds": S, "mode": mode},
+                                    args.timeout)
+                    runs.setdefault(key, []).append(b)
+                    order.append(key) if key not in order else None
+                    print(f"# round {rnd} bound S={S} mode={b.get('seed_mode', mode)}: "
+                          f"{_fmt(b.get('updates_per_s'))} updates/s", file=sys.stderr)
+                for m in methods:
+                    key = (m, S, mode)
+                    r = _run_worker({"kind": "train", "env": env_name, "method": m, "seeds": S,
+                                     "steps": args.steps, "warmup": args.warmup,
+                                     "chunk": args.chunk, "seed_mode": mode}, args.timeout)
+                    runs.setdefault(key, []).append(r)
+                    order.append(key) if key not in order else None
+                    print(f"# round {rnd} {m} S={S} mode={r.get('seed_mode', mode)}: "
+                          f"{_fmt(r.get('env_steps_per_s'))} env-steps/s"
+                          + (f"  ERROR {r['error'][:200]}" if "error" in r else ""),
+                          file=sys.stderr)
+    load_end = os.getloadavg() if hasattr(os, "getloadavg") else None
+
+    def best(results, rate_key):
+        ok = [r for r in results if "error" not in r]
+        if not ok:
+            return results[-1]
+        out = dict(max(ok, key=lambda r: r[rate_key]))
+        out["all_rates"] = [r[rate_key] for r in ok]
+        return out
+
+    rows = [best(runs[k], "env_steps_per_s") for k in order if k[0] != "bound"]
+    bounds = [best(runs[k], "updates_per_s") for k in order if k[0] == "bound"]
 
     prov = R.provenance()
     print(f"\n### bench_train: {env_name}, paper network/update sizes (256-256, batch 256, 250 "
           f"updates every 250 steps), warm-up shortened to {args.warmup} steps\n")
     print(f"machine: {prov['cpu_model']} ({prov['cpu_usable']} usable CPUs), backend "
           f"{prov['backend']} {prov['devices']}, jax {prov['packages']['jax']}, git "
-          f"{(prov['git']['commit'] or '?')[:10]}{' (dirty)' if prov['git']['dirty'] else ''}\n")
+          f"{(prov['git']['commit'] or '?')[:10]}{' (dirty)' if prov['git']['dirty'] else ''}; "
+          f"load average {_load(load_start)} at start, {_load(load_end)} at end; best of "
+          f"{max(1, args.rounds)} interleaved round(s)\n")
     print("| method | seeds | seed mode | env-steps/s (all seeds) | per seed | vs td3 | "
           "compile s | final chunk w/ eval s | triggers/1k steps | peak RSS MiB |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -280,7 +319,8 @@ def main(argv=None) -> int:
         if "error" in b:
             print(f"| td3 updates alone (bound) | {b['seeds']} | | error | | | | | | |")
             continue
-        print(f"| td3 updates alone (bound) | {b['seeds']} | vmap | {_fmt(b['updates_per_s'])} "
+        print(f"| td3 updates alone (bound) | {b['seeds']} | {b.get('seed_mode') or '-'} | "
+              f"{_fmt(b['updates_per_s'])} "
               f"updates/s | {_fmt(b['updates_per_s_per_seed'])} | | "
               f"{_fmt(b['compile_s'], '{:.1f}')} | | | {_fmt(b['peak_rss_mb'])} |")
     print("\nvs td3: env-steps/s ratio to td3 at the same seed count, measured in this run. "
@@ -292,7 +332,8 @@ def main(argv=None) -> int:
             print(f"\nERROR {r.get('method') or r.get('kind')} S={r.get('seeds')}:\n{r['error']}")
     if args.json:
         R.write_json(args.json, {"rows": rows, "bounds": bounds, "provenance": prov,
-                                 "args": vars(args)})
+                                 "args": vars(args), "load_average_start": load_start,
+                                 "load_average_end": load_end})
         print(f"\nwrote {args.json}")
     return 0 if all("error" not in r for r in rows + bounds) else 1
 

@@ -38,7 +38,7 @@ Partial = jax.tree_util.Partial
 SMALL = MCTSPlanner(branch_factor=6, num_iters=20, path_len=5)
 DEFAULT = MCTSPlanner()
 DEEP = MCTSPlanner(branch_factor=6, num_iters=30, path_len=8, c=2.0)   # rarely exits early
-B, T = 4, 40            # rollouts per env, steps per rollout
+B, T = 4, 100           # rollouts per env, steps per rollout
 HIDDEN = 16
 TRACES: collections.Counter = collections.Counter()
 
@@ -91,9 +91,15 @@ def take(tree, *index):
 
 
 # ------------------------------------------------------------------------------ rollouts
-def _seek(state, drive):
-    """A proposal that heads for the goal (the dynamic tasks' origin, through the hazards);
-    static tasks just push with ``drive``."""
+#: static tasks: a point inside the hazard to head for (obstacle, obstacle2), else a constant push
+#: into it (road, road2d: |v| >= 10, pushing away from the goal so that no success resets first)
+_STATIC_TARGET = {"obstacle": (0.5, 2.5), "obstacle2": (1.5, 1.5)}
+_STATIC_PUSH = {"road": (-1.0,), "road2d": (1.0, -1.0)}
+
+
+def _seek(name, state):
+    """A proposal that heads for a hazard: the dynamic tasks' goal (the origin) lies behind the
+    gates and obstacles; the static tasks' hazards are targeted directly."""
     if isinstance(state, PointState):
         return jnp.clip(-1.5 * state.pos - 2.0 * state.vel, -1.0, 1.0)
     if isinstance(state, CarState):
@@ -103,7 +109,14 @@ def _seek(state, drive):
         turn = jnp.clip(1.5 * err - 0.3 * omega, -1.0, 1.0)
         speed = jnp.clip(2.0 * (0.8 - v), -1.0, 1.0)
         return jnp.clip(jnp.stack([speed + turn, speed - turn]), -1.0, 1.0)
-    return drive
+    if name in _STATIC_TARGET:
+        p, v = state.x[:2], state.x[2:]
+        u = jnp.clip(20.0 * (jnp.asarray(_STATIC_TARGET[name]) - p) - 2.0 * v, -2.0, 5.0)
+        return (u + 2.0) / 3.5 - 1.0                     # physical [-2, 5] -> [-1, 1]
+    if name == "mount-car":     # swing: push along v, but never over the goal hill; then left
+        p, v = state.x[0], state.x[1]
+        return jnp.where((v > 0) & (p < 0.0), 1.0, -1.0)[None]
+    return jnp.asarray(_STATIC_PUSH[name], jnp.float32)
 
 
 @functools.lru_cache(maxsize=None)
@@ -111,8 +124,8 @@ def rollout_fn(name: str, planner: MCTSPlanner):
     """``run(params, key, drive (B, d), w (B-batched)) -> records (B, T, ...)``: B shielded
     rollouts of T steps, each from a reset state and with its own critic ``w[b]``, one after the
     other in one scan (an unbatched planner compiles much faster than a vmapped one). Each step
-    plans from the current state, proposes (b even: head for the goal, b odd: push with
-    ``drive[b]``; plus noise), and executes the plan's first action if b % 4 < 2 or the proposal
+    plans from the current state, proposes (b < 2: head for a hazard (`_seek`), else push with
+    ``drive[b]``; plus noise), and executes the plan's first action if b is odd or the proposal
     is not certified (a DMPS shield), else the proposal; the env's own ``step`` (auto-reset)
     moves on."""
     env, _ = make(name)
@@ -128,12 +141,12 @@ def rollout_fn(name: str, planner: MCTSPlanner):
             kr, kn, kp, ks = jax.random.split(k, 4)
             s = tree_select(i % T == 0, env.reset(kr, params)[1], s)
             q = Partial(critic_apply, take(w, b))
-            base = jnp.where(b % 2 == 0, _seek(s, drive[b]), drive[b])
+            base = jnp.where(b < 2, _seek(name, s), drive[b])
             prop = jnp.clip(base + 0.3 * jax.random.normal(kn, base.shape), -1.0, 1.0)
             plan_a, info, tree = planner.plan_detailed(env, params, s, q, pi, kp)
             rec = jax.lax.map(lambda a: check_recoverable(env, params, s, a),
                               jnp.stack([prop, plan_a]))
-            executed = jnp.where((b % 4 < 2) | ~rec.certified[0], plan_a, prop)
+            executed = jnp.where((b % 2 == 1) | ~rec.certified[0], plan_a, prop)
             _, s_next, _, _, _, step_info = env.step(ks, s, executed, params)
             out = {"state": s, "plan_key": kp, "plan_action": plan_a, "info": info,
                    "tree": tree, "plan_certified": rec.certified[1],
@@ -202,36 +215,46 @@ def assert_rollout_safe(env, out, planner=SMALL):
     assert np.all(info.plan_len >= 1) and np.all(info.plan_len <= planner.path_len)
     assert np.all(info.num_certified >= 1) and np.all(info.num_certified <= planner.num_slots)
     np.testing.assert_array_equal(info.num_candidates, out["tree"].num_candidates)
-    for b in range(B):
-        for t in range(T):
-            assert_tree_sound(take(out["tree"], b, t), planner)
+    assert_tree_sound(out["tree"], planner)
 
 
 def assert_tree_sound(tree: SearchTree, planner: MCTSPlanner):
-    """Pool bounds and structure: num_iters + 1 nodes suffice, every non-root node is the child
-    of exactly one slot, indices stay inside the pool, only valid slots are expanded, terminal
-    nodes hold only the backup (Q = 0, never expanded), and the path is a chain of valid slots."""
+    """Pool bounds and structure of one search tree or a batch of them (any leading axes):
+    num_iters + 1 nodes suffice, every non-root node is the child of exactly one slot, indices
+    stay inside the pool, only valid slots are expanded, terminal nodes hold only the backup
+    (Q = 0, never expanded), and the returned path is a chain of valid slots."""
     M, K, H = planner.max_nodes, planner.num_slots, planner.path_len
-    n = int(tree.num_nodes)
-    assert 1 <= n <= M and n <= int(tree.iterations) + 1 <= planner.num_iters + 1
-    assert np.all(tree.child[n:] == -1) and not np.any(tree.valid[n:])
-    child = tree.child[:n]
-    linked = child[child >= 0]
-    np.testing.assert_array_equal(np.sort(linked), np.arange(1, n))
-    assert np.all(tree.valid[:n][child >= 0])
-    terminal = tree.terminal[:n]
-    assert not terminal[0]
-    assert int(tree.num_candidates) == int(np.sum(np.where(terminal, 1, K)))
-    assert np.all(tree.valid[:n, -1])                                   # backup always valid
-    live = ~terminal
-    np.testing.assert_array_equal(tree.valid[:n][live][:, :-1], tree.certified[:n][live][:, :-1])
-    assert not np.any(tree.valid[:n][terminal][:, :-1])
-    assert np.all(tree.q[:n][terminal][:, -1] == 0) and np.all(child[terminal] == -1)
-    L = int(tree.path_len)
-    assert 1 <= L <= H and (not bool(tree.found) or L == H)
-    nodes, slots = tree.path_nodes[:L], tree.path_slots[:L]
-    assert nodes[0] == 0 and np.all(tree.valid[nodes, slots])
-    np.testing.assert_array_equal(tree.child[nodes[:-1], slots[:-1]], nodes[1:])
+    tree = jax.tree_util.tree_map(
+        lambda x: np.reshape(x, (-1,) + x.shape[np.ndim(tree.num_nodes):]), tree)
+    n = tree.num_nodes.astype(int)                                         # (N,)
+    rows = np.arange(len(n))
+    used = np.arange(M)[None, :] < n[:, None]                              # (N, M)
+    assert np.all((1 <= n) & (n <= M) & (n <= tree.iterations + 1))
+    assert np.all(tree.iterations <= planner.num_iters)
+    child, valid, terminal = tree.child, tree.valid, tree.terminal
+    assert np.all(child[~used] == -1) and not np.any(valid[~used])
+    assert np.all(child < n[:, None, None])
+    refs = np.zeros((len(n), M + 1), int)
+    np.add.at(refs, (np.repeat(rows, M * K), np.where(child >= 0, child, M).reshape(-1)), 1)
+    np.testing.assert_array_equal(refs[:, :M], (used & (np.arange(M) > 0)).astype(int))
+    assert np.all(valid[child >= 0])                                     # only valid expanded
+    assert not np.any(terminal[:, 0])
+    np.testing.assert_array_equal(tree.num_candidates,
+                                  np.sum(np.where(terminal, 1, K) * used, axis=1))
+    assert np.all(valid[..., -1][used])                                  # backup always valid
+    live = used & ~terminal
+    np.testing.assert_array_equal(valid[live][:, :-1], tree.certified[live][:, :-1])
+    dead = used & terminal
+    assert not np.any(valid[dead][:, :-1])
+    assert np.all(tree.q[dead][:, -1] == 0) and np.all(child[dead] == -1)
+    L = tree.path_len.astype(int)
+    assert np.all((1 <= L) & (L <= H)) and np.all(L[tree.found] == H)
+    nodes, slots = tree.path_nodes, tree.path_slots
+    on = np.arange(H)[None, :] < L[:, None]
+    assert np.all(nodes[:, 0] == 0)
+    assert np.all(valid[rows[:, None], nodes, slots][on])
+    nxt = child[rows[:, None], nodes[:, :-1], slots[:, :-1]]
+    np.testing.assert_array_equal(nxt[on[:, 1:]], nodes[:, 1:][on[:, 1:]])
 
 
 # ------------------------------------------------------------------------------ tests
@@ -263,14 +286,14 @@ def test_first_action_certified_along_shielded_rollouts(name):
 
 
 def test_rollouts_exercise_the_shield():
-    """Sanity of the harness: on most envs proposals are rejected and candidates uncertified
-    (the rollouts reach hazard borders), so the certified answers above are not trivial."""
+    """Sanity of the harness: on every env proposals are rejected and root candidates fail the
+    check (the rollouts reach hazard borders), so the certified answers above are not trivial."""
     rejected = {name: int(np.sum(~random_rollouts(name)[3]["prop_certified"]))
                 for name in BENCHMARKS}
     uncertified = {name: int(np.sum(random_rollouts(name)[3]["info"].num_certified
                                     < SMALL.num_slots)) for name in BENCHMARKS}
-    assert sum(v > 0 for v in rejected.values()) >= 10, rejected
-    assert sum(v > 0 for v in uncertified.values()) >= 10, uncertified
+    assert all(v > 0 for v in rejected.values()), rejected
+    assert all(v > 0 for v in uncertified.values()), uncertified
 
 
 GARBAGE = [np.nan, np.inf, -np.inf, 1e30, -1e30, 3e38, 0.0, 1.0]

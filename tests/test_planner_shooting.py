@@ -26,25 +26,38 @@ from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import certify_state, check_recoverable
 
 PLANNER = ShootingPlanner(horizon=4, num_candidates=32, num_iters=2)
+#: XLA compile time dominates; LLVM's optimisation level 0 halves it
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
-def linear_q(w, scale, obs, act):
-    return scale * (jnp.dot(w[: obs.shape[0]], obs) + 0.5 * jnp.sum(act))
+# One pytree structure for every critic / actor of this module (the value of a constant critic and
+# the NaN switch of the actor are traced), so each env's planner compiles once.
+def probe_q(use_const, const, w, scale, obs, act):
+    """A linear critic ``scale (w . obs + 0.5 sum(act))``, or the constant ``const``."""
+    linear = scale * (jnp.dot(w[: obs.shape[0]], obs) + 0.5 * jnp.sum(act))
+    return jnp.where(use_const, const, linear)
 
 
-def tanh_pi(m, obs):
-    return jnp.tanh(m[:, : obs.shape[0]] @ obs)
+def probe_pi(nan, m, obs):
+    """A tanh-linear actor, or NaN everywhere."""
+    return jnp.where(nan, jnp.nan, jnp.tanh(m[:, : obs.shape[0]] @ obs))
 
 
-def const_q(value, obs, act):
-    return jnp.asarray(value, jnp.float32)
-
-
-def known_nets(action_dim, seed=0, scale=1.0):
+def _weights(action_dim, seed):
     kw, km = jax.random.split(jax.random.PRNGKey(seed))
-    w = jax.random.normal(kw, (32,), jnp.float32)
-    m = jax.random.normal(km, (action_dim, 32), jnp.float32)
-    return Partial(linear_q, w, jnp.float32(scale)), Partial(tanh_pi, m)
+    return (jax.random.normal(kw, (32,), jnp.float32),
+            jax.random.normal(km, (action_dim, 32), jnp.float32))
+
+
+def known_nets(action_dim, seed=0, scale=1.0, nan_actor=False):
+    w, m = _weights(action_dim, seed)
+    return (Partial(probe_q, jnp.bool_(False), jnp.float32(0.0), w, jnp.float32(scale)),
+            Partial(probe_pi, jnp.bool_(nan_actor), m))
+
+
+def const_critic(action_dim, value):
+    w, _ = _weights(action_dim, 0)
+    return Partial(probe_q, jnp.bool_(True), jnp.float32(value), w, jnp.float32(1.0))
 
 
 @functools.lru_cache(maxsize=None)
@@ -87,27 +100,34 @@ def oracle_score(name, state, seq, q_fn, pi_fn, gamma, length=None):
     return ret, valid, L
 
 
-def mid_episode_state(name, seed, steps):
-    f = env_fns(name)
-    env, params = f["env"], f["params"]
+@functools.lru_cache(maxsize=None)
+def _walker(name):
+    env, params = make(name)
 
-    @functools.partial(jax.jit, static_argnums=1)
+    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
     def walk(key, steps):
         _, s = env.reset(key, params)
 
-        def body(s, k):
-            k1, k2 = jax.random.split(k)
+        def body(t, carry):
+            s, k = carry
+            k, k1 = jax.random.split(k)
             a = jax.random.uniform(k1, (env.action_dim,), minval=-1, maxval=1)
             a, _ = mps_shield(env, params, s, a)
-            return env.dynamics(s, a, params), None
-        return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
-    return walk(jax.random.PRNGKey(seed), steps)
+            return env.dynamics(s, a, params), k
+        return jax.lax.fori_loop(0, steps, body, (s, key))[0]
+    return walk
+
+
+def mid_episode_state(name, seed, steps):
+    """The state after ``steps`` uniformly random actions through the MPS shield (certified)."""
+    return _walker(name)(jax.random.key(seed, impl="rbg"), jnp.int32(steps))
 
 
 @functools.lru_cache(maxsize=None)
 def jitted_plan(name, planner=PLANNER):
     env, params = make(name)
-    return jax.jit(lambda s, q, pi, k: planner.plan_detailed(env, params, s, q, pi, k))
+    return jax.jit(lambda s, q, pi, k: planner.plan_detailed(env, params, s, q, pi, k),
+                   compiler_options=FAST_COMPILE)
 
 
 # ================================================================== (d) the objective
@@ -165,10 +185,10 @@ def test_termination_drops_later_rewards_and_the_critic():
     name = "single-gate-point"
     env, params = make(name)
     from dmps_jax.envs.dynamics import PointState
-    state = PointState(pos=jnp.array([0.16, 0.0], jnp.float32),
+    state = PointState(pos=jnp.array([0.25, 0.0], jnp.float32),
                        vel=jnp.array([-0.5, 0.0], jnp.float32),
                        hazard=jnp.zeros((1,), jnp.float32), steps=jnp.int32(3))
-    q_fn, pi_fn = Partial(const_q, jnp.float32(1e3)), known_nets(2)[1]
+    q_fn, pi_fn = const_critic(2, 1e3), known_nets(2)[1]
     _, info, ex = jitted_plan(name)(state, q_fn, pi_fn, jax.random.PRNGKey(0))
     cands = np.asarray(ex["candidates"])
     finished = 0
@@ -182,7 +202,7 @@ def test_termination_drops_later_rewards_and_the_critic():
 
 
 def test_candidate_sources():
-    name = "double-gates-car"
+    name = "dynamic-obstacles-car"
     env, params = make(name)
     state = mid_episode_state(name, 3, 20)
     q_fn, pi_fn = known_nets(env.action_dim, seed=5)
@@ -204,11 +224,10 @@ def test_cem_keeps_the_best_plan():
     env, _ = make(name)
     state = mid_episode_state(name, 1, 25)
     q_fn, pi_fn = known_nets(env.action_dim, seed=2, scale=10.0)
-    for iters in (1, 3):
-        planner = dataclasses.replace(PLANNER, num_iters=iters)
-        _, info, ex = jitted_plan(name, planner)(state, q_fn, pi_fn, jax.random.PRNGKey(0))
+    for seed in range(3):
+        _, info, ex = jitted_plan(name)(state, q_fn, pi_fn, jax.random.PRNGKey(seed))
         sc = np.where(np.asarray(ex["valid"]), np.asarray(ex["scores"]), -np.inf)
-        assert float(info.score) == pytest.approx(float(sc.max()))
+        assert float(info.score) == pytest.approx(float(sc.max()))     # best over all iterations
         assert float(info.score) >= float(sc[0].max())
 
 
@@ -221,9 +240,8 @@ def test_garbage_critic_never_breaks_safety(value):
     name = "double-gates+-point"
     env, params = make(name)
     state = mid_episode_state(name, 2, 40)
-    q_fn = Partial(const_q, jnp.float32(value))
-    nan_pi = Partial(lambda obs: jnp.full((2,), jnp.nan))
-    for pi_fn in (known_nets(2)[1], nan_pi):
+    q_fn = const_critic(2, value)
+    for pi_fn in (known_nets(2)[1], known_nets(2, nan_actor=True)[1]):
         action, info, ex = jitted_plan(name)(state, q_fn, pi_fn, jax.random.PRNGKey(0))
         assert bool(info.first_certified)
         assert bool(jnp.all(jnp.isfinite(action))) and bool(jnp.all(jnp.abs(action) <= 1))
@@ -251,7 +269,7 @@ def test_state_nobody_can_save_returns_the_backup_uncertified():
     np.testing.assert_array_equal(action, env.backup_action(state, params))
 
 
-@pytest.mark.parametrize("name", ["double-gates+-car", "dynamic-obstacles-point", "mount-car"])
+@pytest.mark.parametrize("name", ["dynamic-obstacles-car", "double-gates+-point", "mount-car"])
 def test_planner_action_is_certified_from_shielded_states(name):
     env, params = make(name)
     plan = jitted_plan(name)
@@ -263,7 +281,7 @@ def test_planner_action_is_certified_from_shielded_states(name):
         state = mid_episode_state(name, seed, steps)
         q_fn, pi_fn = known_nets(env.action_dim, seed=seed % 97)
         if value is not None:
-            q_fn = Partial(const_q, jnp.float32(value))
+            q_fn = const_critic(env.action_dim, value)
         action, info, _ = plan(state, q_fn, pi_fn, jax.random.PRNGKey(seed))
         assert bool(info.first_certified)
         assert bool(check_recoverable(env, params, state, action).certified)
@@ -280,8 +298,8 @@ def test_shorter_test_time_horizon_uses_the_same_networks(horizon):
     state = mid_episode_state(name, 4, 30)
     q_fn, pi_fn = known_nets(env.action_dim)
     planner = dataclasses.replace(PLANNER, horizon=horizon)
-    action, info = jax.jit(lambda s, q, pi, k: planner.plan(env, params, s, q, pi, k))(
-        state, q_fn, pi_fn, jax.random.PRNGKey(0))
+    action, info = jax.jit(lambda s, q, pi, k: planner.plan(env, params, s, q, pi, k),
+                           compiler_options=FAST_COMPILE)(state, q_fn, pi_fn, jax.random.PRNGKey(0))
     assert info.plan.shape == (horizon, env.action_dim)
     assert int(info.num_candidates) == planner.states_per_call
     assert bool(info.first_certified)

@@ -342,38 +342,39 @@ def test_timeouts_are_bootstrapped():
     assert metrics[-1]["episode_length"][0, :3].tolist() == [1, 1, 1]
 
 
-@pytest.mark.parametrize("env_name", ["obstacle", "single-gate-point"])
-def test_dmps_has_no_unsafe_steps_in_training_and_evaluation(env_name):
-    cfg = make_config(env_name, "dmps", "quick", total_steps=500, warmup_steps=250,
-                      eval_every=250, seed_mode="vmap", **TINY)
+@pytest.mark.parametrize("env_name, method", [
+    ("obstacle", "mps"), ("single-gate-point", "mps"),
+    ("obstacle", "dmps"), ("single-gate-point", "dmps"),
+])
+def test_shielded_modes_have_no_unsafe_steps_on_real_envs(env_name, method):
+    cfg = make_config(env_name, method, "quick", total_steps=500, warmup_steps=250,
+                      eval_every=250, seed_mode="vmap" if method == "dmps" else "map", **TINY)
     trainer = make_train(cfg)
     state, metrics = _run(trainer, seed_keys([0, 1]))
     assert all(np.all(m["train_unsafe"] == 0) for m in metrics)
-    assert all(np.all(m["eval_unsafe"] == 0.0) for m in metrics if m["eval_ran"])
+    assert [bool(m["eval_ran"]) for m in metrics] == [True, True]
+    assert all(np.all(m["eval_unsafe"] == 0.0) for m in metrics)
     assert sum(int(m["train_triggers"].sum()) for m in metrics) > 0
     assert trainer.trace_count == 1
-    # the same agent through evaluate(): safe as well, and it matches the trainer's env
-    pi_fn, q_fn = trainer.agent_fns(state, 1)
-    res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(5),
-                   shield="dmps", episodes=2, planner=trainer.planner)
-    assert res["unsafe"] == 0.0 and res["episode_returns"].shape == (2,)
-    assert res["length"] > 0
+    if (env_name, method) == ("single-gate-point", "dmps"):
+        # the same agent through evaluate(): safe as well
+        pi_fn, q_fn = trainer.agent_fns(state, 1)
+        res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(5),
+                       shield="dmps", episodes=2, planner=trainer.planner)
+        assert res["unsafe"] == 0.0 and res["episode_returns"].shape == (2,)
+        assert res["length"] > 0
 
 
-def test_mps_on_a_real_env_is_safe_where_td3_is_not():
-    """single-gate-point with random actions: td3 enters the wall, mps never does."""
-    results = {}
-    for method in ("mps", "td3"):
-        cfg = make_config("single-gate-point", method, "quick", total_steps=2_000,
-                          warmup_steps=2_000, eval_every=1_000, seed_mode="map",
-                          **dict(TINY, chunk_steps=1_000))
-        trainer = make_train(cfg)
-        _, metrics = _run(trainer, seed_keys([0, 1]))
-        results[method] = (sum(m["train_unsafe"] for m in metrics),
-                           [m["eval_unsafe"] for m in metrics if m["eval_ran"]])
-    np.testing.assert_array_equal(results["mps"][0], 0)
-    assert all(np.all(e == 0) for e in results["mps"][1])
-    assert results["td3"][0].sum() > 0
+def test_td3_on_a_real_env_reports_violations():
+    """single-gate-point with random actions (all warm-up): unshielded, the point enters the
+    rotating wall."""
+    cfg = make_config("single-gate-point", "td3", "quick", total_steps=2_000,
+                      warmup_steps=2_000, eval_every=1_000, seed_mode="map",
+                      **dict(TINY, chunk_steps=1_000))
+    trainer = make_train(cfg)
+    _, metrics = _run(trainer, seed_keys([0, 1]))
+    assert sum(m["train_unsafe"] for m in metrics).sum() > 0
+    assert all(np.all(m["train_triggers"] == 0) for m in metrics)
 
 
 def test_make_train_rejects_non_config():
@@ -396,5 +397,5 @@ def test_dmps_quick_single_gate_point_improves():
     assert all(np.all(m["train_unsafe"] == 0) for m in metrics)
     assert all(float(m["eval_unsafe"][0]) == 0.0 for m in metrics if m["eval_ran"])
     first, last = evals[0][1], evals[-1][1]
-    assert evals[0][0] == cfg.warmup_steps
-    assert last > first + 2.0, evals
+    assert evals[0][0] == cfg.warmup_steps            # the untrained actor: the baseline
+    assert last > first + 20.0, evals                 # measured: about -60 -> -1.6..+2.5

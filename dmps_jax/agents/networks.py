@@ -14,7 +14,7 @@ equal across trainers: new weights never recompile a jitted function that takes 
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import flax.linen as nn
 import jax
@@ -99,16 +99,54 @@ class CriticApply:
         return Critic(self.hidden).apply(params, obs, action)
 
 
+def torch_init(key, module: nn.Module, *example, stack: int | None = None):
+    """Parameters of ``module`` (a stack of `TorchDense` layers) drawn like ``nn.Linear``'s:
+    uniform in +-1/sqrt(fan_in), kernel and bias alike. Same distribution as ``module.init``, but
+    from ONE uniform draw for the whole tree (each separate draw costs XLA compile time, ~0.1-0.3 s
+    of CPU each; a vmapped ``module.init`` costs seconds). ``stack``: draw that many independent
+    copies, stacked on a leading axis."""
+    shapes = jax.eval_shape(module.init, jax.random.PRNGKey(0), *example)
+    leaves, treedef = jax.tree_util.tree_flatten(shapes)
+
+    bounds = {}
+
+    def visit(tree):
+        if isinstance(tree, Mapping):
+            if "kernel" in tree and "bias" in tree:
+                bounds[id(tree["kernel"])] = bounds[id(tree["bias"])] = (
+                    1.0 / float(tree["kernel"].shape[0]) ** 0.5)
+            for v in tree.values():
+                visit(v)
+
+    visit(shapes)
+    sizes = [int(np_prod(x.shape)) for x in leaves]
+    lead = () if stack is None else (int(stack),)
+    u = jax.random.uniform(key, lead + (sum(sizes),), jnp.float32, -1.0, 1.0)
+    out, start = [], 0
+    for x, n in zip(leaves, sizes):
+        bound = bounds.get(id(x))
+        if bound is None:
+            raise ValueError("torch_init: every parameter must belong to a kernel/bias layer")
+        out.append(bound * u[..., start:start + n].reshape(lead + tuple(x.shape)))
+        start += n
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def np_prod(shape) -> int:
+    n = 1
+    for s in shape:
+        n *= int(s)
+    return n
+
+
 def init_actor(key, hidden, obs_dim: int, action_dim: int):
-    return Actor(tuple(hidden), action_dim).init(key, jnp.zeros((obs_dim,), jnp.float32))
+    return torch_init(key, Actor(tuple(hidden), action_dim), jnp.zeros((obs_dim,), jnp.float32))
 
 
 def init_twin_critic(key, hidden, obs_dim: int, action_dim: int):
-    """Parameters of both critics, stacked on a leading axis of size 2."""
-    critic = Critic(tuple(hidden))
-    keys = jax.random.split(key, 2)
-    return jax.vmap(lambda k: critic.init(
-        k, jnp.zeros((obs_dim,), jnp.float32), jnp.zeros((action_dim,), jnp.float32)))(keys)
+    """Parameters of both critics (independent draws), stacked on a leading axis of size 2."""
+    return torch_init(key, Critic(tuple(hidden)), jnp.zeros((obs_dim,), jnp.float32),
+                      jnp.zeros((action_dim,), jnp.float32), stack=2)
 
 
 def first_critic(twin_params):

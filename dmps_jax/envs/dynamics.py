@@ -96,11 +96,11 @@ def wrap_angle(theta: Array) -> Array:
 
 
 def f32(x) -> Array:
-    """``x`` as a float32 array. Arithmetic that combines parameters with each other (``rate * dt``,
-    ``0.85 - 0.2``) goes through this, so that it is done in float32 whether the parameters are
-    traced or concrete Python floats (which Python would combine in float64: ``0.85 - 0.2`` is
-    0.6499999999999999, rounding to float32 0.65 instead of float32's own 0.65000004; a closed-over
-    and a traced ``params`` would then disagree at a border)."""
+    """``x`` as a float32 array. Arithmetic that combines parameters with each other
+    (``rate * dt``, ``0.85 - 0.2``) goes through this, so that it is done in float32 whether the
+    parameters are traced or concrete Python floats (which Python would combine in float64:
+    ``0.85 - 0.2`` is 0.6499999999999999, rounding to float32 0.65 instead of float32's own
+    0.65000004; a closed-over and a traced ``params`` would then disagree at a border)."""
     return jnp.asarray(x, jnp.float32)
 
 
@@ -158,8 +158,9 @@ class DynamicParams(EnvParams):
     ``success_threshold`` [m] success iff ``norm(p) < success_threshold``; ``rew_factor`` scale of
     the distance term; ``high_pos`` [m] position scale of the observation; ``max_act`` physical
     action = ``a * max_act``; ``max_vel`` [m/s] speed limit (per component for the point, of v for
-    the car); ``max_omega`` [rad/s], ``turn_gain`` (car only) limit of omega and the wheel-difference
-    gain; ``stable_speed`` [m/s] the reference ``stable`` speed tolerance (1e-3)."""
+    the car); ``max_omega`` [rad/s], ``turn_gain`` (car only) limit of omega and the
+    wheel-difference gain; ``stable_speed`` [m/s] the reference ``stable`` speed tolerance
+    (1e-3)."""
 
     dt: float = 0.1
     init_dist: float = 4.0

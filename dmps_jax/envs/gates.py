@@ -28,6 +28,33 @@ Predicates (all as the reference, GitHub ``arkobnrjee/dmps`` ``envs/*gate*.py``)
 Known limit (as in the paper): safety is checked at the sample times only. A point moves up to
 0.141 per step (a car 0.1) and a wall is 0.1 thick (double-gates+: 0.2), so a trajectory can jump
 over a closed wall between two samples without any sampled state being unsafe.
+
+Backup horizons (``backup_horizon``, the recoverability check's step cap; it rejects a state whose
+backup is not stable by then, which is conservative). From the dynamics: braking from the top
+speed takes 10 steps (0.1 per step per component), plus one step for `SafeEnv.is_stable` (the
+successor must be at rest too); leaving a ring from anywhere inside first reverses an inward
+speed of up to 1 (10 steps at the point's move-out acceleration, 1 per axis; 20 for the car's
+full reverse from v = +1 to -1) and then brakes again, so about 20-35 steps. A car keeps its turn
+rate while it reverses or brakes (equal wheel inputs leave omega unchanged), so a fast-turning car
+can circle across a ring, alternating reverse and brake for much longer (up to 330 steps seen);
+such states are mostly unsafe anyway (the wall sweeps every angle within 30 steps) and otherwise
+rejected by the cap. Measured steps to `SafeEnv.is_stable` (maximum over 128,000 states of
+random-action roll-outs, 256 episodes x 500 steps / over 100,000 uniform states with random
+speeds), all states and (in brackets) those whose backup stays safe until stable:
+
+=====================  ==========================  ======================  ========
+env                    roll-out states             uniform states          horizon
+=====================  ==========================  ======================  ========
+single-gate-point      21 (18)                     23 (20)                 50
+single-gate-car        203 (28)                    47 (22)                 80
+double-gates-point     21 (19)                     24 (23)                 50
+double-gates-car       62 (26)                     65 (24)                 80
+double-gates+-point    25 (23)                     27 (24)                 50
+double-gates+-car      107 (28)                    330 (25)                80
+=====================  ==========================  ======================  ========
+
+tests/test_envs_dynamic.py::test_backup_horizon_suffices checks on fresh roll-outs that every
+state certifiable within twice the horizon is certified within it.
 """
 from __future__ import annotations
 
@@ -138,22 +165,18 @@ class _GateEnv(DynamicEnv):
 
 
 # ---------------------------------------------------------------------------- the benchmarks
-# backup_horizon: see the class docstrings; measured by tests/test_envs_dynamic.py
-# (test_backup_horizon_suffices) on states of random-action roll-outs.
 
 @dataclasses.dataclass(frozen=True)
 class GatePoint(_GateEnv):
     """single-gate, point: one ring 1.0 <= r <= 1.1, start radius 2 (`PointState`).
 
-    backup_horizon 60: braking from the top speed (|v_i| = 1) takes 10 steps, leaving the 0.1 wide
-    ring with the move-out acceleration takes at most ~20 (reverse an inward velocity, then exit),
-    and the shield needs one more step of rest (`SafeEnv.is_stable`); the measured maximum over
-    random-roll-out states is below (see the report in the test), with a margin of 2x or more."""
+    backup_horizon 50: point: brake <= 10 steps, leave the ring <= ~20, measured <= 23 (see the
+    module docstring)."""
 
     name: ClassVar[str] = "single-gate-point"
     reference_class: ClassVar[str] = "GatePoint"
     obs_dim: ClassVar[int] = 6
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 50
     car: ClassVar[bool] = False
     n_hazards: ClassVar[int] = 1
     strict_backup: ClassVar[bool] = True
@@ -164,12 +187,15 @@ class GatePoint(_GateEnv):
 
 @dataclasses.dataclass(frozen=True)
 class GateCar(_GateEnv):
-    """single-gate, car: one ring 1.0 <= r <= 1.1, start radius 2 (`CarState`)."""
+    """single-gate, car: one ring 1.0 <= r <= 1.1, start radius 2 (`CarState`).
+
+    backup_horizon 80: car: brake <= 10 steps, leave the ring by full reverse <= ~30, measured <=
+    28 for states whose backup stays safe (see the module docstring)."""
 
     name: ClassVar[str] = "single-gate-car"
     reference_class: ClassVar[str] = "GateCar"
     obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 80
     car: ClassVar[bool] = True
     n_hazards: ClassVar[int] = 1
     strict_backup: ClassVar[bool] = True
@@ -180,12 +206,14 @@ class GateCar(_GateEnv):
 
 @dataclasses.dataclass(frozen=True)
 class DoubleGatePoint(_GateEnv):
-    """double-gates, point: rings [1.0, 1.1] and [2.5, 2.6], start radius 4 (`PointState`)."""
+    """double-gates, point: rings [1.0, 1.1] and [2.5, 2.6], start radius 4 (`PointState`).
+
+    backup_horizon 50: point: as single-gate, measured <= 24 (see the module docstring)."""
 
     name: ClassVar[str] = "double-gates-point"
     reference_class: ClassVar[str] = "DoubleGatePoint"
     obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 50
     car: ClassVar[bool] = False
     n_hazards: ClassVar[int] = 2
     strict_backup: ClassVar[bool] = False
@@ -196,12 +224,15 @@ class DoubleGatePoint(_GateEnv):
 
 @dataclasses.dataclass(frozen=True)
 class DoubleGateCar(_GateEnv):
-    """double-gates, car: rings [1.6, 1.7] and [3.0, 3.1], start radius 4 (`CarState`)."""
+    """double-gates, car: rings [1.6, 1.7] and [3.0, 3.1], start radius 4 (`CarState`).
+
+    backup_horizon 80: car: as single-gate, measured <= 26 for states whose backup stays safe (see
+    the module docstring)."""
 
     name: ClassVar[str] = "double-gates-car"
     reference_class: ClassVar[str] = "DoubleGateCar"
     obs_dim: ClassVar[int] = 10
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 80
     car: ClassVar[bool] = True
     n_hazards: ClassVar[int] = 2
     strict_backup: ClassVar[bool] = False
@@ -212,12 +243,15 @@ class DoubleGateCar(_GateEnv):
 
 @dataclasses.dataclass(frozen=True)
 class ThickDoubleGatePoint(_GateEnv):
-    """double-gates+, point: rings [1.0, 1.2] and [2.5, 2.7], start radius 4 (`PointState`)."""
+    """double-gates+, point: rings [1.0, 1.2] and [2.5, 2.7], start radius 4 (`PointState`).
+
+    backup_horizon 50: point: the 0.2 wide rings take a few steps longer, measured <= 27 (see the
+    module docstring)."""
 
     name: ClassVar[str] = "double-gates+-point"
     reference_class: ClassVar[str] = "ThickDoubleGatePoint"
     obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 50
     car: ClassVar[bool] = False
     n_hazards: ClassVar[int] = 2
     strict_backup: ClassVar[bool] = False
@@ -228,12 +262,15 @@ class ThickDoubleGatePoint(_GateEnv):
 
 @dataclasses.dataclass(frozen=True)
 class ThickDoubleGateCar(_GateEnv):
-    """double-gates+, car: rings [1.6, 1.8] and [3.0, 3.2], start radius 4 (`CarState`)."""
+    """double-gates+, car: rings [1.6, 1.8] and [3.0, 3.2], start radius 4 (`CarState`).
+
+    backup_horizon 80: car: measured <= 28 for states whose backup stays safe (see the module
+    docstring)."""
 
     name: ClassVar[str] = "double-gates+-car"
     reference_class: ClassVar[str] = "ThickDoubleGateCar"
     obs_dim: ClassVar[int] = 10
-    backup_horizon: ClassVar[int] = 60
+    backup_horizon: ClassVar[int] = 80
     car: ClassVar[bool] = True
     n_hazards: ClassVar[int] = 2
     strict_backup: ClassVar[bool] = False

@@ -25,9 +25,10 @@ Predicates (as the reference, ``envs/obstacles_{point,car}.py``):
   obstacle_radius`` (computed in that order, in float32).
 - ``backup_action``: ObstaclesPoint: if ``lo <= norm(c_i - p) <= hi`` for some i (unsquared) move
   out ``clip(p/dt, -1, 1)`` (away from the *world* origin, per axis), else brake
-  ``clip(-v/dt, -1, 1)``. ObstaclesCar: if the squared annulus test of ``reference_stable`` fails,
-  turn-reverse ``(-1, -0.3)`` if ``omega > 0`` else ``(-0.3, -1)``, else brake (both wheels
-  ``clip(-v/dt, -1, 1)``).
+  ``clip(-v/dt, -1, 1)`` (one deliberate deviation on a 1-ulp sliver at ``lo``, where the
+  squared and unsquared tests disagree: see `ObstaclesPoint.backup_action`). ObstaclesCar: if
+  the squared annulus test of ``reference_stable`` fails, turn-reverse ``(-1, -0.3)`` if
+  ``omega > 0`` else ``(-0.3, -1)``, else brake (both wheels ``clip(-v/dt, -1, 1)``).
 
 Known limit (as in the paper): safety is checked at the sample times only. ObstaclesPoint
 obstacles move 0.525 per step (chord of 0.2 pi on radius 0.85), ObstaclesCar obstacles 1.0 (0.4
@@ -107,7 +108,7 @@ class _ObstaclesEnv(DynamicEnv):
                 & self._finite(state))
 
     def _features(self, state, params) -> Array:
-        """``(o_i - p) / high_pos``, row-major: ``((o_0 - p)_x, (o_0 - p)_y, (o_1 - p)_x, ...)``."""
+        """``(o_i - p) / high_pos``, row-major ``((o_0 - p)_x, (o_0 - p)_y, (o_1 - p)_x, ...)``."""
         rel = self.obstacles(state, params) - self._pos(state)
         return rel.reshape(-1) / params.high_pos
 
@@ -142,9 +143,18 @@ class ObstaclesPoint(_ObstaclesEnv):
     default_high_pos: ClassVar[float] = 5.0
 
     def backup_action(self, state, params) -> Array:
+        """Move out if ``lo <= norm(c_i - p) <= hi`` for some i (the reference's unsquared test)
+        *and* the squared test of ``reference_stable`` also puts ``p`` in an annulus; else brake.
+
+        The second condition differs from the reference only on a float32 sliver one ulp wide:
+        ``d2 = 0.4225f`` (one ulp below ``lo*lo = 0.42250004f``) is outside by the squared test
+        (stable) but ``sqrt(d2)`` rounds up to ``lo`` (inside by the unsquared test), so the
+        reference backup would accelerate a resting, "stable" agent there, and the stable set
+        would not be closed under the backup (a certified state's backup successor could be
+        uncertified). With both tests required, every stable state brakes."""
         lo, hi = self._annulus_bounds(params)
         dist = jnp.sqrt(jnp.sum(jnp.square(params.orbit_centers - state.pos), axis=-1))
-        inside = jnp.any((dist >= lo) & (dist <= hi))
+        inside = jnp.any((dist >= lo) & (dist <= hi)) & ~self._outside_annuli(state, params)
         out = point_move_out(state.pos, params.dt, params.max_act)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
 

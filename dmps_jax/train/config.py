@@ -11,9 +11,12 @@ Profiles
   25,000 steps of uniform random actions, 250 updates every 250 steps, batch 256, buffer 1e6,
   MLPs 256-256, Adam 3e-4, gamma 0.99, tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5,
   10 evaluation episodes; trigger penalty -0.1 (-1 for mount-car).
-- ``quick``: a few-minute CPU run for smoke tests and tutorials: MLPs 64-64, 20,000 steps, warm-up
-  2,500, buffer 1e5, evaluation every 5,000 steps (and at the end of warm-up), the same
-  penalties and noise as ``paper``, a smaller shooting planner.
+- ``quick``: a one-to-two-minute CPU run for smoke tests and tutorials: MLPs 64-64, 30,000 steps,
+  warm-up 5,000, buffer 1e5, chunks of 2,500 steps, evaluation every 5,000 steps (the first at
+  the end of warm-up: the untrained actor through the shield, a baseline), the same penalties
+  and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5).
+  DMPS on single-gate-point, seed 0: evaluation return -60 at 5k -> about -1.5 to +2.5 from 10k
+  on (some episodes reach the goal, +11.5), zero unsafe steps, ~40 s of CPU time.
 
 ``chunk_steps`` (how many env steps one ``run_chunk`` call advances) must be a multiple of
 ``update_every`` and divide ``eval_every`` and ``total_steps``; checkpoints can only be taken at
@@ -75,8 +78,8 @@ class TrainConfig:
     env: str
     method: str = "dmps"
     profile: str = "quick"
-    total_steps: int = 20_000
-    warmup_steps: int = 2_500
+    total_steps: int = 30_000
+    warmup_steps: int = 5_000
     update_every: int = 250
     batch_size: int = 256
     hidden: tuple = (64, 64)
@@ -258,7 +261,7 @@ _PAPER_COMMON = dict(
     planner_horizon=5,
 )
 _QUICK_COMMON = dict(
-    total_steps=20_000, warmup_steps=2_500, update_every=250, batch_size=256, hidden=(64, 64),
+    total_steps=30_000, warmup_steps=5_000, update_every=250, batch_size=256, hidden=(64, 64),
     actor_lr=3e-4, critic_lr=3e-4, gamma=0.99, tau=0.005, policy_delay=2, target_noise=0.2,
     target_noise_clip=0.5, buffer_size=100_000, eval_every=5_000, chunk_steps=2_500,
     eval_episodes=10, trigger_penalty=-0.1, planner_horizon=5,

@@ -1,16 +1,16 @@
 """The reference DMPS planner, UCT Monte-Carlo tree search, as one jittable JAX function.
 
-`MCTSPlanner(branch_factor=10, num_iters=100, path_len=5, c=0.25, gamma=0.99,
-check_horizon=None)` is a frozen,
-hashable dataclass (static under ``jit``) with the shared planner method
+`MCTSPlanner(branch_factor=10, num_iters=100, path_len=5, c=0.25, gamma=0.99, check_horizon=None)`
+is a frozen, hashable dataclass (static under ``jit``) with the shared planner method
 
     plan(env, params, state, q_fn, pi_fn, key) -> (action, PlanInfo)
 
-`plan_detailed(...) -> (action, PlanInfo, SearchTree)` and `search(env, params, state, q_fn, key)
--> SearchTree` (the whole tree, for tests and diagnostics). ``q_fn(obs, action) -> scalar`` is the agent's first critic and ``pi_fn(obs) ->
-action`` its actor, both pytrees (``jax.tree_util.Partial(apply_fn, weights)``) so that new weights
-do not recompile; MCTS does not call ``pi_fn`` (the reference bootstraps with the critic alone) but
-keeps the signature every planner shares. ``plan`` vmaps over states and keys.
+plus ``plan_detailed(...) -> (action, PlanInfo, SearchTree)`` and ``search(env, params, state, q_fn,
+key) -> SearchTree`` (the whole tree, for tests and diagnostics). ``q_fn(obs, action) -> scalar``
+is the agent's first critic and ``pi_fn(obs) -> action`` its actor, both pytrees
+(``jax.tree_util.Partial(apply_fn, weights)``) so that new weights do not recompile; MCTS does not
+call ``pi_fn`` (the reference bootstraps with the critic alone) but keeps the signature every
+planner shares. ``plan`` vmaps over states and keys.
 
 The search (after ``mcts.py`` of the authors' code, GitHub ``arkobnrjee/dmps``)
 -----------------------------------------------------------------------------
@@ -179,8 +179,8 @@ class MCTSPlanner:
         sampled = jax.random.uniform(key, (bf, d), jnp.float32, -1.0, 1.0)
         backup = jnp.asarray(env.backup_action(state, params), jnp.float32).reshape(1, d)
         actions = jnp.concatenate([sampled, backup], axis=0)
-        certified = jax.vmap(
-            lambda a: check_recoverable(env, params, state, a, self.check_horizon).certified)(actions)
+        certified = jax.vmap(lambda a: check_recoverable(
+            env, params, state, a, self.check_horizon).certified)(actions)
         obs = env.observation(state, params)
         q = jax.vmap(lambda a: jnp.reshape(q_fn(obs, a), ()))(actions).astype(jnp.float32)
         is_backup = jnp.arange(bf + 1) == bf
@@ -314,7 +314,7 @@ class MCTSPlanner:
         def trip(carry):
             tree, k = carry
             is_root = k == 0
-            t = k - 1
+            t = jnp.maximum(k - 1, 0)       # trip 0 (the root) selects nothing that is used
             nodes, slots, length = self._walk(tree, t, explore=True)
             found = ~is_root & (length == H)
             grow = ~found & (is_root | ~tree.terminal[nodes[length - 1]])
@@ -324,7 +324,7 @@ class MCTSPlanner:
             tree = jax.lax.cond(found | is_root, lambda tr, *_: tr, backup,
                                 tree, nodes, slots, length)
             tree = tree.replace(
-                iterations=jnp.maximum(t + 1, 0), found=found,
+                iterations=k, found=found,
                 path_nodes=jnp.where(found, nodes, tree.path_nodes),
                 path_slots=jnp.where(found, slots, tree.path_slots),
                 path_len=jnp.where(found, length, tree.path_len))

@@ -58,12 +58,62 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dmps_jax.envs.base import EnvParams, SafeEnv
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import certify_state
 
 Array = jax.Array
+
+
+# ---- random numbers: a counter-based integer hash -------------------------------------------
+# The samples only steer the search (never safety). jax.random's threefry costs ~3 s of XLA compile
+# time on CPU per planner instance (several per test module, one per trainer), so the planner
+# derives two seed words from ``key`` once and draws with a counter-based hash (the "lowbias32"
+# finaliser of C. Wellons, applied three times): cheap to compile, statistically plenty here.
+def _hash32(x: Array) -> Array:
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def _seed_words(key: Array) -> tuple[Array, Array]:
+    """Two uint32 words from a (typed or raw uint32) PRNG key of any implementation."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    data = jnp.ravel(key).astype(jnp.uint32)
+    s0, s1 = jnp.uint32(0x243F6A88), jnp.uint32(0x85A308D3)
+    for i in range(data.shape[0]):
+        if i % 2 == 0:
+            s0 = _hash32(s0 ^ data[i])
+        else:
+            s1 = _hash32(s1 ^ data[i])
+    return s0, s1
+
+
+def _uniform(seed: tuple[Array, Array], stream, shape, low=0.0, high=1.0) -> Array:
+    """Uniform float32 in [low, high); ``stream`` (int, may be traced) selects an independent
+    draw."""
+    s0, s1 = seed
+    n = int(np.prod(shape))
+    stream = jnp.asarray(stream).astype(jnp.uint32)
+    i = jax.lax.iota(jnp.uint32, n)
+    x = _hash32(i * jnp.uint32(0x9E3779B9) + s0)
+    x = _hash32(x ^ (s1 + stream * jnp.uint32(0x632BE5AB)))
+    x = _hash32(x + _hash32(stream ^ s0))
+    u = (x >> 8).astype(jnp.float32) * jnp.float32(2.0 ** -24)
+    return (low + (high - low) * u).reshape(shape)
+
+
+def _normal(seed, stream, shape) -> Array:
+    """Standard normal float32 (Box-Muller on two uniform draws)."""
+    stream = jnp.asarray(stream).astype(jnp.uint32) * 2
+    u1 = 1.0 - _uniform(seed, stream, shape)            # (0, 1]
+    u2 = _uniform(seed, stream + 1, shape)
+    return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * jnp.pi * u2)
 
 
 def _tree_take(tree: Any, idx: Array, axis: int = 0) -> Any:
@@ -193,17 +243,16 @@ class ShootingPlanner:
         tail = jax.vmap(one)(seqs)
         return _prepend(state, tail)
 
-    def _initial_candidates(self, env, params, state, pi_fn, key):
+    def _initial_candidates(self, env, params, state, pi_fn, seed):
         """Iteration 0: backup (closed loop), actor (closed loop, noisy) and uniform sequences,
         rolled out in one scan. Returns (seqs (N, H, d), traj)."""
         H, N, d = self.horizon, self.num_candidates, env.action_dim
         na = self.num_actor
         nu = N - 1 - na
-        k_noise, k_unif = jax.random.split(key)
-        noise = self.noise_std * jax.random.normal(k_noise, (H, na, d), jnp.float32)
+        noise = self.noise_std * _normal(seed, 0, (H, na, d))
         if na > 0:
             noise = noise.at[:, 0].set(0.0)  # the actor's own closed-loop plan
-        unif = jax.random.uniform(k_unif, (H, nu, d), jnp.float32, -1.0, 1.0)
+        unif = _uniform(seed, 0xFFFF, (H, nu, d), -1.0, 1.0)   # (normal draws use streams 2k, 2k+1)
         batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (N,) + jnp.shape(x)), state)
 
         def body(s, xs):
@@ -264,40 +313,36 @@ def _plan_jit(planner: ShootingPlanner, env: SafeEnv, params: EnvParams, state: 
               key: Array):
     P = planner
     H, N, d = P.horizon, P.num_candidates, env.action_dim
-    k0, k_iters = jax.random.split(key)
+    seed = _seed_words(key)
 
-    seqs, traj = P._initial_candidates(env, params, state, pi_fn, k0)
-    score, valid, plan_len, end_state, bsteps = P._evaluate(env, params, state, seqs, traj, q_fn,
-                                                            pi_fn)
-    idx, rank = P._pick(score, valid)
-    best = dict(seq=seqs[idx], score=score[idx], rank=rank, plan_len=plan_len[idx],
-                end=_tree_take(end_state, idx))
-    mean0 = seqs[0]                                  # fallback centre: the backup sequence
+    # iteration 0's candidates (backup, actor, uniform); later ones are sampled inside the scan,
+    # so the evaluation (checks + networks) is traced and compiled once
+    seqs0, traj0 = P._initial_candidates(env, params, state, pi_fn, seed)
+    dummy_end = jax.tree_util.tree_map(lambda x: x[0, 0], traj0)
+    best0 = dict(seq=seqs0[0], score=jnp.float32(-jnp.inf), rank=jnp.int32(-1),
+                 plan_len=jnp.int32(0), end=dummy_end)
+    mean0 = seqs0[0]                                 # fallback centre: the backup sequence
     std0 = jnp.full((H, d), P.noise_std, jnp.float32)
-    mean, std = P._refit(seqs, score, valid, mean0, std0)
-    num_cert = jnp.sum(valid).astype(jnp.int32)
-    hist0 = (seqs, score, valid, plan_len)
 
-    def cem_iter(carry, k):
-        best, mean, std, num_cert, bsteps = carry
-        eps = jax.random.normal(k, (N, H, d), jnp.float32).at[0].set(0.0)
-        cand = jnp.clip(mean[None] + std[None] * eps, -1.0, 1.0)
-        tr = P._rollout_open_loop(env, params, state, cand)
-        sc, va, pl, es, bs = P._evaluate(env, params, state, cand, tr, q_fn, pi_fn)
+    def iteration(carry, it):
+        seqs, traj, best, mean, std, num_cert, bsteps = carry
+        sc, va, pl, es, bs = P._evaluate(env, params, state, seqs, traj, q_fn, pi_fn)
         i, r = P._pick(sc, va)
         better = (r > best["rank"]) | ((r == best["rank"]) & (r == 2) & (sc[i] > best["score"]))
-        new = dict(seq=cand[i], score=sc[i], rank=r, plan_len=pl[i], end=_tree_take(es, i))
+        new = dict(seq=seqs[i], score=sc[i], rank=r, plan_len=pl[i], end=_tree_take(es, i))
         best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, best)
-        mean, std = P._refit(cand, sc, va, mean, std)
-        carry = (best, mean, std, num_cert + jnp.sum(va).astype(jnp.int32), bsteps + bs)
-        return carry, (cand, sc, va, pl)
+        mean, std = P._refit(seqs, sc, va, mean, std)
+        # the next iteration's candidates: candidate 0 the CEM mean, the others mean + std * eps
+        eps = _normal(seed, 1 + it, (N, H, d)).at[0].set(0.0)
+        nxt = jnp.clip(mean[None] + std[None] * eps, -1.0, 1.0)
+        nxt_traj = P._rollout_open_loop(env, params, state, nxt) if P.num_iters > 1 else traj
+        carry = (nxt, nxt_traj, best, mean, std, num_cert + jnp.sum(va).astype(jnp.int32),
+                 bsteps + bs)
+        return carry, (seqs, sc, va, pl)
 
-    if P.num_iters > 1:
-        (best, mean, std, num_cert, bsteps), hist = jax.lax.scan(
-            cem_iter, (best, mean, std, num_cert, bsteps), jax.random.split(k_iters, P.num_iters - 1))
-        hist = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], axis=0), hist0, hist)
-    else:
-        hist = jax.tree_util.tree_map(lambda a: a[None], hist0)
+    carry = (seqs0, traj0, best0, mean0, std0, jnp.int32(0), jnp.int32(0))
+    (_, _, best, _, _, num_cert, bsteps), hist = jax.lax.scan(
+        iteration, carry, jnp.arange(P.num_iters, dtype=jnp.uint32))
 
     # pad the chosen plan past its certified prefix with the backup rolled out from s_L
     def pad_body(s, _):
