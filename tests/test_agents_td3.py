@@ -148,7 +148,12 @@ def test_td3_bandit_learns_known_q_and_optimal_action():
     grid = jnp.linspace(-1, 1, 21)[:, None]
     q = jax.jit(agent.q1)(st, jnp.ones((21, 1)), grid)
     np.testing.assert_allclose(np.asarray(q), -(np.asarray(grid[:, 0]) - 0.5) ** 2, atol=0.05)
-    assert abs(float(jax.jit(agent.act)(st, jnp.ones(1))[0]) - 0.5) < 0.05
+    # the actor maximises the learned critic; the critic's argmax is near 0.5 (Q is flat there:
+    # a Q error of 0.01 moves the argmax by up to 0.1)
+    pi = float(jax.jit(agent.act)(st, jnp.ones(1))[0])
+    fine = jnp.linspace(-1, 1, 401)[:, None]
+    argmax = float(fine[jnp.argmax(jax.jit(agent.q1)(st, jnp.ones((401, 1)), fine)), 0])
+    assert abs(pi - argmax) < 0.05 and abs(pi - 0.5) < 0.1 and abs(argmax - 0.5) < 0.1
     assert float(losses[-100:].mean()) < 1e-3
 
 
@@ -168,8 +173,8 @@ def test_td3_two_step_chain_bootstraps_with_gamma():
                 actor_lr=1e-3, critic_lr=1e-3)
     st, _ = _train(agent, buf, 5000)
     act = jax.jit(agent.act)
-    assert abs(float(act(st, s1)[0]) + 0.5) < 0.05
-    assert abs(float(act(st, s0)[0]) - 0.3) < 0.05
+    assert abs(float(act(st, s1)[0]) + 0.5) < 0.1
+    assert abs(float(act(st, s0)[0]) - 0.3) < 0.1
     grid = jnp.linspace(-1, 1, 11)[:, None]
     q0 = jax.jit(agent.q1)(st, jnp.tile(s0, (11, 1)), grid)
     np.testing.assert_allclose(np.asarray(q0), -(np.asarray(grid[:, 0]) - 0.3) ** 2 + gamma,

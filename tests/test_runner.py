@@ -125,7 +125,7 @@ def test_provenance_fields():
     assert p["backend"] == jax.default_backend()
     assert p["cpu_count"] >= 1 and p["devices"]
     assert p["command"] == "python -m experiments.run --seeds 2"
-    assert set(p["git"]) == {"commit", "dirty", "branch"}
+    assert {"commit", "dirty", "branch"} <= set(p["git"])
     if p["git"]["commit"] is not None:
         assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
     assert p["extra_field"] == 1

@@ -211,17 +211,26 @@ def test_dmps_never_unsafe(name):
 
 
 # ================================================================== single-call behaviour
+#: traces of `jitted_shield`'s function per env (test (f): new weights must not retrace)
+TRACES: dict[str, int] = {}
+
+
 @functools.lru_cache(maxsize=None)
 def jitted_shield(name, planner=PLANNER):
+    """``shield(params, state, proposal, q_fn, pi_fn, key)``, compiled once per env."""
     env, params = make(name)
-    fn = jax.jit(lambda s, a, q, pi, k: dmps_shield(env, params, s, a, q, pi, k, planner),
-                 compiler_options=FAST_COMPILE)
-    return env, params, fn
+
+    def shield(p, s, a, q, pi, k):
+        TRACES[name] = TRACES.get(name, 0) + 1
+        return dmps_shield(env, p, s, a, q, pi, k, planner)
+
+    return env, params, jax.jit(shield, compiler_options=FAST_COMPILE)
 
 
 @pytest.mark.parametrize("name", ["single-gate-point", "dynamic-obstacles-car"])
 def test_accepted_proposal_and_placeholder_info(name):
-    env, params, shield = jitted_shield(name)
+    env, params, jshield = jitted_shield(name)
+    shield = functools.partial(jshield, params)
     _, state = env.reset(jax.random.PRNGKey(1), params)
     q_fn, pi_fn = nets(0, 0, env.action_dim)
     backup = env.backup_action(state, params)           # certified from a reset state
@@ -261,7 +270,8 @@ def test_rejects_wrong_shape():
 def test_planning_never_changes_the_real_state(name):
     """The reference's MCTS moved the real obstacles (benchmarks.md, "Known defects"): here, a
     shield call that plans leaves the state it was given bitwise unchanged, along a shielded walk."""
-    env, params, shield = jitted_shield(name)
+    env, params, jshield = jitted_shield(name)
+    shield = functools.partial(jshield, params)
     q_fn, pi_fn = nets(0, 3, env.action_dim)
     _, state = env.reset(jax.random.PRNGKey(7), params)
     dynamics = jax.jit(lambda s, a: env.dynamics(s, a, params))
@@ -294,8 +304,8 @@ def test_dmps_steers_through_the_opening_where_mps_brakes():
     """Single gate, held still (hazard_rate 0, the Figure 2 geometry): the agent is 3 degrees
     beside the opening's edge at radius 1.35, moving at 0.4 straight at the wall, and the actor
     keeps proposing "straight to the goal". MPS rejects the proposals and brakes in front of the
-    wall for good; DMPS, with a critic that values being closer to the goal (q = -40 |p|), plans a
-    certified detour through the opening and reaches the goal."""
+    wall for good; DMPS, with a critic that values being closer to the goal (through the opening),
+    plans a certified detour through the opening and reaches the goal."""
     from dmps_jax.envs.dynamics import PointState
 
     env, params = make("single-gate-point")
@@ -304,11 +314,20 @@ def test_dmps_steers_through_the_opening_where_mps_brakes():
     s0 = PointState(pos=jnp.array([r0 * np.cos(ang), r0 * np.sin(ang)], jnp.float32),
                     vel=jnp.array([-0.4 * np.cos(ang), -0.4 * np.sin(ang)], jnp.float32),
                     hazard=jnp.zeros((1,), jnp.float32), steps=jnp.int32(0))
-    q_fn = Partial(lambda k, obs, a: -k * jnp.linalg.norm(obs[:2]), jnp.float32(40.0))
-    to_goal = lambda obs: jnp.clip(-obs[:2] / (jnp.max(jnp.abs(obs[:2])) + 1e-6), -1.0, 1.0)
+    # a critic that values being closer to the goal along the way through the opening (what a
+    # trained critic learns): inside the ring -|p|, outside -(|p - w| + |w|), w the opening's
+    # middle at radius 1.05
+    def goal_critic(k, obs, a):
+        p = obs[:2] * params.high_pos
+        w = jnp.array([1.05, 0.0])
+        outside = jnp.linalg.norm(p) > 1.1
+        return -k * jnp.where(outside, jnp.linalg.norm(p - w) + 1.05, jnp.linalg.norm(p))
+    q_fn = Partial(goal_critic, jnp.float32(10.0))
+    # a PD controller to the goal: straight at the wall from here
+    to_goal = lambda obs: jnp.clip(-2.0 * params.high_pos * obs[:2] - 2.0 * obs[2:4], -1.0, 1.0)
     pi_fn = Partial(to_goal)
     planner = ShootingPlanner(horizon=5, num_candidates=32, num_iters=2)
-    T = 30
+    T = 40
 
     @functools.partial(jax.jit, static_argnums=0, compiler_options=FAST_COMPILE)
     def roll(use_dmps, key):
@@ -328,11 +347,11 @@ def test_dmps_steers_through_the_opening_where_mps_brakes():
     ret_m, rad_m, safe_m = roll(False, jax.random.PRNGKey(0))
     assert bool(jnp.all(safe_m))
     assert float(jnp.min(rad_m)) > 1.1, "MPS should stall in front of the wall"
-    for seed in range(3):
+    for seed in range(6):
         ret_d, rad_d, safe_d = roll(True, jax.random.PRNGKey(seed))
         assert bool(jnp.all(safe_d))
         assert float(jnp.min(rad_d)) < 1.0, "DMPS should get through the opening"
-        assert float(jnp.sum(ret_d)) > float(jnp.sum(ret_m)) + 1.0
+        assert float(jnp.sum(ret_d)) > float(jnp.sum(ret_m)) + 5.0, "DMPS should reach the goal"
 
 
 # ================================================================== (e) batched shield keeps a cond
@@ -363,7 +382,7 @@ def test_batched_shield_keeps_a_real_cond():
     assert int(infos.plan.num_candidates[0]) == 0 and int(infos.plan.num_candidates[1]) > 0
     for i in range(B):
         s_i = jax.tree_util.tree_map(lambda x: x[i], states)
-        a_i, info_i = single(s_i, props[i], q_fn, pi_fn, keys[i])
+        a_i, info_i = single(params, s_i, props[i], q_fn, pi_fn, keys[i])
         np.testing.assert_allclose(acts[i], a_i, atol=1e-5)
         assert bool(info_i.triggered) == bool(infos.triggered[i])
         assert bool(check_recoverable(env, params, s_i, acts[i]).certified)
@@ -374,21 +393,17 @@ def test_batched_shield_keeps_a_real_cond():
 
 # ================================================================== (f) one compilation
 def test_single_compilation_across_new_weights():
-    env, params = make("double-gates-point")
-    traces = []
-
-    def shield(s, a, q, pi, k):
-        traces.append(1)
-        return dmps_shield(env, params, s, a, q, pi, k, PLANNER)
-
-    fn = jax.jit(shield, compiler_options=FAST_COMPILE)
+    name = "single-gate-point"
+    env, params, shield = jitted_shield(name)
     _, state = env.reset(jax.random.PRNGKey(0), params)
     bad = jnp.full((env.action_dim,), jnp.nan)
     scores = []
     for seed in range(4):
-        q_fn, pi_fn = nets(seed % NUM_CRITIC_MODES, seed, env.action_dim)   # new weights, modes
-        action, info = fn(state, bad, q_fn, pi_fn, jax.random.PRNGKey(seed))
+        q_fn, pi_fn = nets(seed % 3, seed, env.action_dim)   # new weights and critic modes
+        _, info = shield(params, state, bad, q_fn, pi_fn, jax.random.PRNGKey(seed))
         scores.append(float(info.plan.score))
         assert bool(info.plan.first_certified)
-    assert len(traces) == 1, f"retraced {len(traces)} times"
+    # new params values (traced) do not recompile either
+    shield(params.replace(hazard_rate=0.5), state, bad, q_fn, pi_fn, jax.random.PRNGKey(0))
+    assert TRACES[name] == 1, f"retraced {TRACES[name]} times"
     assert len(set(scores)) > 1, "new weights were not used"

@@ -34,6 +34,28 @@ Known limit (as in the paper): safety is checked at the sample times only. Obsta
 obstacles move 0.525 per step (chord of 0.2 pi on radius 0.85), ObstaclesCar obstacles 1.0 (0.4
 pi), against a 0.4 diameter, and a point agent moves up to 0.141: an obstacle can pass through
 the agent between two samples without any sampled state being unsafe.
+
+Backup horizons (``backup_horizon``, the recoverability check's step cap; it rejects a state whose
+backup is not stable by then, which is conservative). From the dynamics: braking takes at most 10
+steps (+1 for `SafeEnv.is_stable`); an annulus is 0.4 wide but the six overlap, and the point's
+move-out pushes away from the *world* origin (diagonally, 1 per axis), so leaving the band from
+its inner side means reversing an inward speed (10 steps) and crossing up to ~2 of overlapping
+annuli (~15-20 steps at 0.1-0.14 per step), then braking: ~45 steps. The car's turn-reverse
+accelerates at only 0.065 per step (15 steps to v = -1) along its (wobbling) heading, which can
+cross several annuli, braking whenever it is between them: ~50 steps, occasionally more.
+Measured steps to `SafeEnv.is_stable` (maximum over 128,000 states of random-action roll-outs,
+256 episodes x 500 steps / over 100,000 uniform states with random speeds), all states and (in
+brackets) those whose backup stays safe until stable:
+
+========================  ======================  ======================  ========
+env                       roll-out states         uniform states          horizon
+========================  ======================  ======================  ========
+dynamic-obstacles-point   43 (39)                 45 (42)                 90
+dynamic-obstacles-car     93 (89)                 100 (71)                200
+========================  ======================  ======================  ========
+
+tests/test_envs_dynamic.py::test_backup_horizon_suffices checks on fresh roll-outs that every
+state certifiable within twice the horizon is certified within it.
 """
 from __future__ import annotations
 
@@ -133,12 +155,13 @@ class _ObstaclesEnv(DynamicEnv):
 class ObstaclesPoint(_ObstaclesEnv):
     """dynamic-obstacles, point (`PointState`): obstacles at 2 pi rad/s, ``high_pos`` 5.
 
-    backup_horizon 100: see the measurement in tests/test_envs_dynamic.py."""
+    backup_horizon 90: brake <= 10 steps, leave the overlapping annuli ~45, measured <= 45 (see the
+    module docstring)."""
 
     name: ClassVar[str] = "dynamic-obstacles-point"
     reference_class: ClassVar[str] = "ObstaclesPoint"
     obs_dim: ClassVar[int] = 16
-    backup_horizon: ClassVar[int] = 100
+    backup_horizon: ClassVar[int] = 90
     car: ClassVar[bool] = False
     default_high_pos: ClassVar[float] = 5.0
 
@@ -164,12 +187,13 @@ class ObstaclesCar(_ObstaclesEnv):
     """dynamic-obstacles, car (`CarState`): obstacles move 2 x 2 pi dt per step (the reference's
     double update), ``high_pos`` 4.
 
-    backup_horizon 100: see the measurement in tests/test_envs_dynamic.py."""
+    backup_horizon 200: turn-reverse out of the band and brake, ~50 steps typically, measured
+    <= 100 (see the module docstring)."""
 
     name: ClassVar[str] = "dynamic-obstacles-car"
     reference_class: ClassVar[str] = "ObstaclesCar"
     obs_dim: ClassVar[int] = 18
-    backup_horizon: ClassVar[int] = 100
+    backup_horizon: ClassVar[int] = 200
     car: ClassVar[bool] = True
     double_hazard_update: ClassVar[bool] = True
     default_high_pos: ClassVar[float] = 4.0

@@ -402,19 +402,24 @@ def package_versions(names: Sequence[str] = PROVENANCE_PACKAGES) -> dict[str, st
 
 
 def git_info(path: str | os.PathLike | None = None) -> dict[str, Any]:
-    """``{"commit", "dirty", "branch"}`` of the git checkout holding ``path`` (this package by
-    default); ``None`` values when it is not a git checkout or git is missing."""
+    """``{"commit", "dirty", "branch", "modified_files", "untracked_files"}`` of the git checkout
+    holding ``path`` (this package by default). ``dirty``: tracked changes or untracked
+    (non-ignored) files, either of which may change results. ``None`` values when it is not a git
+    checkout or git is missing."""
     path = Path(path) if path is not None else Path(__file__).resolve().parent
     def git(*args):
         return subprocess.run(["git", "-C", str(path), *args], capture_output=True,
                               text=True, timeout=10, check=True).stdout.strip()
     try:
         commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        status = [ln for ln in git("status", "--porcelain").splitlines() if ln.strip()]
+        untracked = sum(ln.startswith("??") for ln in status)
         branch = git("rev-parse", "--abbrev-ref", "HEAD")
-        return {"commit": commit, "dirty": dirty, "branch": branch}
+        return {"commit": commit, "dirty": bool(status), "branch": branch,
+                "modified_files": len(status) - untracked, "untracked_files": untracked}
     except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None, "branch": None}
+        return {"commit": None, "dirty": None, "branch": None, "modified_files": None,
+                "untracked_files": None}
 
 
 def _cpu_model() -> str | None:

@@ -257,11 +257,11 @@ class ShootingPlanner:
 
         def body(s, xs):
             eps, u = xs
-            s_b = _tree_take(s, jnp.arange(1))
-            a_b = jax.vmap(lambda si: jnp.asarray(env.backup_action(si, params), jnp.float32))(s_b)
+            s_b = jax.tree_util.tree_map(lambda x: x[0], s)
+            a_b = jnp.asarray(env.backup_action(s_b, params), jnp.float32)[None]
             parts = [a_b]
             if na > 0:
-                s_a = _tree_take(s, jnp.arange(1, 1 + na))
+                s_a = jax.tree_util.tree_map(lambda x: x[1:1 + na], s)
                 pi = jax.vmap(lambda si: _sanitize(pi_fn(env.observation(si, params))))(s_a)
                 parts.append(jnp.clip(pi + eps, -1.0, 1.0))
             if nu > 0:
