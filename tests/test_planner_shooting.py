@@ -70,6 +70,7 @@ def env_fns(name):
         cert=jax.jit(lambda s: certify_state(env, params, s).certified),
         obs=jax.jit(lambda s: env.observation(s, params)),
         backup=jax.jit(lambda s: env.backup_action(s, params)),
+        check=jax.jit(lambda s, a: check_recoverable(env, params, s, a).certified),
     )
 
 
@@ -165,7 +166,7 @@ def test_scores_match_a_direct_rollout_and_the_best_is_chosen(name, steps, scale
     assert valid and L_direct == L
     np.testing.assert_allclose(float(info.score), direct, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(action, info.plan[0])
-    assert bool(check_recoverable(env, params, state, action).certified)
+    assert bool(env_fns(name)['check'](state, action))
     # the padding past the prefix is the backup from s_L
     f = env_fns(name)
     s = state
@@ -245,7 +246,7 @@ def test_garbage_critic_never_breaks_safety(value):
         action, info, ex = jitted_plan(name)(state, q_fn, pi_fn, jax.random.PRNGKey(0))
         assert bool(info.first_certified)
         assert bool(jnp.all(jnp.isfinite(action))) and bool(jnp.all(jnp.abs(action) <= 1))
-        assert bool(check_recoverable(env, params, state, action).certified)
+        assert bool(env_fns(name)['check'](state, action))
         if not np.isfinite(value):
             # no finite score anywhere: the first valid candidate, the backup, is taken
             np.testing.assert_array_equal(action, env.backup_action(state, params))
@@ -284,7 +285,7 @@ def test_planner_action_is_certified_from_shielded_states(name):
             q_fn = const_critic(env.action_dim, value)
         action, info, _ = plan(state, q_fn, pi_fn, jax.random.PRNGKey(seed))
         assert bool(info.first_certified)
-        assert bool(check_recoverable(env, params, state, action).certified)
+        assert bool(env_fns(name)['check'](state, action))
         assert 1 <= int(info.plan_len) <= PLANNER.horizon
 
     check()
@@ -303,7 +304,7 @@ def test_shorter_test_time_horizon_uses_the_same_networks(horizon):
     assert info.plan.shape == (horizon, env.action_dim)
     assert int(info.num_candidates) == planner.states_per_call
     assert bool(info.first_certified)
-    assert bool(check_recoverable(env, params, state, action).certified)
+    assert bool(env_fns(name)['check'](state, action))
 
 
 def test_config_is_static_and_validated():

@@ -211,6 +211,13 @@ def test_dmps_never_unsafe(name):
 
 
 # ================================================================== single-call behaviour
+@functools.lru_cache(maxsize=None)
+def certified_successor(name):
+    """Jitted ``(params, state, action) -> bool``: the successor is certified recoverable."""
+    env, _ = make(name)
+    return jax.jit(lambda p, s, a: check_recoverable(env, p, s, a).certified)
+
+
 #: traces of `jitted_shield`'s function per env (test (f): new weights must not retrace)
 TRACES: dict[str, int] = {}
 
@@ -243,15 +250,15 @@ def test_accepted_proposal_and_placeholder_info(name):
     assert int(p.plan_len) == 0 and int(p.num_candidates) == 0 and int(p.num_certified) == 0
     assert bool(p.first_certified) and float(p.score) == 0.0
     # an invalid proposal triggers, and the planner's certified action is executed
-    action, info = shield(state, jnp.full((env.action_dim,), jnp.nan), q_fn, pi_fn,
+    action, info = shield(state, jnp.full((env.action_dim,), jnp.nan, jnp.float32), q_fn, pi_fn,
                           jax.random.PRNGKey(0))
     assert bool(info.triggered) and int(info.reason) == INVALID_ACTION
     assert bool(info.plan.first_certified) and int(info.plan.plan_len) >= 1
     assert int(info.plan.num_candidates) == PLANNER.states_per_call
-    assert bool(check_recoverable(env, params, state, action).certified)
+    assert bool(certified_successor(name)(params, state, action))
     np.testing.assert_array_equal(action, info.plan.plan[0])
     # clipping: the clipped proposal is what is checked and executed
-    action, info = shield(state, jnp.full((env.action_dim,), 1e9), q_fn, pi_fn,
+    action, info = shield(state, jnp.full((env.action_dim,), 1e9, jnp.float32), q_fn, pi_fn,
                           jax.random.PRNGKey(0))
     assert bool(jnp.all(jnp.abs(action) <= 1.0))
 
@@ -281,7 +288,7 @@ def test_planning_never_changes_the_real_state(name):
         key, k1, k2, k3 = jax.random.split(key, 4)
         before = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state)
         # a triggering proposal: the planner runs
-        action, info = shield(state, jnp.full((env.action_dim,), jnp.inf), q_fn, pi_fn, k1)
+        action, info = shield(state, jnp.full((env.action_dim,), jnp.inf, jnp.float32), q_fn, pi_fn, k1)
         assert bool(info.triggered) and int(info.plan.num_candidates) > 0
         planned += 1
         after = jax.tree_util.tree_map(np.asarray, state)
@@ -373,7 +380,8 @@ def test_batched_shield_keeps_a_real_cond():
                     compiler_options=FAST_COMPILE)
     plain = jax.vmap(lambda s, a, k: dmps_shield(env, params, s, a, q_fn, pi_fn, k, PLANNER))
     assert _has_cond(str(jax.make_jaxpr(named)(states, props, keys)))
-    assert _has_cond(str(jax.make_jaxpr(batch)(states, props, keys)))
+    batch_fn = lambda s, a, k: dmps_shield_batch(env, params, s, a, q_fn, pi_fn, k, PLANNER)
+    assert _has_cond(str(jax.make_jaxpr(batch_fn)(states, props, keys)))
     # without the axis name the batched predicate turns the cond into a select (documented)
     assert not _has_cond(str(jax.make_jaxpr(plain)(states, props, keys)))
     _, _, single = jitted_shield("single-gate-point")
@@ -385,7 +393,7 @@ def test_batched_shield_keeps_a_real_cond():
         a_i, info_i = single(params, s_i, props[i], q_fn, pi_fn, keys[i])
         np.testing.assert_allclose(acts[i], a_i, atol=1e-5)
         assert bool(info_i.triggered) == bool(infos.triggered[i])
-        assert bool(check_recoverable(env, params, s_i, acts[i]).certified)
+        assert bool(certified_successor("single-gate-point")(params, s_i, acts[i]))
     # nobody triggers: the planner branch is skipped and every plan is the placeholder
     acts, infos = batch(states, jnp.zeros((B, env.action_dim)), keys)
     assert not bool(jnp.any(infos.triggered)) and int(jnp.sum(infos.plan.num_candidates)) == 0
@@ -396,7 +404,7 @@ def test_single_compilation_across_new_weights():
     name = "single-gate-point"
     env, params, shield = jitted_shield(name)
     _, state = env.reset(jax.random.PRNGKey(0), params)
-    bad = jnp.full((env.action_dim,), jnp.nan)
+    bad = jnp.full((env.action_dim,), jnp.nan, jnp.float32)
     scores = []
     for seed in range(4):
         q_fn, pi_fn = nets(seed % 3, seed, env.action_dim)   # new weights and critic modes

@@ -225,7 +225,8 @@ def test_run_chunk_compiles_once_and_schedule(wall_mps):
     assert [int(m["step"]) for m in metrics] == [250, 500, 750]
     assert int(state.step) == 750 and state.step.shape == ()
     # no updates during warm-up (500): the first chunks have NaN losses, the last has losses
-    assert np.all(np.isnan(metrics[0]["critic_loss"])) and np.all(np.isnan(metrics[1]["actor_loss"]))
+    assert np.all(np.isnan(metrics[0]["critic_loss"]))
+    assert np.all(np.isnan(metrics[1]["actor_loss"]))
     assert np.all(np.isfinite(metrics[2]["critic_loss"])) and np.all(
         np.isfinite(metrics[2]["actor_loss"]))
     # evaluation from the end of warm-up (500) on, every 250

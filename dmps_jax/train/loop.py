@@ -42,7 +42,6 @@ over the chunk's updates (NaN when none ran); ``eval_ran`` (scalar); ``eval_retu
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -141,7 +140,6 @@ class Trainer:
         )
 
     def _init(self, keys) -> TrainState:
-        keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
         return TrainState(step=jnp.int32(0), seeds=jax.vmap(self._init_seed)(keys))
 
     # ---- one env step -----------------------------------------------------------------------

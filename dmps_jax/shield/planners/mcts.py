@@ -63,11 +63,13 @@ How this differs from the reference, and why
   set of `SafeEnv.is_stable`; the reference loops without a cap on the raw ``stable``.
 - The backup slot's successor is checked too (the reference adds it unchecked); this costs one
   more check per node and gives ``first_certified`` and the certified-prefix length ``plan_len``.
-- Objective. The paper's is sum_{i<H} gamma^i r_i + gamma^H Q(s_H, pi(s_H)); the reference (and
-  this port) bootstraps a leaf with critic1 at the best sampled candidate of the newest node instead,
-  so ``pi_fn`` is unused. ``PlanInfo.score`` is the tree's estimate of the returned path in the same
-  terms: sum_{i<L-1} gamma^i r_i + gamma^{L-1} Q(s_{L-1}, a_{L-1}) over its L actions, with the
-  tree's (backed-up) Q at the last slot (0 after a terminal node).
+- Objective (kept as in the reference, not as in the paper). The paper maximises
+  sum_{i<H} gamma^i r_i + gamma^H Q(s_H, pi(s_H)); the reference bootstraps each new leaf with
+  critic1 at the newest node's selected slot (all its counts are 1, so that is the best certified
+  sample or the backup by the critic), at any depth < ``path_len``, so ``pi_fn`` is unused.
+  ``PlanInfo.score`` is the tree's estimate of the returned path in the same terms:
+  sum_{i<L-1} gamma^i r_i + gamma^{L-1} Q(s_{L-1}, a_{L-1}) over its L actions, with the tree's
+  (backed-up) Q at the last slot (0 after a terminal node), not the shooting planner's objective.
 - Random numbers: node i draws its samples from ``jax.random.fold_in(key, i)`` (i = expansion
   order, root 0) instead of NumPy's global generator.
 - The running mean is computed as Q + (G - Q) / (N + 1) (same value; no overflow of N Q).
@@ -78,6 +80,12 @@ How this differs from the reference, and why
 ``PlanInfo.num_candidates`` counts the look-ahead states checked for recoverability in the whole
 search: ``branch_factor + 1`` per non-terminal node and 1 (the backup) per terminal node;
 ``num_certified`` is the number of certified root slots (backup included).
+
+Cost. The search is inherently sequential: each iteration expands one node, i.e. ``branch_factor
++ 1`` recoverability checks (vmapped) and as many critic evaluations (the critic sees every slot,
+rejected ones too, to keep shapes fixed). At most ``num_iters + 1`` expansions; an early exit stops
+sooner. Under ``vmap`` the loops run until the slowest element is done (the others idle through
+selects), so a batch costs about as many iterations as its longest search.
 """
 from __future__ import annotations
 
