@@ -488,7 +488,9 @@ def assert_matches_reference(name, planner, params, state, w, key, tree):
     path = tree.actions[tree.path_nodes, tree.path_slots][: int(tree.path_len)]
     assert bool(tree.found) == ref_found
     assert int(tree.num_nodes) == ref_nodes
-    np.testing.assert_array_equal(path, ref_acts)
+    # samples are bitwise the same draws; the backup action may differ by an ulp between two
+    # compilations of env.backup_action
+    np.testing.assert_allclose(path, ref_acts, rtol=0, atol=1e-6)
     valid = tree.valid[0]
     np.testing.assert_allclose(tree.q[0][valid], ref_root.q, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(tree.visits[0][valid], ref_root.n)
@@ -500,7 +502,7 @@ def assert_matches_reference(name, planner, params, state, w, key, tree):
 def test_matches_the_reference_search_on_rollout_states(name, index):
     """Same samples, same tree: on recorded rollout searches (small config, early exits), the JAX
     search returns the reference's path action for action, with as many nodes, and the root Q
-    estimates and visit counts agree (Q to float32 rounding of the critic)."""
+    estimates and visit counts agree (to float32 rounding across two compilations)."""
     env, params, w, out = random_rollouts(name)
     b, t = divmod(index, T)
     assert_matches_reference(name, SMALL, params, take(out["state"], b, t), take(w, b),

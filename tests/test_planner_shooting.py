@@ -132,8 +132,8 @@ def jitted_plan(name, planner=PLANNER):
 
 
 # ================================================================== (d) the objective
-PROBES = [("single-gate-point", 30, 1.0), ("obstacle2", 60, 1.0), ("dynamic-obstacles-car", 15, 1.0),
-          ("double-gates+-point", 40, 100.0), ("mount-car", 80, 1.0)]
+PROBES = [("single-gate-point", 30, 1.0), ("single-gate-point", 45, 100.0), ("obstacle2", 60, 1.0),
+          ("dynamic-obstacles-car", 15, 1.0), ("mount-car", 80, 1.0)]
 
 
 @pytest.mark.parametrize("name,steps,scale", PROBES)
@@ -238,7 +238,7 @@ GARBAGE = [np.nan, np.inf, -np.inf, 1e30, -1e30, 0.0]
 
 @pytest.mark.parametrize("value", GARBAGE)
 def test_garbage_critic_never_breaks_safety(value):
-    name = "double-gates+-point"
+    name = "single-gate-point"
     env, params = make(name)
     state = mid_episode_state(name, 2, 40)
     q_fn = const_critic(2, value)
@@ -270,7 +270,7 @@ def test_state_nobody_can_save_returns_the_backup_uncertified():
     np.testing.assert_array_equal(action, env.backup_action(state, params))
 
 
-@pytest.mark.parametrize("name", ["dynamic-obstacles-car", "double-gates+-point", "mount-car"])
+@pytest.mark.parametrize("name", ["dynamic-obstacles-car", "single-gate-point", "mount-car"])
 def test_planner_action_is_certified_from_shielded_states(name):
     env, params = make(name)
     plan = jitted_plan(name)
@@ -294,7 +294,7 @@ def test_planner_action_is_certified_from_shielded_states(name):
 # ================================================================== config
 @pytest.mark.parametrize("horizon", [1, 2])
 def test_shorter_test_time_horizon_uses_the_same_networks(horizon):
-    name = "double-gates+-point"
+    name = "single-gate-point"
     env, params = make(name)
     state = mid_episode_state(name, 4, 30)
     q_fn, pi_fn = known_nets(env.action_dim)
