@@ -10,7 +10,10 @@ reset state, so the agent moves), with a 256-256 ReLU actor (tanh head) and a 25
 
 - ``mps``: one `mps_shield` call (the recoverability check of a proposal), the baseline;
 - ``shoot xK``: `ShootingPlanner` with K times the default ``num_candidates`` (K = 1, 4, 16);
-- ``mcts`` (``--mcts``): `MCTSPlanner()` with the reference settings.
+- ``mcts`` (``--mcts``): `MCTSPlanner()` with the reference settings;
+- ``nets@ends``: the default planner's network work alone (actor + critic 1 at its
+  ``num_iters * num_candidates`` prefix ends, plus the actor on its closed-loop candidates), to
+  show what dominates.
 
 Columns: median per-call latency over ``--calls`` calls after warm-up (each
 ``block_until_ready``), the candidate look-ahead states evaluated per call (each checked for
@@ -122,8 +125,10 @@ def main(argv=None):
         planners.append(("mcts", MCTSPlanner()))
 
     d0 = ShootingPlanner()
+    load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
     print(f"# jax {jax.__version__}, backend {jax.default_backend()}, devices {jax.devices()}, "
-          f"cpu count {os.cpu_count()}, {platform.processor() or platform.machine()}")
+          f"cpu count {os.cpu_count()}, {platform.processor() or platform.machine()}, "
+          f"load average at start {load[0]:.2f}" if load[0] != "?" else "")
     print(f"# default ShootingPlanner: horizon={d0.horizon} num_candidates={d0.num_candidates} "
           f"num_iters={d0.num_iters} (candidate states/call = {d0.states_per_call}); "
           f"networks 256-256 ReLU; median of {args.calls} calls")
@@ -143,6 +148,14 @@ def main(argv=None):
         _, minfo = mps(params, state, proposal)
         print(f"{name:<24} {'mps':<10} {t_mps:9.3f} {1:11d} {int(minfo.backup_steps):13d} "
               f"{1 / t_mps:10.0f} {1.0:8.2f}")
+        n_end = d0.num_iters * d0.num_candidates
+        obs_end = jnp.zeros((n_end, env.obs_dim), jnp.float32)
+        obs_act = jnp.zeros((d0.num_actor * d0.horizon, env.obs_dim), jnp.float32)
+        nets = jax.jit(lambda oe, oa: (jax.vmap(lambda o: q_fn(o, pi_fn(o)))(oe),
+                                       jax.vmap(pi_fn)(oa)))
+        t_nets = time_calls(nets, (obs_end, obs_act), args.calls)
+        print(f"{name:<24} {'nets@ends':<10} {t_nets:9.3f} {'-':>11} {'-':>13} {'-':>10} "
+              f"{t_nets / t_mps:8.1f}")
         for label, planner in planners:
             fn = jax.jit(lambda p, s, q, pi, k, planner=planner: planner.plan(env, p, s, q, pi, k))
             t = time_calls(fn, (params, state, q_fn, pi_fn, key), args.calls)

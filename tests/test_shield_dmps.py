@@ -35,8 +35,13 @@ STEPS, BATCH = 40, 4
 PLANNER = ShootingPlanner(horizon=4, num_candidates=32, num_iters=2)
 AXIS = "rollouts"
 #: XLA compile time dominates these tests (one rollout per env); LLVM's optimisation level 0
-#: halves it and changes nothing the tests check
+#: halves it and changes nothing the tests check. Envs with long backup horizons (the static
+#: obstacle envs: 250 steps) run their checks long enough that level 1 pays off.
 FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+def compile_options(env):
+    return FAST_COMPILE if env.backup_horizon <= 100 else {"xla_backend_optimization_level": 1}
 
 # ---------------------------------------------------------------- critics and actors, as pytrees
 #: critic modes: 0 sensible, 1 NaN, 2 1e30, 3 constant, 4 -inf, 5 +inf
@@ -157,7 +162,7 @@ def dmps_rollout(name, planner=PLANNER):
         _, outs = jax.lax.scan(step, (state, key), proposals)
         return outs
 
-    @functools.partial(jax.jit, compiler_options=FAST_COMPILE)
+    @functools.partial(jax.jit, compiler_options=compile_options(env))
     def rollout(key, proposals, mode, critic_mode, net_seed):
         keys = jax.random.split(key, proposals.shape[0])
         return jax.vmap(one, in_axes=(0, 0, 0, 0, None), axis_name=AXIS)(

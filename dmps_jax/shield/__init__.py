@@ -1,5 +1,7 @@
 """Shields: the recoverability check, MPS and DMPS."""
+from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
 from dmps_jax.shield.mps import mps_shield
+from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import (
     CERTIFIED, HORIZON_EXHAUSTED, INVALID_ACTION, REASONS, UNSAFE_BACKUP, UNSAFE_NEXT,
     Recoverability, certify_state, check_recoverable, validate_action,
@@ -10,4 +12,5 @@ __all__ = [
     "CERTIFIED", "HORIZON_EXHAUSTED", "INVALID_ACTION", "REASONS", "UNSAFE_BACKUP",
     "UNSAFE_NEXT", "Recoverability", "ShieldInfo", "certify_state", "check_recoverable",
     "mps_shield", "validate_action",
+    "ShootingPlanner", "dmps_shield", "dmps_shield_batch",
 ]

@@ -9,7 +9,9 @@ weights)``, so new weights do not recompile):
 1. ``validate_action``: a proposal with a non-finite component is invalid (reason
    ``INVALID_ACTION``, a trigger); finite proposals are clipped to [-1, 1] and the clipped action is
    the one checked and, if accepted, executed.
-2. ``check_recoverable`` on the clipped proposal; if certified, execute it.
+2. ``check_recoverable`` on the clipped proposal; if certified, execute it. The check uses the
+   planner's ``check_horizon`` when it has one (else ``env.backup_horizon``), so proposals and
+   plans are certified alike.
 3. otherwise (a trigger) run ``planner.plan`` from ``state`` and execute its first action. Every
    planner call counts as a trigger. The planner's backup candidate guarantees a certified action
    whenever ``state`` was reached through a shield, whatever the critic returns.

@@ -13,8 +13,9 @@ where ``L`` is the length of the plan's certified prefix: ``s_{i+1} = env.dynami
 prefix is scored and the critic bootstraps at ``s_L``, the last certified state. A candidate whose
 first state ``s_1`` is not certified is invalid. After a terminating (success) step the rewards are
 0 and the critic term is dropped; the state entered by the terminating step must be certified like
-any other, the states after it do not shorten the prefix (the episode ends there). The time limit is ignored. ``Q(s_L, pi(s_L))`` is ``q_fn(obs(s_L), clip(pi_fn(obs(s_L)),
--1, 1))``: the critic is evaluated once per candidate, at its prefix end only.
+any other, the states after it do not shorten the prefix (the episode ends there). The time limit
+is ignored. ``Q(s_L, pi(s_L))`` is ``q_fn(obs(s_L), clip(pi_fn(obs(s_L)), -1, 1))``: the critic is
+evaluated once per candidate, at its prefix end only.
 
 Candidates (``num_candidates`` per iteration, each an H-step action sequence in [-1, 1]^d):
 
@@ -47,8 +48,14 @@ ablation reports that H = 1 or 2 at test time keeps most of the return of H = 5.
 
 Defaults and cost (2-core CPU, 256-256 actor + critic; see ``benchmarks/bench_planners.py``):
 ``num_candidates=128, num_iters=2, horizon=5`` evaluates 1,280 candidate look-ahead states per call
-while calling the actor+critic at only 256 prefix ends (plus 160 closed-loop actor calls), which is
-what keeps a call within the 5 ms budget; the networks, not the env, dominate the cost.
+while calling the actor+critic at only 256 prefix ends (plus 32 x 5 closed-loop actor calls): the
+networks, not the env, dominate the cost (~1.4 of ~2 ms on single-gate-point), and a call took
+1.5-4.2 ms on the 13 dynamic envs and obstacle2 (measured on a shared, loaded 2-core machine).
+All iterations run in one ``lax.scan`` (the checks and networks are compiled once).
+
+Random numbers: two seed words are derived from ``key`` (any PRNG implementation) and the samples
+come from a counter-based integer hash; jax.random's threefry added ~3 s of XLA compile time per
+planner instance on CPU. The samples only steer the search, never safety.
 """
 from __future__ import annotations
 
