@@ -116,8 +116,10 @@ class SafeEnv:
 
         The reference's stable sets allow a small speed, so a "stable" state right at a hazard
         border can drift into the hazard on the next backup step. Requiring the backup successor
-        to be safe and reference-stable too removes that: the successor has (numerically) zero
-        speed, so it is a fixed point of the backup and stays where it is, safe. Mount-car is the
+        to be safe and reference-stable too removes that: the backup brakes the successor to zero
+        speed, so it is a fixed point of the backup and stays where it is, safe. (Exact zero in
+        float32 needs care: the dynamic envs brake with an exactly representable action, the
+        static point tasks snap speeds below ``StaticParams.rest_snap`` to zero.) Mount-car is the
         exception: its stable set (v >= 0) is not invariant, but the backup keeps the car safe and
         brings it back into the stable set within the backup horizon (tested)."""
         nxt = self.dynamics(state, self.backup_action(state, params), params)

@@ -22,7 +22,9 @@ class PlanInfo:
 
     ``plan`` (H, d): the chosen action sequence (entries past ``plan_len`` are padding: backup).
     ``plan_len``: length of its certified prefix (>= 1 when the first action is certified).
-    ``score``: the objective of the chosen plan, sum_{i<L} gamma^i r_i + gamma^L Q(s_L, pi(s_L)).
+    ``score``: the chosen plan's value: for the shooting planner its objective
+    sum_{i<L} gamma^i r_i + gamma^L Q(s_L, pi(s_L)); for MCTS the tree's value estimate of the
+    returned path (the reference bootstraps with the critic at sampled actions).
     ``num_certified``: candidates whose first action was certified.
     ``num_candidates``: candidate look-ahead states evaluated (each checked for recoverability).
     ``first_certified``: whether the returned first action is certified (False only if even the
