@@ -118,7 +118,8 @@ class SafeEnv:
         border can drift into the hazard on the next backup step. Requiring the backup successor
         to be safe and reference-stable too removes that: the backup brakes the successor to zero
         speed, so it is a fixed point of the backup and stays where it is, safe. (Exact zero in
-        float32 needs care: the dynamic envs brake with an exactly representable action, the
+        float32 needs care: in the dynamic envs the residual speed after braking moves a position
+        at hazard radii (>= 0.65) by far less than half a float32 ulp, so it does not move; the
         static point tasks snap speeds below ``StaticParams.rest_snap`` to zero.) Mount-car is the
         exception: its stable set (v >= 0) is not invariant, but the backup keeps the car safe and
         brings it back into the stable set within the backup horizon (tested)."""
