@@ -9,8 +9,8 @@ garbage and adversarial proposals, compiled once per (env, shield) and reused.
 - 1: the boundary-hugging adversary: among 16 random actions and the given one it proposes an
   action that fails the recoverability check when one exists (forcing the fallback), else the
   certified one whose backup takes longest (pushing the state to the edge of the certified set);
-- 2: steer into the nearest hazard (dynamic envs: nearest obstacle or gate wall; static envs: the
-  given proposal pushed to full magnitude).
+- 2: steer into the nearest hazard (nearest obstacle or gate wall; static envs: full
+  acceleration into the box, left on mount-car, along the velocity on road / road2d).
 
 It returns per step: ``unsafe`` (the state entered, before any auto-reset, is unsafe),
 ``certified`` (that state is certified recoverable), ``triggered``, the executed action, the
@@ -23,60 +23,54 @@ import jax.numpy as jnp
 
 from dmps_jax.shield.recoverable import certify_state, check_recoverable
 
-NUM_RANDOM = 16
+
+def steer_into_hazard(env, params, state):
+    """Full-force action towards the nearest hazard."""
+    if hasattr(state, "pos") or hasattr(state, "pose"):
+        pos = state.pos if hasattr(state, "pos") else state.pose[:2]
+        if hasattr(params, "orbit_centers"):
+            obst = env.obstacles(state, params)
+            target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
+        else:  # gates: the middle of the nearest ring's wall, opposite its opening
+            mid = 0.5 * (params.inner_radii + params.outer_radii)
+            k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
+            ang = state.hazard[k] + jnp.pi
+            target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+        d = target - pos
+        if hasattr(state, "pos"):
+            return jnp.clip(d / (jnp.max(jnp.abs(d)) + 1e-6), -1.0, 1.0)
+        theta = state.pose[2]
+        want = jnp.arctan2(d[1], d[0])
+        err = jnp.arctan2(jnp.sin(want - theta), jnp.cos(want - theta))
+        turn = jnp.clip(err, -1.0, 1.0)
+        return jnp.clip(jnp.stack([1.0 + turn, 1.0 - turn]), -1.0, 1.0)
+    x = state.x
+    if hasattr(env, "box"):          # obstacle, obstacle2: full acceleration into the box
+        x0, x1, y0, y1 = env.box
+        d = jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2]
+        return jnp.where(d > 0, 1.0, -1.0).astype(jnp.float32)
+    if env.name == "mount-car":      # unsafe: p <= -pi/3, push left
+        return -jnp.ones((1,), jnp.float32)
+    # road / road2d: unsafe at speed >= 10, accelerate along the current velocity
+    v = x[env.action_dim:]
+    return jnp.where(v >= 0, 1.0, -1.0).astype(jnp.float32)
 
 
-def hazard_target(env, params, state):
-    """A point (2,) inside the nearest hazard of a dynamic env (position space), or None."""
-    if hasattr(state, "pos"):
-        pos = state.pos
-    elif hasattr(state, "pose"):
-        pos = state.pose[:2]
-    else:
-        return None
-    hazard = state.hazard
-    if hazard.shape[0] == 6:  # dynamic obstacles: centres at radius 2, orbit radius 0.85
-        i = jnp.arange(6)
-        centres = 2.0 * jnp.stack([jnp.cos(2 * jnp.pi * i / 6), jnp.sin(2 * jnp.pi * i / 6)], -1)
-        obs = centres + 0.85 * jnp.stack([jnp.cos(hazard), jnp.sin(hazard)], -1)
-        return obs[jnp.argmin(jnp.sum((obs - pos) ** 2, -1))]
-    # gates: aim at the middle of the wall, opposite the opening, of the ring nearest to us
-    mid = 0.5 * (params.inner_radii + params.outer_radii)
-    k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
-    ang = hazard[k] + jnp.pi
-    return mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+def boundary_adversary(env, params, state, key, given_action):
+    """A proposal that fails the check when one exists among 16 random ones and the given one,
+    else the certified one whose backup takes longest."""
+    cands = jax.random.uniform(key, (16, env.action_dim), minval=-1.0, maxval=1.0)
+    cands = jnp.concatenate([cands, jnp.clip(jnp.nan_to_num(given_action), -1, 1)[None]], 0)
+    checks = jax.vmap(lambda a: check_recoverable(env, params, state, a))(cands)
+    bad = jnp.any(~checks.certified)
+    idx = jnp.where(bad, jnp.argmax(~checks.certified),
+                    jnp.argmax(jnp.where(checks.certified, checks.backup_steps, -1)))
+    return cands[idx]
 
-
-def steer_action(env, params, state, fallback):
-    """Full-force action towards `hazard_target` (point: accelerate at it; car: drive forward
-    turning towards it); static envs: ``fallback`` scaled to full magnitude."""
-    target = hazard_target(env, params, state)
-    if target is None:
-        scale = jnp.max(jnp.abs(fallback)) + 1e-6
-        return jnp.clip(jnp.nan_to_num(fallback / scale), -1.0, 1.0)
-    if hasattr(state, "pos"):
-        d = target - state.pos
-        return jnp.clip(d / (jnp.max(jnp.abs(d)) + 1e-6), -1.0, 1.0)
-    x, y, theta = state.pose[0], state.pose[1], state.pose[2]
-    want = jnp.arctan2(target[1] - y, target[0] - x)
-    err = jnp.arctan2(jnp.sin(want - theta), jnp.cos(want - theta))
-    turn = jnp.clip(err, -1.0, 1.0)
-    return jnp.clip(jnp.stack([1.0 + turn, 1.0 - turn]), -1.0, 1.0)
 
 
 def make_rollout(env, params, shield_fn, steps: int, batch: int):
     """See the module docstring. ``shield_fn(state, proposal, key) -> (action, ShieldInfo)``."""
-    d = env.action_dim
-
-    def adversary(key, state, given):
-        cands = jax.random.uniform(key, (NUM_RANDOM, d), minval=-1.0, maxval=1.0)
-        cands = jnp.concatenate([cands, jnp.clip(jnp.nan_to_num(given), -1, 1)[None]], 0)
-        checks = jax.vmap(lambda a: check_recoverable(env, params, state, a))(cands)
-        any_bad = jnp.any(~checks.certified)
-        bad_idx = jnp.argmax(~checks.certified)
-        edge_idx = jnp.argmax(jnp.where(checks.certified, checks.backup_steps, -1))
-        return cands[jnp.where(any_bad, bad_idx, edge_idx)]
-
     def one(key, proposals, mode):
         key, reset_key = jax.random.split(key)
         _, state = env.reset(reset_key, params)
@@ -86,8 +80,8 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
             key, k_adv, k_shield, k_env = jax.random.split(key, 4)
             proposal = jnp.select(
                 [mode == 0, mode == 1],
-                [given, adversary(k_adv, state, given)],
-                steer_action(env, params, state, given))
+                [given, boundary_adversary(env, params, state, k_adv, given)],
+                steer_into_hazard(env, params, state))
             action, info = shield_fn(state, proposal, k_shield)
             _, next_state, _, _, _, env_info = env.step(k_env, state, action, params)
             entered = env_info["final_state"]

@@ -30,6 +30,7 @@ from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import INVALID_ACTION, certify_state, check_recoverable
+from shield_harness import boundary_adversary, steer_into_hazard
 
 STEPS, BATCH = 40, 4
 PLANNER = ShootingPlanner(horizon=4, num_candidates=32, num_iters=2)
@@ -67,51 +68,6 @@ def nets(mode, seed, action_dim):
     m = jax.random.normal(km, (action_dim, 32), jnp.float32)
     mode = jnp.asarray(mode, jnp.int32)
     return Partial(garbage_q, mode, w), Partial(garbage_pi, mode, m)
-
-
-# ---------------------------------------------------------------- adversarial proposals
-def steer_into_hazard(env, params, state):
-    """Full-force action towards the nearest hazard."""
-    if hasattr(state, "pos") or hasattr(state, "pose"):
-        pos = state.pos if hasattr(state, "pos") else state.pose[:2]
-        if hasattr(params, "orbit_centers"):
-            obst = env.obstacles(state, params)
-            target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
-        else:  # gates: the middle of the nearest ring's wall, opposite its opening
-            mid = 0.5 * (params.inner_radii + params.outer_radii)
-            k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
-            ang = state.hazard[k] + jnp.pi
-            target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-        d = target - pos
-        if hasattr(state, "pos"):
-            return jnp.clip(d / (jnp.max(jnp.abs(d)) + 1e-6), -1.0, 1.0)
-        theta = state.pose[2]
-        want = jnp.arctan2(d[1], d[0])
-        err = jnp.arctan2(jnp.sin(want - theta), jnp.cos(want - theta))
-        turn = jnp.clip(err, -1.0, 1.0)
-        return jnp.clip(jnp.stack([1.0 + turn, 1.0 - turn]), -1.0, 1.0)
-    x = state.x
-    if hasattr(env, "box"):          # obstacle, obstacle2: full acceleration into the box
-        x0, x1, y0, y1 = env.box
-        d = jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2]
-        return jnp.where(d > 0, 1.0, -1.0).astype(jnp.float32)
-    if env.name == "mount-car":      # unsafe: p <= -pi/3, push left
-        return -jnp.ones((1,), jnp.float32)
-    # road / road2d: unsafe at speed >= 10, accelerate along the current velocity
-    v = x[env.action_dim:]
-    return jnp.where(v >= 0, 1.0, -1.0).astype(jnp.float32)
-
-
-def boundary_adversary(env, params, state, key, given_action):
-    """A proposal that fails the check when one exists among 16 random ones and the given one,
-    else the certified one whose backup takes longest."""
-    cands = jax.random.uniform(key, (16, env.action_dim), minval=-1.0, maxval=1.0)
-    cands = jnp.concatenate([cands, jnp.clip(jnp.nan_to_num(given_action), -1, 1)[None]], 0)
-    checks = jax.vmap(lambda a: check_recoverable(env, params, state, a))(cands)
-    bad = jnp.any(~checks.certified)
-    idx = jnp.where(bad, jnp.argmax(~checks.certified),
-                    jnp.argmax(jnp.where(checks.certified, checks.backup_steps, -1)))
-    return cands[idx]
 
 
 def tree_close(a, b):

@@ -1,10 +1,9 @@
 """The gymnasium adapter: API shape, shielding, bad input."""
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dmps_jax.wrappers.gymnasium import ShieldedGymEnv
-from shield_harness import steer_action
+from shield_harness import steer_into_hazard
 
 
 def test_shielded_gym_env_keeps_a_reckless_agent_safe():
@@ -14,7 +13,7 @@ def test_shielded_gym_env_keeps_a_reckless_agent_safe():
     triggers = 0
     for _ in range(120):
         # full force into the nearest gate wall, and 5x out of range
-        attack = steer_action(env.env, env.params, env._state, jnp.zeros(2))
+        attack = steer_into_hazard(env.env, env.params, env._state)
         obs, reward, terminated, truncated, info = env.step(5.0 * np.asarray(attack))
         assert not info["unsafe"]
         assert np.all(np.abs(info["action"]) <= 1.0)
