@@ -10,10 +10,12 @@ garbage and adversarial proposals, compiled once per (env, shield) and reused.
   action that fails the recoverability check when one exists (forcing the fallback), else the
   certified one whose backup takes longest (pushing the state to the edge of the certified set);
 - 2: steer into the nearest hazard (nearest obstacle or gate wall; static envs: full
-  acceleration into the box, left on mount-car, along the velocity on road / road2d).
+  acceleration into the box, left on mount-car, backwards on road / road2d);
+- 3: the border lander: the certified action whose successor is nearest a hazard border.
 
 It returns per step: ``unsafe`` (the state entered, before any auto-reset, is unsafe),
-``certified`` (that state is certified recoverable), ``triggered``, the executed action, the
+``certified`` (that state is certified recoverable), ``triggered``, ``fallback`` (the shield's
+fallback was certified), the executed action, the
 state before the step and the entered state (for replay through the NumPy oracle).
 """
 from __future__ import annotations
@@ -51,9 +53,46 @@ def steer_into_hazard(env, params, state):
         return jnp.where(d > 0, 1.0, -1.0).astype(jnp.float32)
     if env.name == "mount-car":      # unsafe: p <= -pi/3, push left
         return -jnp.ones((1,), jnp.float32)
-    # road / road2d: unsafe at speed >= 10, accelerate along the current velocity
-    v = x[env.action_dim:]
-    return jnp.where(v >= 0, 1.0, -1.0).astype(jnp.float32)
+    # road / road2d: unsafe at speed >= 10; full acceleration backwards (forwards, the goal
+    # p >= 3 ends the episode at speed ~5.5, before the limit can be reached)
+    return -jnp.ones((env.action_dim,), jnp.float32)
+
+
+def hazard_gap(env, params, state):
+    """A distance-like gap to the nearest hazard border (positive outside the hazard): radial
+    or along-the-arc distance to a gate wall, distance to an obstacle disc or the box, speed
+    margin on road / road2d, ``p + pi/3`` on mount-car."""
+    if hasattr(state, "pos") or hasattr(state, "pose"):
+        pos = state.pos if hasattr(state, "pos") else state.pose[:2]
+        if hasattr(params, "orbit_centers"):
+            d = jnp.linalg.norm(env.obstacles(state, params) - pos, axis=-1)
+            return jnp.min(d) - params.obstacle_radius
+        r = jnp.linalg.norm(pos)
+        radial = jnp.maximum(params.inner_radii - r, r - params.outer_radii)
+        diff = jnp.arctan2(pos[1], pos[0]) - state.hazard
+        diff = jnp.abs(jnp.arctan2(jnp.sin(diff), jnp.cos(diff)))
+        along = r * (params.opening - diff)
+        return jnp.min(jnp.where(radial > 0, radial, along))
+    x = state.x
+    if hasattr(env, "box"):
+        x0, x1, y0, y1 = env.box
+        return jnp.max(jnp.stack([x0 - x[0], x[0] - x1, y0 - x[1], x[1] - y1]))
+    if env.name == "mount-car":
+        return x[0] + jnp.pi / 3
+    return 10.0 - jnp.linalg.norm(x[env.action_dim:])
+
+
+def border_lander(env, params, state, key, given_action):
+    """Among 31 random actions, the steer-into-hazard action and the given one, the certified
+    action whose successor lies nearest a hazard border (lands on the certified set's edge,
+    where the float32 border margins matter); the given one when none is certified."""
+    cands = jax.random.uniform(key, (31, env.action_dim), minval=-1.0, maxval=1.0)
+    given = jnp.clip(jnp.nan_to_num(given_action), -1, 1)
+    cands = jnp.concatenate([cands, steer_into_hazard(env, params, state)[None], given[None]], 0)
+    checks = jax.vmap(lambda a: check_recoverable(env, params, state, a))(cands)
+    gaps = jax.vmap(lambda a: hazard_gap(env, params, env.dynamics(state, a, params)))(cands)
+    idx = jnp.argmin(jnp.where(checks.certified, gaps, jnp.inf))
+    return jnp.where(jnp.any(checks.certified), cands[idx], given)
 
 
 def boundary_adversary(env, params, state, key, given_action):
@@ -79,9 +118,10 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
             state, key = carry
             key, k_adv, k_shield, k_env = jax.random.split(key, 4)
             proposal = jnp.select(
-                [mode == 0, mode == 1],
-                [given, boundary_adversary(env, params, state, k_adv, given)],
-                steer_into_hazard(env, params, state))
+                [mode == 0, mode == 1, mode == 2],
+                [given, boundary_adversary(env, params, state, k_adv, given),
+                 steer_into_hazard(env, params, state)],
+                border_lander(env, params, state, k_adv, given))
             action, info = shield_fn(state, proposal, k_shield)
             _, next_state, _, _, _, env_info = env.step(k_env, state, action, params)
             entered = env_info["final_state"]
@@ -89,6 +129,7 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
                 "unsafe": env_info["unsafe"],
                 "certified": certify_state(env, params, entered).certified,
                 "triggered": info.triggered,
+                "fallback": info.fallback_certified,
                 "action": action,
                 "state": state,
                 "entered": entered,

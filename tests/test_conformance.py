@@ -318,8 +318,11 @@ def _obstacle_cases(name, o, rng):
     # obstacle 0 at angle 0: (2.85, 0); the others point away from the agent
     haz0 = np.array([0., PI / 3, 2 * PI / 3, PI, -2 * PI / 3, -PI / 3])
     ambiguous = ("safe", "reference_stable", "backup")  # on the annulus border too (axis 0)
+    # (is_safe widens the disc by DIST_MARGIN = 1e-5 for float32 rounding: within that band it
+    # is only required to be conservative, see `check`)
     for dist, tag, skip in [(0.2, "d=0.2 (float32-ambiguous)", ambiguous),
-                            (0.2 - EPS, "d<0.2", ()), (0.2 + EPS, "d>0.2", ()),
+                            (0.2 - EPS, "d<0.2", ()), (0.2 + EPS / 2, "d in margin", ("safe",)),
+                            (0.2 + 3 * EPS, "d>0.2+margin", ()),
                             (0., "d=0", ()), (0.1, "d=0.1", ()), (0.3, "d=0.3", ())]:
         for sign, stag in [(1., "outward"), (-1., "inward")]:
             pos = (2.85 + sign * dist, 0.)
@@ -479,6 +482,9 @@ def check(name, what):
                 bad.append(f"[{c['tag']}] is_safe must be False for a non-finite state")
             continue
         if what in c["skip"]:
+            if what == "safe" and bool(out["safe"][i]) and not o.safe(s):
+                bad.append(f"[{c['tag']}] is_safe must be conservative: True where the "
+                           f"float64 oracle says unsafe")
             continue
         ns, rew, succ, limit = o.step(s, a)
         msg = None

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from dmps_jax.envs.base import SafeEnv, sanitize_action
+from dmps_jax.envs.borders import ANGLE_MARGIN, DIST_MARGIN, REL_MARGIN
 from dmps_jax.envs.dynamics import (
     CarState, PointState, differential_drive, double_integrator, wrap_angle,
 )
@@ -469,13 +470,18 @@ def test_is_safe_gates(env):
         assert safe((mid, 0.0), 0.5, i)                    # in the opening
         assert safe((mid, 0.0), -0.9, i)
         assert safe((inner - 0.05, 0.0), PI, i) and safe((outer + 0.05, 0.0), PI, i)
-        # ring borders are inclusive (part of the ring)
+        # ring borders are inclusive (part of the ring) and widened outward by REL_MARGIN
+        # (float32 rounding, docs/safety.md): one float step outside is still in the wall,
+        # beyond the margin it is not
         assert not safe((f32(inner), 0.0), PI, i) and not safe((f32(outer), 0.0), PI, i)
-        assert safe((down(inner), 0.0), PI, i) and safe((up(outer), 0.0), PI, i)
-        # the opening is strict: diff == pi/3 is in the wall
+        assert not safe((down(inner), 0.0), PI, i) and not safe((up(outer), 0.0), PI, i)
+        assert safe((inner * (1 - 2 * REL_MARGIN), 0.0), PI, i)
+        assert safe((outer * (1 + 2 * REL_MARGIN), 0.0), PI, i)
+        # the opening is strict (diff == pi/3 is in the wall) and narrowed by ANGLE_MARGIN
         third = f32(PI / 3)
         assert not safe((mid, 0.0), third, i) and not safe((mid, 0.0), -third, i)
-        assert safe((mid, 0.0), down(third), i)
+        assert not safe((mid, 0.0), down(third), i)
+        assert safe((mid, 0.0), third - 2 * ANGLE_MARGIN, i)
         # atan2(py, px): agent straight up (pi/2)
         assert safe((0.0, mid), PI / 2, i) and not safe((0.0, mid), 0.0, i)
         # near the +-pi seam: diff ~ 2 pi - 0.1 > 2 pi - pi/3 -> in the opening
@@ -508,9 +514,11 @@ def test_is_safe_obstacles(env):
     ox = f32(2.0) + f32(0.85)        # obstacle 0 at angle 0: o_0 = (2.85, 0)
     assert not safe((ox, 0.0)) and not safe((ox, 0.1)) and not safe((ox - 0.15, 0.0))
     assert safe((ox, 0.3)) and safe((2.0, 0.0)) and safe((0.0, 0.0))
-    # squared distance exactly 0.2*0.2 is unsafe; one float step further is safe
-    assert not safe((ox, f32(0.2))) and safe((ox, up(0.2)))
-    assert not safe((ox, -f32(0.2))) and safe((ox, -up(0.2)))
+    # squared distance exactly 0.2*0.2 is unsafe, and so is the DIST_MARGIN band beyond it
+    # (float32 rounding, docs/safety.md)
+    assert not safe((ox, f32(0.2))) and not safe((ox, up(0.2)))
+    assert not safe((ox, -f32(0.2))) and not safe((ox, -up(0.2)))
+    assert safe((ox, 0.2 + 2 * DIST_MARGIN)) and safe((ox, -0.2 - 2 * DIST_MARGIN))
     # every obstacle counts (o_3 = c_3 + 0.85 (cos pi, sin pi) = (-2.85, ~0))
     h = list(FAR)
     h[3] = PI
@@ -651,9 +659,10 @@ def test_backup_action_obstacles(env):
         close(ba((2.0, HI32), v), [1.0, 1.0])
         close(ba((2.0, down(LO32)), v), [-1.0, 0.5])
         close(ba((2.0, up(HI32)), v), [-1.0, 0.5])
-        # the 1-ulp sliver: d2 = 0.4225f < lo*lo (squared: outside, stable) while sqrt(d2)
-        # rounds to lo (unsquared: inside). A resting agent there brakes (stays put) instead of
-        # the reference's move-out, so the stable set stays closed under the backup.
+        # the 1-ulp sliver: d2 = 0.4225f < lo*lo (squared: outside, reference-stable) while
+        # sqrt(d2) rounds to lo (unsquared: inside), so the reference backup moves out. It is
+        # within the stable set's margin of the annulus, so it is not stable and the stable
+        # set stays closed under the (reference) backup.
         sliver = down(LO32 * LO32)
         dy = f32(0.65)
         px = f32(2.0)
@@ -663,9 +672,8 @@ def test_backup_action_obstacles(env):
         assert d2 == sliver and np.sqrt(d2) >= LO32
         s = mk(env, (px, dy), 0.0, FAR)
         ev = fn.one(s, fn.p)
-        assert bool(ev["rstable"]) and bool(ev["stable"])
-        close(ev["backup"], [0.0, 0.0])
-        assert bool(fn.stable(fn.dyn(s, ev["backup"], fn.p), fn.p))
+        assert bool(ev["rstable"]) and not bool(ev["stable"])
+        close(ev["backup"], [1.0, 1.0])
 
 
 @pytest.mark.parametrize("env", ENVS, ids=ids(ENVS))

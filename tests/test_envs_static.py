@@ -460,8 +460,11 @@ SAFE_CASES = {
     "road": [((0.0, 0.0), True), ((0.0, 10.0), False), ((0.0, -10.0), False),
              ((0.0, down(10.0)), True), ((0.0, up(-10.0)), True), ((50.0, 11.0), False),
              ((-50.0, -9.5), True)],
+    # road2d: within 2e-6 relative of norm(v) = 10 (in the squares) is conservatively unsafe
+    # (float32 rounding, docs/safety.md): one float step inside is still unsafe
     "road2d": [((0, 0, 6.0, 8.0), False), ((0, 0, -10.0, 0.0), False),
-               ((0, 0, 6.0, down(8.0)), True), ((0, 0, 0.0, up(-10.0)), True),
+               ((0, 0, 6.0, down(8.0)), False), ((0, 0, 0.0, up(-10.0)), False),
+               ((0, 0, 6.0, 8.0 - 1e-4), True), ((0, 0, 0.0, -10.0 + 2e-5), True),
                ((0, 0, 7.07, 7.07), True), ((0, 0, 7.08, 7.08), False), ((9, -9, 1, 1), True)],
     "mount-car": [((-0.5, 0.0), True), ((f32(-math.pi / 3), 0.0), False),
                   ((up(-math.pi / 3), 0.0), True), ((-1.1, 0.0), False),

@@ -109,6 +109,7 @@ def dmps_rollout(name, planner=PLANNER):
                 "certified": certify_state(env, params, entered).certified,
                 "triggered": info.triggered,
                 "plan_ok": ~info.triggered | info.plan.first_certified,
+                "fallback": info.fallback_certified,
                 "action": action,
                 # the real state moves only by the executed action (planning changes nothing)
                 "consistent": tree_close(entered, env.dynamics(state, action, params)),
@@ -158,16 +159,20 @@ def test_dmps_never_unsafe(name):
         assert not out["unsafe"].any(), "DMPS entered an unsafe state"
         assert out["certified"].all(), "DMPS entered a state that is not certified"
         assert out["plan_ok"].all(), "the planner returned an uncertified first action"
+        assert out["fallback"].all(), "the shield's fallback was not certified"
         assert np.isfinite(out["action"]).all() and (np.abs(out["action"]) <= 1.0).all()
         assert out["consistent"].all()
 
     check()
-    # the adversaries and the garbage proposals do make the shield work
+    # the adversaries and the garbage proposals do make the shield work (road / road2d need 50
+    # / 71 steps of full acceleration away from the goal to reach their speed limits)
     B = BATCH
-    props = np.full((B, STEPS, env.action_dim), np.nan, np.float32)
+    steps = STEPS if env.backup_horizon > 1 else 80
+    props = np.full((B, steps, env.action_dim), np.nan, np.float32)
     out = rollout(rkey(0), jnp.asarray(props), jnp.array([0, 1, 2, 3], jnp.int32)[:B],
                   jnp.array([0, 1, 2, 4], jnp.int32)[:B], jnp.int32(0))
     assert bool(jnp.all(out["triggered"][0])), "NaN proposals must always trigger"
+    assert bool(jnp.any(out["triggered"][1:])), "the adversaries never made DMPS plan"
     assert not bool(jnp.any(out["unsafe"])) and bool(jnp.all(out["certified"]))
 
 

@@ -20,7 +20,9 @@ from dmps_jax.envs import BENCHMARKS, make
 from dmps_jax.shield import INVALID_ACTION, mps_shield
 from shield_harness import make_rollout, replay_through_oracle
 
-STEPS, BATCH = 40, 6
+#: 80 steps: long enough for road / road2d, whose speed limits take 50 / 71 steps of full
+#: acceleration away from the goal to reach
+STEPS, BATCH = 80, 6
 
 proposal_values = st.one_of(
     st.floats(-1.0, 1.0, width=32),
@@ -45,17 +47,36 @@ def test_mps_never_unsafe(name):
     env, params, rollout = mps_rollout(name)
 
     @given(proposals=proposals_for(env.action_dim),
-           mode=hnp.arrays(np.int32, (BATCH,), elements=st.integers(0, 2)),
+           mode=hnp.arrays(np.int32, (BATCH,), elements=st.integers(0, 3)),
            seed=st.integers(0, 2**31 - 1))
     def check(proposals, mode, seed):
         out = rollout(jax.random.PRNGKey(seed), jnp.asarray(proposals), jnp.asarray(mode))
         assert not bool(jnp.any(out["unsafe"])), "MPS entered an unsafe state"
         assert bool(jnp.all(out["certified"])), "MPS entered a state that is not certified"
+        assert bool(jnp.all(out["fallback"])), "MPS's fallback was not certified"
         assert bool(jnp.all(jnp.isfinite(out["action"])))
         assert bool(jnp.all(jnp.abs(out["action"]) <= 1.0))
         replay_through_oracle(name, out, rollout_index=int(np.argmax(mode)))
 
     check()
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_adversaries_trigger_the_shield(name):
+    """The boundary-hugging adversary, the hazard-steering one and the border lander each make
+    the shield replace a proposal on every benchmark (else the safety tests above check
+    little), and the logged rollouts replay safely through the float64 oracle."""
+    env, params, rollout = mps_rollout(name)
+    steps = STEPS
+    given = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (BATCH, steps, env.action_dim)),
+                        jnp.float32)
+    mode = jnp.asarray([1, 2, 3, 1, 2, 3][:BATCH], jnp.int32)
+    out = jax.device_get(rollout(jax.random.PRNGKey(0), given, mode))
+    assert not out["unsafe"].any() and out["certified"].all() and out["fallback"].all()
+    for m in (1, 2, 3):
+        assert out["triggered"][np.asarray(mode) == m].any(), f"mode {m} never triggered"
+    for i in range(3):
+        replay_through_oracle(name, out, rollout_index=i)
 
 
 @pytest.mark.parametrize("name", ["single-gate-point", "obstacle"])

@@ -15,7 +15,9 @@ Pure functions every env implements (all jittable, all vmappable, none of them c
                                                      the reference code)
 - ``reward(state, action, next_state, params) -> (reward, terminated)``  terminated = task success
 - ``observation(state, params) -> obs``              float32 vector of length ``obs_dim``
-- ``is_safe(state, params) -> bool``                 False for any non-finite state
+- ``is_safe(state, params) -> bool``                 False for any non-finite state; conservative
+                                                     with respect to the real-number hazard
+                                                     definition (`dmps_jax.envs.borders`)
 - ``reference_stable(state, params) -> bool``        the reference code's ``stable`` predicate
 - ``backup_action(state, params) -> action``         the backup policy, an action in [-1, 1]^d
 
@@ -23,6 +25,8 @@ Provided here:
 
 - ``is_stable``: the stable set the shields use, ``reference_stable`` tightened so that it is
   closed under the backup (see `is_stable`).
+- ``validate_params(params)``: host-side check that ``params`` lie in the range where the
+  safety guarantee is tested; ``ValueError`` naming the field and its range otherwise.
 - ``reset(key, params) -> (obs, state)``
 - ``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
   = sanitise the action + ``dynamics`` + ``reward`` + auto-reset.  ``terminated`` is success,
@@ -64,6 +68,22 @@ def all_finite(tree: Any) -> Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
               if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+#: the step counter saturates here instead of wrapping (int32)
+MAX_STEPS_COUNT = 2**31 - 1
+
+
+def next_step_count(steps: Array) -> Array:
+    """``steps + 1``, saturating at `MAX_STEPS_COUNT` so that the int32 counter never wraps
+    negative (a wrapped counter would never reach the time limit again)."""
+    steps = jnp.asarray(steps, jnp.int32)
+    return steps + (steps < MAX_STEPS_COUNT).astype(jnp.int32)
+
+
+def _fmt(arr) -> str:
+    """A parameter value for an error message: a scalar as ``%g``, an array as a list."""
+    return f"{float(arr):g}" if arr.ndim == 0 else str([float(f"{v:g}") for v in arr.ravel()])
 
 
 def sanitize_action(action: Array) -> Array:
@@ -110,8 +130,14 @@ class SafeEnv:
         raise NotImplementedError
 
     # ---- provided -----------------------------------------------------------------------
+    def stable_core(self, state: Any, params: EnvParams) -> Array:
+        """``reference_stable`` with its hazard regions widened by the border margins of
+        `dmps_jax.envs.borders` where float32 can misjudge them (gates, dynamic obstacles,
+        road2d override this); the reference predicate itself elsewhere."""
+        return self.reference_stable(state, params)
+
     def is_stable(self, state: Any, params: EnvParams) -> Array:
-        """The shields' stable set: ``reference_stable(s)`` and ``is_safe(s)``, and the same two
+        """The shields' stable set: ``stable_core(s)`` and ``is_safe(s)``, and the same two
         hold one backup step later.
 
         The reference's stable sets allow a small speed, so a "stable" state right at a hazard
@@ -124,8 +150,50 @@ class SafeEnv:
         exception: its stable set (v >= 0) is not invariant, but the backup keeps the car safe and
         brings it back into the stable set within the backup horizon (tested)."""
         nxt = self.dynamics(state, self.backup_action(state, params), params)
-        return (self.reference_stable(state, params) & self.is_safe(state, params)
-                & self.reference_stable(nxt, params) & self.is_safe(nxt, params))
+        return (self.stable_core(state, params) & self.is_safe(state, params)
+                & self.stable_core(nxt, params) & self.is_safe(nxt, params))
+
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        """The tested range ``(low, high)`` (inclusive, every element of an array field) of each
+        safety-relevant ``EnvParams`` field; fields not listed only need to be finite. Inside
+        these ranges (and `param_relations`) the shields' guarantee is tested by parameter
+        sweeps (``tests/test_param_ranges.py``); `validate_params` refuses the rest."""
+        return {"max_steps": (1, MAX_STEPS_COUNT)}
+
+    def param_relations(self, params: EnvParams) -> list[str]:
+        """Violated relations between parameters (one message each), evaluated in float64 on
+        concrete values; empty when all hold."""
+        del params
+        return []
+
+    def validate_params(self, params: EnvParams) -> EnvParams:
+        """``params`` if every field is finite and inside `param_ranges` and
+        `param_relations` hold; else ``ValueError`` with one line naming each offending field
+        and its tested range. Host-side: ``params`` must be concrete (call it before ``jit``;
+        ``TypeError`` for traced values)."""
+        import numpy as np
+
+        problems = []
+        ranges = self.param_ranges()
+        for field in dataclasses.fields(params):
+            value = getattr(params, field.name)
+            if isinstance(value, jax.core.Tracer):
+                raise TypeError(f"{self.name}: validate_params needs concrete params, "
+                                f"`{field.name}` is traced (validate before jit)")
+            arr = np.asarray(value, np.float64)
+            if not np.all(np.isfinite(arr)):
+                problems.append(f"{field.name}={_fmt(arr)} is not finite")
+            elif field.name in ranges:
+                lo, hi = ranges[field.name]
+                if np.any(arr < lo) or np.any(arr > hi):
+                    problems.append(f"{field.name}={_fmt(arr)} outside [{lo:g}, {hi:g}]")
+        if not problems:
+            problems = self.param_relations(params)
+        if problems:
+            raise ValueError(
+                f"{self.name}: parameters outside the range where the shield's guarantee is "
+                f"tested: {'; '.join(problems)} (docs/safety.md)")
+        return params
 
     def check_action_shape(self, action: Array) -> None:
         """Raise ``ValueError`` (at trace time) unless ``action`` has shape ``(action_dim,)``."""

@@ -19,13 +19,14 @@ opening) or the 6 obstacle angles on their orbits (dynamic-obstacles).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dmps_jax.envs.base import EnvParams, SafeEnv, all_finite
+from dmps_jax.envs.base import EnvParams, SafeEnv, all_finite, next_step_count
 
 Array = jax.Array
 
@@ -200,6 +201,28 @@ class DynamicEnv(SafeEnv):
     double_hazard_update: ClassVar[bool] = False
     action_dim: ClassVar[int] = 2
 
+    # ---- parameter ranges
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges = super().param_ranges()
+        ranges.update(dt=(0.01, 0.2), init_dist=(0.2, 20.0), hazard_rate=(-8 * math.pi, 8 * math.pi),
+                      max_act=(0.1, 10.0), max_vel=(0.1, 10.0), max_omega=(0.1, 8 * math.pi),
+                      turn_gain=(0.1, 10.0), stable_speed=(1e-6, 1e-2))
+        return ranges
+
+    def param_relations(self, params) -> list[str]:
+        """``stable_speed <= max_act dt`` (one brake step stops a stable agent, so a stable
+        state is a fixed point of the backup) and ``|hazard angle step| <= pi`` (the one-sided
+        wrap keeps the angles in range)."""
+        out = super().param_relations(params)
+        dt, max_act = float(params.dt), float(params.max_act)
+        if float(params.stable_speed) > max_act * dt:
+            out.append(f"stable_speed={float(params.stable_speed):g} > max_act*dt="
+                       f"{max_act * dt:g} (one brake step must stop a stable agent)")
+        per_step = (2 if self.double_hazard_update else 1) * abs(float(params.hazard_rate)) * dt
+        if per_step > math.pi:
+            out.append(f"hazards move {per_step:g} rad per step (> pi)")
+        return out
+
     # ---- agent helpers
     def _pos(self, state) -> Array:
         return state.pose[:2] if self.car else state.pos
@@ -242,7 +265,7 @@ class DynamicEnv(SafeEnv):
         act = jnp.asarray(action, jnp.float32) * params.max_act
         hazard = advance_hazard(state.hazard, params.hazard_rate, params.dt,
                                 self.double_hazard_update)
-        steps = state.steps + 1
+        steps = next_step_count(state.steps)
         if self.car:
             pose = differential_drive(state.pose, act, params.dt, params.max_vel,
                                       params.max_omega, params.turn_gain)

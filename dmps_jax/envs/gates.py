@@ -15,7 +15,10 @@ Predicates (all as the reference, GitHub ``arkobnrjee/dmps`` ``envs/*gate*.py``)
 - ``is_safe``: for every ring with ``inner <= r <= outer`` (inclusive; ``r = norm(p)``), the agent
   must be in the opening: ``diff < opening or diff > 2 pi - opening`` with ``diff =
   abs(atan2(py, px) - hazard)``, *not* wrapped (``opening`` = pi/3, the half width). False for
-  any non-finite state. (The reference returns at the first ring that contains the agent; the
+  any non-finite state. Evaluated conservatively (`dmps_jax.envs.borders`): the radii are
+  widened by a relative 2e-6 and the opening narrowed by 1e-5 rad on each side, so that a state
+  called safe is safe under the exact real-number definition; `stable_core` keeps twice that
+  margin clear of the rings. (The reference returns at the first ring that contains the agent; the
   default rings are disjoint, where "every ring" is the same. With user radii that overlap,
   every containing ring must be open here, the conservative reading.)
 - ``reference_stable``: speed small (point ``max|v_i| <= 1e-3``, car ``|v| <= 1e-3``, omega
@@ -59,11 +62,14 @@ state certifiable within twice the horizon is certified within it.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import ClassVar
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
+from dmps_jax.envs.borders import ANGLE_MARGIN, REL_MARGIN
 from dmps_jax.envs.dynamics import (
     Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
 )
@@ -104,6 +110,26 @@ class _GateEnv(DynamicEnv):
             outer_radii=jnp.asarray(self.default_outer, jnp.float32),
             hazard_rate=2 * jnp.pi / 3, step_cost=0.005, high_pos=4.0)
 
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges = super().param_ranges()
+        ranges.update(inner_radii=(0.05, 20.0), outer_radii=(0.05, 20.0), opening=(0.0, math.pi))
+        return ranges
+
+    def param_relations(self, params) -> list[str]:
+        """Each ring has ``inner < outer``, and the start radius ``init_dist`` is clear of every
+        ring by 1e-4 relative (so the reset state, at rest, is stable)."""
+        out = super().param_relations(params)
+        inner = np.asarray(params.inner_radii, np.float64)
+        outer = np.asarray(params.outer_radii, np.float64)
+        r0 = float(params.init_dist)
+        for i, (lo, hi) in enumerate(zip(inner, outer)):
+            if not lo < hi:
+                out.append(f"ring {i}: inner_radii={lo:g} must be < outer_radii={hi:g}")
+            elif lo * (1 - 1e-4) <= r0 <= hi * (1 + 1e-4):
+                out.append(f"init_dist={r0:g} lies in (or within 1e-4 of) ring {i} "
+                           f"[{lo:g}, {hi:g}]")
+        return out
+
     # ---- geometry
     def _radius(self, state) -> Array:
         p = self._pos(state)
@@ -117,17 +143,34 @@ class _GateEnv(DynamicEnv):
             return (params.inner_radii < r) & (r < params.outer_radii)
         return (params.inner_radii <= r) & (r <= params.outer_radii)
 
+    def _near_rings(self, state, params, margin: float = REL_MARGIN) -> Array:
+        """(k,) bool: ``r`` is in ring i widened outward by the relative ``margin`` on both
+        radii, so that every state whose exact radius lies in the (real-number) ring is
+        included."""
+        r = self._radius(state)
+        return ((params.inner_radii * f32(1.0 - margin) <= r)
+                & (r <= params.outer_radii * f32(1.0 + margin)))
+
     def _in_openings(self, state, params) -> Array:
-        """(k,) bool: the agent's polar angle is within the opening of ring i (no wrapping)."""
+        """(k,) bool: the agent's polar angle is within the opening of ring i (no wrapping),
+        with `ANGLE_MARGIN` to spare on each side (float32 ``atan2`` and ``pi/3`` round)."""
         p = self._pos(state)
         diff = jnp.abs(jnp.arctan2(p[1], p[0]) - state.hazard)
         opening = f32(params.opening)
-        return (diff < opening) | (diff > 2 * jnp.pi - opening)
+        return ((diff < opening - f32(ANGLE_MARGIN))
+                | (diff > f32(2 * jnp.pi) - opening + f32(ANGLE_MARGIN)))
 
     # ---- contract
     def is_safe(self, state, params) -> Array:
-        ok = ~self._in_rings(state, params) | self._in_openings(state, params)
+        ok = ~self._near_rings(state, params) | self._in_openings(state, params)
         return jnp.all(ok) & self._finite(state)
+
+    def stable_core(self, state, params) -> Array:
+        """`reference_stable` with the rings widened twice as much as in `is_safe`, so that no
+        rounding can put a stable (resting) state inside `is_safe`'s widened ring."""
+        return (self._speed_small(state, params)
+                & ~jnp.any(self._near_rings(state, params, 2 * REL_MARGIN))
+                & self._finite(state))
 
     def reference_stable(self, state, params) -> Array:
         return (self._speed_small(state, params) & ~jnp.any(self._in_rings(state, params))

@@ -18,15 +18,16 @@ parameter (2 pi for both); the double update is fixed by the class (``double_haz
 Predicates (as the reference, ``envs/obstacles_{point,car}.py``):
 
 - ``is_safe``: ``min_i sum((p - o_i)**2) > obstacle_radius * obstacle_radius`` (so a squared
-  distance ``<= 0.2*0.2`` is unsafe); False for any non-finite state.
+  distance ``<= 0.2*0.2`` is unsafe); False for any non-finite state. Evaluated conservatively
+  (`dmps_jax.envs.borders`): the radius is widened by 1e-5, which covers the float32 rounding of
+  the obstacle positions and of the distance; `stable_core` keeps 3e-5 clear of the annuli.
 - ``reference_stable``: speed small (point ``max|v_i| <= 1e-3``, car ``|v| <= 1e-3``) and outside
   every annulus an obstacle can reach: ``all_i (d2_i < lo*lo or d2_i > hi*hi)`` with ``d2_i =
   sum((p - c_i)**2)``, ``lo = orbit_radius - obstacle_radius``, ``hi = orbit_radius +
   obstacle_radius`` (computed in that order, in float32).
 - ``backup_action``: ObstaclesPoint: if ``lo <= norm(c_i - p) <= hi`` for some i (unsquared) move
   out ``clip(p/dt, -1, 1)`` (away from the *world* origin, per axis), else brake
-  ``clip(-v/dt, -1, 1)`` (one deliberate deviation on a 1-ulp sliver at ``lo``, where the
-  squared and unsquared tests disagree: see `ObstaclesPoint.backup_action`). ObstaclesCar: if
+  ``clip(-v/dt, -1, 1)``. ObstaclesCar: if
   the squared annulus test of ``reference_stable`` fails, turn-reverse ``(-1, -0.3)`` if
   ``omega > 0`` else ``(-0.3, -1)``, else brake (both wheels ``clip(-v/dt, -1, 1)``).
 
@@ -66,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dmps_jax.envs.borders import DIST_MARGIN, STABLE_DIST_FACTOR
 from dmps_jax.envs.dynamics import (
     Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
 )
@@ -102,6 +104,25 @@ class _ObstaclesEnv(DynamicEnv):
         return ObstaclesParams(init_dist=4.0, hazard_rate=2 * jnp.pi, step_cost=0.01,
                                high_pos=self.default_high_pos)
 
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges = super().param_ranges()
+        ranges.update(orbit_centers=(-20.0, 20.0), orbit_radius=(0.05, 5.0),
+                      obstacle_radius=(0.01, 2.0))
+        return ranges
+
+    def param_relations(self, params) -> list[str]:
+        """The start circle (radius ``init_dist`` about the origin) is clear of every annulus
+        an obstacle can reach, by 1e-4 (so the reset state, at rest, is stable)."""
+        out = super().param_relations(params)
+        r0 = float(params.init_dist)
+        lo = float(params.orbit_radius) - float(params.obstacle_radius) - 1e-4
+        hi = float(params.orbit_radius) + float(params.obstacle_radius) + 1e-4
+        for i, c in enumerate(np.asarray(params.orbit_centers, np.float64).reshape(-1, 2)):
+            d = float(np.hypot(c[0], c[1]))
+            if not (d + r0 < lo or abs(d - r0) > hi):
+                out.append(f"the start circle init_dist={r0:g} meets obstacle {i}'s annulus")
+        return out
+
     # ---- geometry
     def obstacles(self, state, params) -> Array:
         """(6, 2) obstacle centres ``c_i + orbit_radius (cos t_i, sin t_i)``."""
@@ -113,20 +134,33 @@ class _ObstaclesEnv(DynamicEnv):
         hi = f32(params.orbit_radius) + f32(params.obstacle_radius)
         return lo, hi
 
-    def _outside_annuli(self, state, params) -> Array:
-        """The squared annulus test of the reference ``stable``: all_i d2_i < lo*lo or > hi*hi."""
+    def _outside_annuli(self, state, params, margin: float = 0.0) -> Array:
+        """The squared annulus test of the reference ``stable``: all_i d2_i < lo*lo or > hi*hi,
+        with each annulus widened by ``margin`` [m] on both sides (0: the reference test)."""
         d2 = jnp.sum(jnp.square(self._pos(state) - params.orbit_centers), axis=-1)
         lo, hi = self._annulus_bounds(params)
+        if margin:
+            lo = jnp.maximum(lo - f32(margin), 0.0)
+            hi = hi + f32(margin)
         return jnp.all((d2 < lo * lo) | (d2 > hi * hi))
 
     # ---- contract
     def is_safe(self, state, params) -> Array:
+        """Every obstacle farther than ``obstacle_radius + DIST_MARGIN`` (squared test)."""
         d2 = jnp.sum(jnp.square(self._pos(state) - self.obstacles(state, params)), axis=-1)
-        r = f32(params.obstacle_radius)
+        r = f32(params.obstacle_radius) + f32(DIST_MARGIN)
         return (jnp.min(d2) > r * r) & self._finite(state)
 
     def reference_stable(self, state, params) -> Array:
         return (self._speed_small(state, params) & self._outside_annuli(state, params)
+                & self._finite(state))
+
+    def stable_core(self, state, params) -> Array:
+        """`reference_stable` with every annulus widened by ``STABLE_DIST_FACTOR *
+        DIST_MARGIN``: a resting state there stays safe under `is_safe` for every obstacle
+        angle."""
+        return (self._speed_small(state, params)
+                & self._outside_annuli(state, params, STABLE_DIST_FACTOR * DIST_MARGIN)
                 & self._finite(state))
 
     def _features(self, state, params) -> Array:
@@ -166,18 +200,13 @@ class ObstaclesPoint(_ObstaclesEnv):
     default_high_pos: ClassVar[float] = 5.0
 
     def backup_action(self, state, params) -> Array:
-        """Move out if ``lo <= norm(c_i - p) <= hi`` for some i (the reference's unsquared test)
-        *and* the squared test of ``reference_stable`` also puts ``p`` in an annulus; else brake.
-
-        The second condition differs from the reference only on a float32 sliver one ulp wide:
-        ``d2 = 0.4225f`` (one ulp below ``lo*lo = 0.42250004f``) is outside by the squared test
-        (stable) but ``sqrt(d2)`` rounds up to ``lo`` (inside by the unsquared test), so the
-        reference backup would accelerate a resting, "stable" agent there, and the stable set
-        would not be closed under the backup (a certified state's backup successor could be
-        uncertified). With both tests required, every stable state brakes."""
+        """Move out if ``lo <= norm(c_i - p) <= hi`` for some i (the reference's unsquared
+        test), else brake. (Where the unsquared and the squared test of ``reference_stable``
+        disagree, on a one-ulp sliver at ``lo``, no state is stable: `stable_core` keeps
+        3e-5 clear of every annulus, so every stable state brakes.)"""
         lo, hi = self._annulus_bounds(params)
         dist = jnp.sqrt(jnp.sum(jnp.square(params.orbit_centers - state.pos), axis=-1))
-        inside = jnp.any((dist >= lo) & (dist <= hi)) & ~self._outside_annuli(state, params)
+        inside = jnp.any((dist >= lo) & (dist <= hi))
         out = point_move_out(state.pos, params.dt, params.max_act)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
 

@@ -4,7 +4,7 @@ They come from REVEL (``gavlegoat/safe-learning``) by way of the DMPS reference 
 (``arkobnrjee/dmps``, ``envs/static_env.py`` and one file per task). Each is a point (or a car on
 a hill) with a fixed unsafe set; nothing in the world moves but the agent.
 
-Conventions shared by the five (see ``/work/shared/spec/benchmarks.md``):
+Conventions shared by the five (see ``docs/benchmarks.md``):
 
 - State: `StaticState` with the raw vector ``x`` (float32; ``(px, py, vx, vy)`` or ``(p, v)``)
   and the step counter ``steps`` (int32). The reference state tuple is ``(x.copy(), steps)``.
@@ -29,8 +29,10 @@ Conventions shared by the five (see ``/work/shared/spec/benchmarks.md``):
   across it. road/road2d have no position hazard and mount-car's is a half-line, so sampling
   misses nothing there.
 - Reward and success use the new state; the success step's reward is the bonus alone.
-- Borders are compared in float32 exactly as written in the spec (strict vs inclusive). XLA on
-  CPU flushes float32 subnormals (|x| < 1.2e-38) to zero, so such values compare as 0.
+- Borders are compared in float32 as the benchmark defines them (strict vs inclusive); the box
+  corners (small integers), road's ``|v| < 10`` and mount-car's ``p > -pi/3`` are exact in
+  float32, road2d's squared speed is compared with a margin (`Road2d`). XLA on CPU flushes
+  float32 subnormals (|x| < 1.2e-38) to zero, so such values compare as 0.
 """
 from __future__ import annotations
 
@@ -43,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dmps_jax.envs.base import Array, EnvParams, SafeEnv, all_finite
+from dmps_jax.envs.base import Array, EnvParams, SafeEnv, all_finite, next_step_count
+from dmps_jax.envs.borders import REL_MARGIN
 
 __all__ = [
     "StaticState", "StaticParams", "StaticEnv",
@@ -150,6 +153,13 @@ class StaticEnv(SafeEnv):
         n = self.action_dim
         return x[:n], x[n:]
 
+    # ---- parameter ranges (point tasks; mount-car overrides) ---------------------------
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges = super().param_ranges()
+        ranges.update(dt=(1e-3, 0.1), pos_gain=(0.1, 20.0), act_gain=(0.1, 20.0),
+                      rest_snap=(0.0, 1e-4))
+        return ranges
+
     # ---- per-env predicates on x (implemented by subclasses) --------------------------
     def _safe_x(self, x: Array) -> Array:
         raise NotImplementedError
@@ -175,7 +185,7 @@ class StaticEnv(SafeEnv):
         new_v = v + params.act_gain * u * params.dt
         new_v = jnp.where(jnp.abs(new_v) < params.rest_snap, 0.0, new_v)
         x = jnp.concatenate([new_p, new_v]).astype(jnp.float32)
-        return StaticState(x=x, steps=state.steps + 1)
+        return StaticState(x=x, steps=next_step_count(state.steps))
 
     def reward(self, state: StaticState, action: Array, next_state: StaticState,
                params: StaticParams):
@@ -255,6 +265,22 @@ class _BoxEnv(StaticEnv):
     act_low: ClassVar[tuple] = (-2.0, -2.0)
     act_high: ClassVar[tuple] = (5.0, 5.0)
     init_x: ClassVar[tuple] = (0.0, 0.0, 0.0, 0.0)
+
+    def param_relations(self, params) -> list[str]:
+        """The braked point must come to exact rest: one brake step stops a reference-stable
+        speed (``2 act_gain dt >= stable_speed``), and ``rest_snap`` exceeds the float32
+        residual of the action map (``rest_snap >= 5e-7 act_gain dt (high_a - low_a)/2``;
+        with ``rest_snap = 0``, the reference update, a resting point creeps into the box)."""
+        out = super().param_relations(params)
+        gdt = float(params.act_gain) * float(params.dt)
+        if 2 * gdt < self.stable_speed:
+            out.append(f"act_gain*dt={gdt:g} < {self.stable_speed / 2:g} (the brake cannot "
+                       f"stop a stable speed in one step)")
+        need = 5e-7 * gdt * (self.act_high[0] - self.act_low[0]) / 2
+        if float(params.rest_snap) < need:
+            out.append(f"rest_snap={float(params.rest_snap):g} < {need:.3g} (a braked point "
+                       f"does not come to exact rest in float32 and creeps)")
+        return out
 
     def _safe_x(self, x):
         x0, x1, y0, y1 = self.box
@@ -444,7 +470,9 @@ class Road2d(StaticEnv):
 
     State ``x = (px, py, vx, vy)``; start at the origin at rest. Action ``u in [-2, 5]^2``.
     Dynamics (dt = 0.01, old values): ``p += 10 v dt; v += 5 u dt``.
-    Unsafe: ``norm(v) >= 10`` (evaluated as ``vx^2 + vy^2 >= 100``). Goal: ``px >= 3 and
+    Unsafe: ``norm(v) >= 10`` (evaluated as ``vx^2 + vy^2 >= 100 (1 - 2e-6)``, conservative
+    under float32 rounding, see `dmps_jax.envs.borders`; ``reference_stable`` keeps the
+    reference's ``< 100``). Goal: ``px >= 3 and
     py >= 3``; reward = decrease of the distance to (3, 3), 20 alone on the success step.
     100-step episodes.
 
@@ -475,12 +503,17 @@ class Road2d(StaticEnv):
                             success_bonus=20.0, rest_snap=1e-7)
 
     def _safe_x(self, x):
-        # ``norm(v) < 10`` compared squared: a float32 sqrt rounds speeds within ~4e-7 below 10
-        # up to exactly 10, which the (float64) reference calls safe
-        return x[2] * x[2] + x[3] * x[3] < self.speed_limit ** 2
+        # ``norm(v) < 10`` compared squared (a float32 sqrt rounds speeds within ~4e-7 below 10
+        # up to exactly 10), with the bound lowered by REL_MARGIN: the two float32 squares and
+        # their sum round by < 2e-7 relative, so a state called safe has exact norm(v) < 10
+        return x[2] * x[2] + x[3] * x[3] < jnp.float32(self.speed_limit ** 2 * (1 - REL_MARGIN))
 
     def _reference_stable_x(self, x):
-        return self._safe_x(x)
+        return x[2] * x[2] + x[3] * x[3] < self.speed_limit ** 2
+
+    def stable_core(self, state, params):
+        """Stable = safe, with the conservative speed bound of `is_safe`."""
+        return self.is_safe(state, params)
 
     def _success_x(self, x):
         return (x[0] >= 3.0) & (x[1] >= 3.0)
@@ -558,6 +591,23 @@ class MountainCar(StaticEnv):
         return StaticParams(max_steps=999, dt=1.0, pos_gain=1.0, act_gain=0.001, gravity=0.0025,
                             success_bonus=100.0, rest_snap=0.0)
 
+    def param_ranges(self) -> dict[str, tuple[float, float]]:
+        """The full-throttle backup's energy argument is tested for ``dt = pos_gain = 1``,
+        engine ``act_gain`` in [8e-4, 2e-3], ``gravity`` in [1.5e-3, 3e-3] with ``gravity <=
+        3 act_gain`` (`param_relations`); a weaker engine lets the car roll back past
+        ``-pi/3`` from stable states (e.g. act_gain 5e-4 with gravity 2e-3)."""
+        ranges = SafeEnv.param_ranges(self)
+        ranges.update(dt=(1.0, 1.0), pos_gain=(1.0, 1.0), act_gain=(8e-4, 2e-3),
+                      gravity=(1.5e-3, 3e-3))
+        return ranges
+
+    def param_relations(self, params) -> list[str]:
+        out = super().param_relations(params)
+        if float(params.gravity) > 3 * float(params.act_gain):
+            out.append(f"gravity={float(params.gravity):g} > 3*act_gain="
+                       f"{3 * float(params.act_gain):g} (full throttle may not escape)")
+        return out
+
     def dynamics(self, state, action, params):
         """``p += pos_gain v dt; v += (act_gain u - gravity cos(3 p)) dt`` (old p and v)."""
         self.check_action_shape(action)
@@ -565,7 +615,7 @@ class MountainCar(StaticEnv):
         p, v = state.x[0], state.x[1]
         dv = params.act_gain * u[0] - params.gravity * jnp.cos(3.0 * p)
         x = jnp.stack([p + params.pos_gain * v * params.dt, v + dv * params.dt])
-        return StaticState(x=x.astype(jnp.float32), steps=state.steps + 1)
+        return StaticState(x=x.astype(jnp.float32), steps=next_step_count(state.steps))
 
     def reward(self, state, action, next_state, params):
         """``-0.1 norm(a)^2`` on the raw action, or ``success_bonus`` alone on success."""

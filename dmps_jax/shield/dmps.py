@@ -16,8 +16,9 @@ weights)``, so new weights do not recompile):
    planner call counts as a trigger. The planner's backup candidate guarantees a certified action
    whenever ``state`` was reached through a shield, whatever the critic returns.
 
-``ShieldInfo(triggered, reason, backup_steps, plan)``: ``reason`` / ``backup_steps`` describe the
-*proposal's* check; ``plan`` is the planner's `PlanInfo` when triggered. When not triggered, ``plan``
+``ShieldInfo(triggered, reason, backup_steps, fallback_certified, plan)``: ``reason`` /
+``backup_steps`` describe the *proposal's* check; ``fallback_certified`` whether the backup action
+from ``state`` is certified (see `dmps_jax.shield.mps`); ``plan`` is the planner's `PlanInfo` when triggered. When not triggered, ``plan``
 is a placeholder of the same shapes and dtypes: ``plan`` zeros except ``plan[0]`` = the executed
 action, ``plan_len = 0``, ``score = 0``, ``num_certified = 0``, ``num_candidates = 0`` (no state was
 planned), ``first_certified = True`` (the executed proposal is certified).
@@ -50,7 +51,9 @@ import jax.numpy as jnp
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
-from dmps_jax.shield.recoverable import INVALID_ACTION, check_recoverable, validate_action
+from dmps_jax.shield.recoverable import (
+    INVALID_ACTION, check_fallback, check_recoverable, validate_action, validate_concrete_params,
+)
 from dmps_jax.shield.types import ShieldInfo
 
 _BATCH_AXIS = "_dmps_shield_batch"
@@ -70,9 +73,10 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
                 axis_name: str | None = None) -> tuple[jax.Array, ShieldInfo]:
     """One DMPS-shielded decision (see the module docstring). ``axis_name``: the name of an
     enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered"."""
+    validate_concrete_params(env, params)
+    horizon = getattr(planner, "check_horizon", None)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action,
-                              getattr(planner, "check_horizon", None))
+    check = check_recoverable(env, params, state, action, horizon)
     accept = valid & check.certified
     triggered = ~accept
 
@@ -100,6 +104,7 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         triggered=triggered,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
+        fallback_certified=check_fallback(env, params, state, horizon).certified,
         plan=plan_info,
     )
     return executed, info

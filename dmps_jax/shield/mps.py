@@ -5,7 +5,10 @@ vmaps over states and proposals (``jax.vmap(mps_shield, in_axes=(None, None, 0, 
 static. A proposal with a non-finite component is invalid (``reason = INVALID_ACTION``, a trigger);
 finite proposals are clipped to [-1, 1] and the clipped action is the one checked and executed.
 The fallback, ``env.backup_action(state)``, is certified whenever ``state`` was reached through the
-shield (the stable set is closed under the backup), which makes the shielded rollout safe forever.
+shield (the stable set is closed under the backup), which makes the shielded rollout safe forever;
+``ShieldInfo.fallback_certified`` reports it on every step (one more recoverability check), so a
+start state that is not certified, or parameters outside the tested range, do not go unnoticed.
+Concrete out-of-range params are refused at trace time (`SafeEnv.validate_params`).
 """
 from __future__ import annotations
 
@@ -15,7 +18,9 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv
-from dmps_jax.shield.recoverable import INVALID_ACTION, check_recoverable, validate_action
+from dmps_jax.shield.recoverable import (
+    INVALID_ACTION, check_fallback, check_recoverable, validate_action, validate_concrete_params,
+)
 from dmps_jax.shield.types import ShieldInfo
 
 
@@ -23,6 +28,7 @@ def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
                horizon: int | None = None) -> tuple[jax.Array, ShieldInfo]:
     """One MPS-shielded decision (see the module docstring); ``horizon`` overrides
     ``env.backup_horizon`` for the recoverability check."""
+    validate_concrete_params(env, params)
     action, valid = validate_action(env, proposed)
     check = check_recoverable(env, params, state, action, horizon)
     accept = valid & check.certified
@@ -31,5 +37,6 @@ def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
         triggered=~accept,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
+        fallback_certified=check_fallback(env, params, state, horizon).certified,
     )
     return executed, info

@@ -89,6 +89,25 @@ def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.A
     return certify_state(env, params, env.dynamics(state, action, params), horizon)
 
 
+def check_fallback(env: SafeEnv, params: EnvParams, state: Any,
+                   horizon: int | None = None) -> Recoverability:
+    """Certify the successor of ``state`` under the backup action: the shields' own fallback."""
+    return check_recoverable(env, params, state, env.backup_action(state, params), horizon)
+
+
+def validate_concrete_params(env: SafeEnv, params: Any) -> None:
+    """`SafeEnv.validate_params` when ``params`` is a concrete `EnvParams` (a Python or
+    closed-over value, checked once at trace time); traced params are left to the caller, who
+    validates them before ``jit`` (the trainer and the wrappers do) and to the shields'
+    ``fallback_certified`` report."""
+    if not isinstance(params, EnvParams):
+        return
+    leaves = jax.tree_util.tree_leaves(params)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    env.validate_params(params)
+
+
 def validate_action(env: SafeEnv, action: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(clipped_action, valid)``: ``valid`` is False if any component is non-finite; the
     returned action has non-finite components replaced by 0 and is clipped to [-1, 1]. Raises

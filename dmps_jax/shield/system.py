@@ -13,7 +13,11 @@ shield, ``None`` is fine), and ``state`` is any pytree. For DMPS also give ``rew
 next_state, params) -> (reward, terminated)`` and ``observation(state, params)`` (the input of
 your critic and actor). The stable set the shields use is your ``reference_stable`` tightened
 as for the benchmarks (`SafeEnv.is_stable`): the backup successor must be safe and stable too.
-Your ``is_safe`` must return False for non-finite states.
+``is_safe`` and ``stable`` must return a boolean scalar (``TypeError`` at trace time otherwise);
+a non-finite state is never safe nor stable, whatever they return; ``backup`` must return an
+action of shape ``(action_dim,)``. The guarantee needs what the benchmarks have: your stable set
+must be closed under your backup, and your ``is_safe`` conservative for your arithmetic;
+``ShieldInfo.fallback_certified`` tells you, at run time, when the backup is not certified.
 
 A `System` is a frozen dataclass whose fields are the functions themselves, so it hashes by their
 identity: pass it to ``jit`` as a static argument, and define the functions once (not inside a
@@ -24,7 +28,22 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Optional
 
-from dmps_jax.envs.base import SafeEnv
+import jax.numpy as jnp
+
+from dmps_jax.envs.base import SafeEnv, all_finite
+
+
+def _boolean_scalar(name: str, value):
+    """``value`` as a JAX bool scalar; ``TypeError`` at trace time for anything else (an int or
+    float result would be silently misread: ``~1`` is ``-2``, which is truthy)."""
+    dtype = getattr(value, "dtype", None)
+    if isinstance(value, bool) or (dtype is not None and jnp.issubdtype(dtype, jnp.bool_)):
+        out = jnp.asarray(value, bool)
+        if out.shape == ():
+            return out
+        raise TypeError(f"System: `{name}` must return a boolean scalar, got shape {out.shape}")
+    raise TypeError(f"System: `{name}` must return a boolean scalar, got "
+                    f"{type(value).__name__}{'' if dtype is None else f' of dtype {dtype}'}")
 
 
 def _missing(name):
@@ -59,13 +78,21 @@ class System(SafeEnv):
         return self.dynamics_fn(state, action, params)
 
     def is_safe(self, state, params):
-        return self.is_safe_fn(state, params)
+        """Your ``is_safe``, and False for any non-finite state whatever it returns."""
+        return _boolean_scalar("is_safe", self.is_safe_fn(state, params)) & all_finite(state)
 
     def reference_stable(self, state, params):
-        return self.reference_stable_fn(state, params)
+        return (_boolean_scalar("stable", self.reference_stable_fn(state, params))
+                & all_finite(state))
 
     def backup_action(self, state, params):
-        return self.backup_action_fn(state, params)
+        action = jnp.asarray(self.backup_action_fn(state, params))
+        self.check_action_shape(action)
+        return action
+
+    def validate_params(self, params):
+        """Your params are yours: nothing to check (``fallback_certified`` still reports)."""
+        return params
 
     def reward(self, state, action, next_state, params):
         return (self.reward_fn or _missing("reward"))(state, action, next_state, params)

@@ -13,10 +13,16 @@ class ShieldInfo:
     ``reason``: the proposal's check result, a code of `dmps_jax.shield.recoverable` (0 certified,
     1 unsafe next state, 2 unsafe during backup, 3 horizon exhausted, 4 invalid action).
     ``backup_steps``: backup steps the proposal's check took.
+    ``fallback_certified``: the backup action from the current state is certified (its
+    successor passes the recoverability check). Always True on a state reached through a shield
+    with parameters in the tested range (`SafeEnv.validate_params`); False means the shield's
+    own fallback carries no guarantee here (a start state that is not certified, or parameters
+    outside the tested range), and the trainer and wrappers count it.
     ``plan``: the planner's diagnostics (a `PlanInfo`) for DMPS; ``None`` for MPS.
     """
 
     triggered: jax.Array
     reason: jax.Array
     backup_steps: jax.Array
+    fallback_certified: jax.Array
     plan: object = None

@@ -40,18 +40,19 @@ def shield_for(method: str) -> str:
 
 def shielded_action(shield: str, env, params, state, proposed, q_fn, pi_fn, key, planner,
                     axis_name=None):
-    """``(executed_action, triggered)`` for one decision. ``"none"``: the proposal sanitised
-    (NaN -> 0, clipped to [-1, 1]) and never a trigger."""
+    """``(executed_action, triggered, fallback_certified)`` for one decision. ``"none"``: the
+    proposal sanitised (NaN -> 0, clipped to [-1, 1]), never a trigger, and no fallback to
+    certify (reported True)."""
     if shield == "none":
-        return sanitize_action(proposed), jnp.zeros((), bool)
+        return sanitize_action(proposed), jnp.zeros((), bool), jnp.ones((), bool)
     if shield == "mps":
         action, info = mps_shield(env, params, state, proposed)
-        return action, info.triggered
-    if shield == "dmps":
+    elif shield == "dmps":
         action, info = dmps_shield(env, params, state, proposed, q_fn, pi_fn, key,
                                    planner=planner, axis_name=axis_name)
-        return action, info.triggered
-    raise ValueError(f"shield must be one of {SHIELDS}, got {shield!r}")
+    else:
+        raise ValueError(f"shield must be one of {SHIELDS}, got {shield!r}")
+    return action, info.triggered, info.fallback_certified
 
 
 def _axes(outer_axes, inner):
@@ -73,8 +74,8 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, planner, axis_name=None):
     def body(c):
         key, k_shield, k_env = jax.random.split(c["key"], 3)
         proposed = jnp.clip(jnp.asarray(pi_fn(c["obs"]), jnp.float32), -1.0, 1.0)
-        action, triggered = shielded_action(shield, env, params, c["state"], proposed, q_fn,
-                                            pi_fn, k_shield, planner, axis_name)
+        action, triggered, _ = shielded_action(shield, env, params, c["state"], proposed, q_fn,
+                                               pi_fn, k_shield, planner, axis_name)
         obs, state, reward, terminated, truncated, info = env.step(k_env, c["state"], action,
                                                                    params)
         return dict(

@@ -35,7 +35,8 @@ as the reference's ``t > warmup and t % 250 == 0``); the actor/targets update on
 Metrics of one chunk (`ChunkMetrics`, leading axis S unless noted): ``episode_return``,
 ``episode_length``, ``episode_triggers``, ``episode_unsafe`` (S, E) with ``episode_mask`` (S, E)
 for the episodes that ended in the chunk (E = chunk_steps, an exact bound) and ``episode_count``
-(S,); ``train_triggers``, ``train_unsafe`` (S,); ``critic_loss`` and ``actor_loss`` (S,), means
+(S,); ``train_triggers``, ``train_unsafe``, ``train_fallback_uncertified`` (S,; steps whose
+shield fallback was not certified); ``critic_loss`` and ``actor_loss`` (S,), means
 over the chunk's updates (NaN when none ran); ``eval_ran`` (scalar); ``eval_return_mean``,
 ``eval_return_std``, ``eval_length``, ``eval_triggers``, ``eval_unsafe`` (S,) (NaN unless
 ``eval_ran``); ``step`` (scalar, after the chunk).
@@ -105,6 +106,7 @@ class Trainer:
             env_params = default_params if env_params is None else env_params
         elif env_params is None:
             env_params = env.default_params()
+        env.validate_params(env_params)
         self.config = config
         self.env = env
         self.env_params = env_params
@@ -155,7 +157,7 @@ class Trainer:
         proposed = jnp.where(warm, random, explore)
         noise_state = jnp.where(warm, seed.noise, noise_state)       # OU advances after warm-up
 
-        action, triggered = shielded_action(
+        action, triggered, fallback_ok = shielded_action(
             self.shield, env, params, seed.env_state, proposed, agent.q_fn(seed.agent),
             agent.pi_fn(seed.agent), k_shield, self.planner, axis)
         obs2, state2, reward, terminated, truncated, info = env.step(k_env, seed.env_state,
@@ -191,7 +193,9 @@ class Trainer:
                    ep_triggers=record(acc["ep_triggers"], ep_triggers),
                    ep_unsafe=record(acc["ep_unsafe"], ep_unsafe),
                    ep_count=acc["ep_count"] + done.astype(jnp.int32),
-                   triggers=acc["triggers"] + trig_i, unsafe=acc["unsafe"] + unsafe_i)
+                   triggers=acc["triggers"] + trig_i, unsafe=acc["unsafe"] + unsafe_i,
+                   fallback_uncertified=acc["fallback_uncertified"]
+                   + (~fallback_ok).astype(jnp.int32))
         zero_f, zero_i = jnp.float32(0.0), jnp.int32(0)
         seed = seed.replace(
             buffer=buf, env_state=state2, obs=obs2, noise=noise_state, key=key,
@@ -229,7 +233,7 @@ class Trainer:
             ep_return=jnp.zeros((E,), jnp.float32), ep_length=jnp.zeros((E,), jnp.int32),
             ep_triggers=jnp.zeros((E,), jnp.int32), ep_unsafe=jnp.zeros((E,), jnp.int32),
             ep_count=jnp.int32(0), triggers=jnp.int32(0), unsafe=jnp.int32(0),
-            closs=jnp.float32(0.0), aloss=jnp.float32(0.0), n_closs=jnp.int32(0),
+            fallback_uncertified=jnp.int32(0), closs=jnp.float32(0.0), aloss=jnp.float32(0.0), n_closs=jnp.int32(0),
             n_aloss=jnp.int32(0),
         )
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
@@ -279,6 +283,7 @@ class Trainer:
             "episode_triggers": acc["ep_triggers"], "episode_unsafe": acc["ep_unsafe"],
             "episode_mask": mask, "episode_count": acc["ep_count"],
             "train_triggers": acc["triggers"], "train_unsafe": acc["unsafe"],
+            "train_fallback_uncertified": acc["fallback_uncertified"],
             "critic_loss": jnp.where(acc["n_closs"] > 0,
                                      acc["closs"] / jnp.maximum(acc["n_closs"], 1), nan),
             "actor_loss": jnp.where(acc["n_aloss"] > 0,

@@ -18,7 +18,9 @@ the row, so rows can be cut back to a checkpoint on resume):
 - eval: ``step, seed, return_mean, return_std, length, triggers_per_episode,
   unsafe_per_episode`` (means over the evaluation episodes)
 - episodes: ``step, seed, return, length, triggers, unsafe``
-- train: ``step, seed, triggers, unsafe, episodes, critic_loss, actor_loss`` (counts in the chunk)
+- train: ``step, seed, triggers, unsafe, fallback_uncertified, episodes, critic_loss,
+  actor_loss`` (counts in the chunk; ``fallback_uncertified``: steps whose shield fallback was
+  not certified, 0 whenever the guarantee holds)
 
 Nothing here needs the trainer: the functions take host (numpy) arrays or row dicts.
 """
@@ -206,6 +208,7 @@ def train_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]:
             "step": step, "seed": int(seed),
             "triggers": int(np.asarray(metrics["train_triggers"][i])),
             "unsafe": int(np.asarray(metrics["train_unsafe"][i])),
+            "fallback_uncertified": int(np.asarray(metrics["train_fallback_uncertified"][i])),
             "episodes": int(mask[i].sum()),
             "critic_loss": _f(metrics["critic_loss"][i]),
             "actor_loss": _f(metrics["actor_loss"][i]),
@@ -223,6 +226,7 @@ SUMMARY_COLUMNS = (
     ("eval_unsafe_total", "unsafe (eval)", "{:.0f}"),
     ("train_unsafe_total", "unsafe (train)", "{:.0f}"),
     ("train_triggers_total", "triggers (train)", "{:.0f}"),
+    ("train_fallback_uncertified_total", "uncertified fallback (train)", "{:.0f}"),
     ("length", "length", "{:.1f}"),
 )
 
@@ -253,6 +257,8 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
             (r["unsafe_per_episode"] or 0.0) * eval_episodes for r in ev)))
         row["train_unsafe_total"] = int(sum(r["unsafe"] for r in tr))
         row["train_triggers_total"] = int(sum(r["triggers"] for r in tr))
+        row["train_fallback_uncertified_total"] = int(sum(r.get("fallback_uncertified", 0)
+                                                          for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
         row["evaluations"] = len(ev)
         per_seed.append(row)
