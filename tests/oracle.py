@@ -1,8 +1,8 @@
 """Independent float64 NumPy oracle of the 13 DMPS benchmarks.
 
-Written from ``shared/spec/benchmarks.md`` and the authors' reference code (GitHub
-``arkobnrjee/dmps``, ``envs/*.py``) only, never from ``dmps_jax/envs``, so that a bug in the JAX
-envs cannot hide behind a shared helper. Each method is a literal transcription of the
+Written from the benchmark definitions (``docs/benchmarks.md``) and the authors' reference code
+(GitHub ``arkobnrjee/dmps``, ``envs/*.py``) only, never from ``dmps_jax/envs``, so that a bug in
+the JAX envs cannot hide behind a shared helper. Each method is a literal transcription of the
 reference, in the reference's order of operations, in float64, with no action clipping.
 
 States are dicts of float64 NumPy arrays with the JAX states' field names:

@@ -1,6 +1,6 @@
 """The 8 dynamic benchmarks (gates x {point, car}, dynamic-obstacles x {point, car}).
 
-Expected values are computed here by hand from ``shared/spec/benchmarks.md`` (the SPEC table and
+Expected values are computed here by hand from ``docs/benchmarks.md`` (the SPEC table and
 the literal formulas in each test), not from the implementation. Every jitted function is
 compiled once per env (`_fns`) and reused across tests.
 """

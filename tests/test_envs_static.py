@@ -1,6 +1,6 @@
 """Tests of the five static benchmarks (dmps_jax/envs/static.py).
 
-Hand-computed values use the spec table (/work/shared/spec/benchmarks.md) with literal constants,
+Hand-computed values use the benchmark tables (docs/benchmarks.md) with literal constants,
 not the env's params, so that a wrong default would show. Every env function is jitted once per env
 (`J`) and reused.
 """

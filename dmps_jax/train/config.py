@@ -6,7 +6,7 @@ name through the registry (canonical id or alias; unknown names raise the regist
 validates everything, raising ``ValueError`` naming the field, before anything is compiled.
 
 Profiles
-- ``paper``: the reference implementation's settings (``shared/spec/benchmarks.md``): training
+- ``paper``: the reference implementation's settings (``docs/benchmarks.md``): training
   steps, evaluation period, TD3 unsafe penalty and exploration noise per benchmark; warm-up
   25,000 steps of uniform random actions, 250 updates every 250 steps, batch 256, buffer 1e6,
   MLPs 256-256, Adam 3e-4, gamma 0.99, tau 0.005, policy delay 2, target noise 0.2 clipped at 0.5,

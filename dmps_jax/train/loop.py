@@ -1,6 +1,6 @@
 """The trainer: ``make_train(config) -> Trainer``, a whole run as scans.
 
-Shapes (see ``docs/trainer_contract.md`` and ``shared/spec/layout.md``):
+Shapes (see ``docs/trainer_contract.md`` and ``docs/algorithm.md``):
 
 - `TrainState` = ``step`` (global env step, an *unbatched* int32 scalar that drives the whole
   schedule) + ``seeds`` (`SeedState`, leading axis S: agent, replay buffer, env state, obs, OU
