@@ -5,8 +5,9 @@ reference code runs its check).
 
     python benchmarks/bench_recoverable.py [--batch 1024] [--repeats 30] [--envs a,b,...]
 
-Prints a markdown table: microseconds per call, checks per second and the speed-up of the batched
-check over the Python loop (per check). Candidates are uniform random actions from states reached
+Prints a markdown table: microseconds per call, checks per second, the speed-up of the batched
+check over the Python loop (per check), and the cost of one batched MPS decision (the proposal's
+check plus the fallback's, which `ShieldInfo.fallback_certified` reports) against the check alone. Candidates are uniform random actions from states reached
 by a short random MPS-shielded rollout, so the checks do real backup roll-outs.
 """
 from __future__ import annotations
@@ -80,6 +81,10 @@ def bench_env(name, batch, repeats, key):
     jax.block_until_ready(res)
     t_single = median_time(lambda: single(s0, actions[0]), repeats)
     t_batch = median_time(lambda: batched(states, actions), repeats)
+    # one MPS decision = the proposal's check + the fallback's check (ShieldInfo.fallback_certified)
+    shield = jax.jit(jax.vmap(lambda s, a: mps_shield(env, params, s, a)))
+    jax.block_until_ready(shield(states, actions))
+    t_shield = median_time(lambda: shield(states, actions), repeats)
 
     oracle = ORACLES[name]
     n_loop = min(batch, 64)
@@ -97,6 +102,8 @@ def bench_env(name, batch, repeats, key):
         "single_us": t_single * 1e6,
         "batch_us": t_batch * 1e6,
         "batch_per_check_us": t_batch * 1e6 / batch,
+        "shield_per_decision_us": t_shield * 1e6 / batch,
+        "shield_vs_check": t_shield / t_batch,
         "loop_per_check_us": t_loop * 1e6,
         "speedup_batch_vs_loop": t_loop / (t_batch / batch),
         "speedup_single_vs_loop": t_loop / t_single,
@@ -115,15 +122,16 @@ def main(argv=None):
           f"{platform.processor() or platform.machine()}, batch {args.batch}")
     print("| env | horizon | certified | mean backup steps | 1 check (us) | "
           f"{args.batch} checks (us) | per check, batched (us) | per check, Python loop (us) | "
-          "batched vs loop | single vs loop |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "batched vs loop | single vs loop | MPS decision, batched (us) | decision / check |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     key = jax.random.PRNGKey(args.seed)
     for name in args.envs.split(","):
         r = bench_env(name.strip(), args.batch, args.repeats, key)
         print(f"| {r['env']} | {r['horizon']} | {r['certified']:.2f} | "
               f"{r['mean_backup_steps']:.1f} | {r['single_us']:.0f} | {r['batch_us']:.0f} | "
               f"{r['batch_per_check_us']:.2f} | {r['loop_per_check_us']:.0f} | "
-              f"{r['speedup_batch_vs_loop']:.0f}x | {r['speedup_single_vs_loop']:.1f}x |",
+              f"{r['speedup_batch_vs_loop']:.0f}x | {r['speedup_single_vs_loop']:.1f}x | "
+              f"{r['shield_per_decision_us']:.2f} | {r['shield_vs_check']:.2f}x |",
               flush=True)
 
 

@@ -54,7 +54,8 @@ BAD = [
     ("road", dict(dt=float("nan")), r"dt=nan is not finite"),
     ("road2d", dict(act_gain=-5.0), r"act_gain=-5 outside"),
     ("single-gate-point", dict(init_dist=1.05), r"init_dist=1.05 lies in .* ring 0"),
-    ("double-gates-car", dict(stable_speed=0.5), r"stable_speed=0.5 > max_act\*dt"),
+    ("double-gates-car", dict(dt=0.01, max_act=0.5, stable_speed=0.008),
+     r"stable_speed=0.008 > max_act\*dt=0.005"),
     ("double-gates+-point", dict(opening=4.0), r"opening=4 outside \[0, 3.14159\]"),
     ("dynamic-obstacles-point", dict(init_dist=2.5), r"start circle .* meets obstacle"),
     ("dynamic-obstacles-car", dict(hazard_rate=20.0), r"hazards move 4 rad per step"),
@@ -85,10 +86,10 @@ def test_refused_before_compiling():
     _, state = env.reset(jax.random.PRNGKey(0), params)
     with pytest.raises(ValueError, match="rest_snap"):
         jax.jit(lambda s, a: mps_shield(env, bad, s, a))(state, jnp.zeros(2))
-    from dmps_jax.train.config import TrainConfig
+    from dmps_jax.train.config import make_config
     from dmps_jax.train.loop import make_train
     with pytest.raises(ValueError, match="rest_snap"):
-        make_train(TrainConfig.quick("obstacle"), env=env, env_params=bad)
+        make_train(make_config("obstacle", "mps", "quick"), env=env, env_params=bad)
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(env.validate_params)(params)
 
@@ -236,9 +237,10 @@ def test_mount_car_backup_over_the_tested_box(act_gain, gravity):
 
 
 def test_mount_car_outside_the_box_fails_and_the_shield_reports_it():
-    """A weaker engine (refused by validate_params): stable states roll back past -pi/3 under
-    full throttle. Traced past the check, the MPS shield still reports the uncertified fallback
-    before any unsafe state is entered."""
+    """Outside the box (refused by validate_params) full throttle does not save the car: stable
+    states roll back past -pi/3 (a weaker engine), and from the certified reset state the MPS
+    rollout is lost (the review's settings: act_gain 3e-4, or gravity 0.01). Traced past the
+    check, the shield reports its uncertified fallback before the first unsafe state."""
     env, params = make("mount-car")
     weak = params.replace(act_gain=5e-4, gravity=2e-3)
     with pytest.raises(ValueError):
@@ -246,22 +248,25 @@ def test_mount_car_outside_the_box_fails_and_the_shield_reports_it():
     stable0, safe, _ = _mount_car_backup(weak, _mount_car_states(5e-4, 2e-3))
     assert not safe[stable0].all()
 
-    def rollout(p):
+    def rollout(p, push):
         _, state = env.reset(jax.random.PRNGKey(0), p)
 
         def step(s, _):
-            a, info = mps_shield(env, p, s, -jnp.ones(1))       # push left, always
+            a, info = mps_shield(env, p, s, jnp.full((1,), push))
             n = env.dynamics(s, a, p)
             return n, (env.is_safe(n, p), info.fallback_certified)
         _, (safe, fallback) = jax.lax.scan(step, state, None, length=3000)
         return safe, fallback
 
-    safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(weak))
-    assert not fallback.all(), "the uncertified fallback went unreported"
-    first_bad = int(np.argmin(fallback))
-    if not safe.all():
-        assert first_bad <= int(np.argmin(safe))
-    safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(params))
+    jrollout = jax.jit(rollout)
+    for bad, push in ((params.replace(act_gain=3e-4), 0.0),
+                      (params.replace(gravity=1e-2), -1.0)):
+        with pytest.raises(ValueError):
+            env.validate_params(bad)
+        safe, fallback = (np.asarray(a) for a in jrollout(bad, push))
+        assert not safe.all(), "outside the box the backup should fail: revisit the ranges"
+        assert not fallback.all() and int(np.argmin(fallback)) < int(np.argmin(safe))
+    safe, fallback = (np.asarray(a) for a in jrollout(params, -1.0))
     assert safe.all() and fallback.all()
 
 
