@@ -352,10 +352,22 @@ def resolve(argv: Sequence[str] | None = None):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code: 0 done (completed or ``--stop-at-step``),
+    1 the run cannot go on (its folder is locked by another writer, no intact checkpoint, a
+    failed save, a damaged metrics history: one line on stderr), 128 + N after signal N
+    (SIGTERM 143, SIGINT 130: the run saved a checkpoint and says how to resume); bad options
+    exit 2 before anything is compiled."""
     from dmps_jax.train import runner
 
     _, config, seeds, kwargs = resolve(argv)
-    result = runner.run(config, seeds, **kwargs)
+    try:
+        result = runner.run(config, seeds, **kwargs)
+    except runner.RunInterrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+        return e.exit_code
+    except (runner.RunError, runner.R.MetricsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print()
     print(result.summary_markdown)
     state = "completed" if result.completed else f"stopped at step {result.summary['final_step']}"

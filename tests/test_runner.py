@@ -70,12 +70,15 @@ def test_rows_from_chunk_metrics():
 def test_jsonl_writer_torn_line_and_truncate(tmp_path):
     p = tmp_path / "m" / "eval.jsonl"
     with R.JsonlWriter(p) as w:
-        w.write([{"step": 250 * i, "seed": 0, "x": np.float32(i)} for i in range(1, 5)])
+        for i in range(1, 5):
+            w.write(R.eval_rows(_chunk_metrics(250 * i, S=1), [0]))
     with open(p, "a") as fh:
         fh.write('{"step": 1250, "se')           # a run killed mid-write
-    rows = R.read_jsonl(p)
-    assert [r["step"] for r in rows] == [250, 500, 750, 1000]
-    assert R.truncate_jsonl(p, 500) == 2
+    scan = R.scan_jsonl(p)
+    assert [r["step"] for r in scan.rows] == [250, 500, 750, 1000] and scan.torn_tail
+    with pytest.raises(R.MetricsError, match="line 5: torn row"):
+        R.read_jsonl(p)                          # never dropped silently
+    assert R.truncate_jsonl(p, 500) == R.Truncation(kept=2, dropped=2, torn_tail=True)
     assert [r["step"] for r in R.read_jsonl(p)] == [250, 500]
     assert R.read_jsonl(tmp_path / "missing.jsonl") == []
 

@@ -24,6 +24,7 @@ Nothing here needs the trainer: the functions take host (numpy) arrays or row di
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import importlib.metadata
 import json
@@ -91,26 +92,151 @@ def read_json(path: str | os.PathLike) -> Any:
 # ------------------------------------------------------------------------------------------
 # JSONL metrics
 # ------------------------------------------------------------------------------------------
+class MetricsError(ValueError):
+    """A metrics file or history that cannot be trusted; the message is one line naming the file
+    (and line) and what is wrong."""
+
+
+#: the fields of each metrics file's rows, in order; ``int`` fields hold non-negative integers,
+#: the others numbers or null (a NaN or inf written as JSON null)
+ROW_FIELDS = {
+    EVAL_FILE: {"step": int, "seed": int, "return_mean": float, "return_std": float,
+                "length": float, "triggers_per_episode": float, "unsafe_per_episode": float},
+    EPISODES_FILE: {"step": int, "seed": int, "return": float, "length": int, "triggers": int,
+                    "unsafe": int},
+    TRAIN_FILE: {"step": int, "seed": int, "triggers": int, "unsafe": int, "episodes": int,
+                 "critic_loss": float, "actor_loss": float},
+}
+
+
+def _row_fields(path: Path) -> dict | None:
+    for name, fields in ROW_FIELDS.items():
+        if path.name == Path(name).name:
+            return fields
+    return None
+
+
+def _row_problem(row: Any, fields: dict | None) -> str | None:
+    """Why ``row`` is not a valid row of a file with ``fields`` (None if it is)."""
+    if not isinstance(row, dict):
+        return f"not a JSON object ({type(row).__name__})"
+    if fields is None:
+        return None
+    if set(row) != set(fields):
+        missing, extra = sorted(set(fields) - set(row)), sorted(set(row) - set(fields))
+        return ("fields " + (f"missing {missing}" if missing else "")
+                + (" and " if missing and extra else "") + (f"unexpected {extra}" if extra else ""))
+    for k, tp in fields.items():
+        v = row[k]
+        if tp is int:
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                return f"{k}={v!r} is not a non-negative integer"
+        elif v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+            return f"{k}={v!r} is not a number"
+    return None
+
+
+@dataclasses.dataclass
+class JsonlScan:
+    """What `scan_jsonl` found: the valid ``rows`` with their 1-based ``lines``, ``problems``
+    (one line each, ``"<file> line N: ..."``) for every damaged line, and ``torn_tail``: the
+    last line lacks its newline (a writer died in the middle of an append)."""
+
+    rows: list[dict]
+    lines: list[int]
+    problems: list[str]
+    torn_tail: bool
+
+
+def scan_jsonl(path: str | os.PathLike) -> JsonlScan:
+    """Read a ``.jsonl`` metrics file and validate every line (a JSON object; for the three
+    metrics files exactly the fields of `ROW_FIELDS` with their types). A missing file is empty.
+    An unterminated last line is reported as a problem *and* flagged ``torn_tail``."""
+    path = Path(path)
+    if not path.exists():
+        return JsonlScan([], [], [], False)
+    fields = _row_fields(path)
+    data = path.read_bytes()
+    torn = bool(data) and not data.endswith(b"\n")
+    rows, lines, problems = [], [], []
+    chunks = data.split(b"\n")
+    if not torn:
+        chunks = chunks[:-1]                    # the empty string after the final newline
+    for i, raw in enumerate(chunks, start=1):
+        where = f"{path} line {i}"
+        if torn and i == len(chunks):
+            problems.append(f"{where}: torn row (no newline at the end of the file)")
+            continue
+        try:
+            row = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            problems.append(f"{where}: not valid JSON ({e.__class__.__name__}: {e})"
+                            if raw.strip() else f"{where}: empty line")
+            continue
+        why = _row_problem(row, fields)
+        if why is not None:
+            problems.append(f"{where}: {why}")
+            continue
+        rows.append(row)
+        lines.append(i)
+    return JsonlScan(rows, lines, problems, torn)
+
+
+def problems_line(problems: Sequence[str]) -> str:
+    """The first problem, and how many more there are, in one line."""
+    more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
+    return problems[0] + more
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """All rows of a ``.jsonl`` metrics file (a missing file is empty); any damaged line,
+    including a torn last one, raises `MetricsError` naming the file and line."""
+    scan = scan_jsonl(path)
+    if scan.problems:
+        raise MetricsError(problems_line(scan.problems))
+    return scan.rows
+
+
 class JsonlWriter:
-    """Append rows to a ``.jsonl`` file, one JSON object a line, flushed after every batch so a
-    killed run keeps every row written before it died."""
+    """Append rows to a ``.jsonl`` file, one JSON object a line. Each `write` is one ``write(2)``
+    of whole lines followed by ``fsync``, so rows that `write` returned from survive a crash or a
+    power cut. A crash inside the call can leave at most an unterminated last line, which
+    `truncate_jsonl` (resume) removes and `scan_jsonl` reports; a failed write (disk full) is
+    cut back to the previous end of the file before the ``OSError`` propagates, so no partial row
+    remains. Opening a file whose last line is torn raises `MetricsError`."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "a", encoding="utf-8")
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        size = os.fstat(self._fd).st_size
+        if size:
+            with open(self.path, "rb") as fh:
+                fh.seek(size - 1)
+                if fh.read(1) != b"\n":
+                    os.close(self._fd)
+                    raise MetricsError(f"{self.path}: the last row is torn (no final newline); "
+                                       "resume cuts it off")
 
     def write(self, rows: Iterable[Mapping[str, Any]]) -> int:
-        n = 0
-        for row in rows:
-            self._fh.write(json.dumps(to_jsonable(row)) + "\n")
-            n += 1
-        self._fh.flush()
-        return n
+        data = "".join(json.dumps(to_jsonable(row)) + "\n" for row in rows).encode("utf-8")
+        if not data:
+            return 0
+        end = os.fstat(self._fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view):]
+            os.fsync(self._fd)
+        except OSError:
+            os.ftruncate(self._fd, end)
+            raise
+        return data.count(b"\n")
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self):
         return self
@@ -119,36 +245,95 @@ class JsonlWriter:
         self.close()
 
 
-def read_jsonl(path: str | os.PathLike) -> list[dict]:
-    """All rows of a ``.jsonl`` file; a missing file is empty, and a torn last line (a run
-    killed mid-write) is skipped."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows
+@dataclasses.dataclass
+class Truncation:
+    """What `truncate_jsonl` did: ``kept`` rows, ``dropped`` rows after ``max_step``, and
+    ``torn_tail`` (an unterminated last line was cut off)."""
+
+    kept: int
+    dropped: int
+    torn_tail: bool
 
 
-def truncate_jsonl(path: str | os.PathLike, max_step: int) -> int:
-    """Keep only the rows with ``step <= max_step`` (what a resumed run must start from);
-    returns the number of rows kept. Atomic."""
+def truncate_jsonl(path: str | os.PathLike, max_step: int) -> Truncation:
+    """Keep only the rows with ``step <= max_step`` (what a resumed run must start from) and cut
+    off an unterminated last line (a writer killed mid-append). Any other damaged line raises
+    `MetricsError` (file and line) and leaves the file as it was. Atomic (temp file, fsync,
+    rename); a missing file becomes an empty one."""
     path = Path(path)
-    rows = [r for r in read_jsonl(path) if int(r.get("step", 0)) <= max_step]
+    scan = scan_jsonl(path)
+    damage = scan.problems[:-1] if scan.torn_tail else scan.problems
+    if damage:
+        raise MetricsError(problems_line(damage))
+    rows = [r for r in scan.rows if r["step"] <= max_step]
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as fh:
         for r in rows:
             fh.write(json.dumps(r) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
-    return len(rows)
+    return Truncation(len(rows), len(scan.rows) - len(rows), scan.torn_tail)
+
+
+def history_problems(run_dir: str | os.PathLike, seeds: Sequence[int], chunk_steps: int,
+                     eval_steps: Sequence[int], upto: int) -> list[str]:
+    """Every way the metrics files of ``run_dir`` differ from the complete history of a run of
+    ``seeds`` up to env step ``upto``: damaged lines (`scan_jsonl`), and, by (seed, step), a
+    missing, duplicated or unexpected row in train.jsonl (one per chunk end), in eval.jsonl (one
+    per step of ``eval_steps``), or a count of episodes.jsonl rows that differs from the
+    ``episodes`` of the train row. One line per problem; empty when the history is complete."""
+    run_dir = Path(run_dir)
+    problems: list[str] = []
+    scans = {f: scan_jsonl(run_dir / f) for f in METRIC_FILES}
+    for scan in scans.values():
+        problems += scan.problems
+    seeds = [int(s) for s in seeds]
+
+    def index(f: str) -> dict:
+        out: dict = {}
+        scan = scans[f]
+        for row, line in zip(scan.rows, scan.lines):
+            out.setdefault((row["seed"], row["step"]), []).append(line)
+        return out
+
+    def position(f: str, step: int) -> str:
+        scan = scans[f]
+        after = [ln for r, ln in zip(scan.rows, scan.lines) if r["step"] <= step]
+        return f"after line {max(after)}" if after else "at the start"
+
+    expected = {TRAIN_FILE: list(range(chunk_steps, upto + 1, chunk_steps)),
+                EVAL_FILE: [t for t in eval_steps if t <= upto]}
+    for f, steps in expected.items():
+        have = index(f)
+        want = {(s, t) for s in seeds for t in steps}
+        for t in steps:
+            for s in seeds:
+                lines = have.get((s, t), [])
+                if not lines:
+                    problems.append(f"{run_dir / f}: no row for seed {s} at step {t} "
+                                    f"(expected {position(f, t)})")
+                for ln in lines[1:]:
+                    problems.append(f"{run_dir / f} line {ln}: duplicate row for seed {s} at "
+                                    f"step {t} (first at line {lines[0]})")
+        for (s, t), lines in sorted(have.items()):
+            if (s, t) not in want:
+                problems.append(f"{run_dir / f} line {lines[0]}: unexpected row for seed {s} at "
+                                f"step {t}")
+    trains = {(r["seed"], r["step"]): (r["episodes"], ln)
+              for r, ln in zip(scans[TRAIN_FILE].rows, scans[TRAIN_FILE].lines)}
+    episodes = index(EPISODES_FILE)
+    for key in sorted(set(trains) | set(episodes)):
+        n_train, ln = trains.get(key, (0, None))
+        n_ep = len(episodes.get(key, []))
+        if key in trains and n_ep != n_train:
+            problems.append(f"{run_dir / EPISODES_FILE}: {n_ep} row(s) for seed {key[0]} at step "
+                            f"{key[1]}, but {TRAIN_FILE} line {ln} counts {n_train} episode(s)")
+        elif key not in trains and (key[1] > upto or key[0] not in seeds):
+            problems.append(f"{run_dir / EPISODES_FILE} line {episodes[key][0]}: unexpected row "
+                            f"for seed {key[0]} at step {key[1]}")
+    return problems
 
 
 # ------------------------------------------------------------------------------------------
@@ -228,11 +413,15 @@ SUMMARY_COLUMNS = (
 
 
 def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequence[int],
-              eval_episodes: int, info: Mapping[str, Any] | None = None) -> dict:
+              eval_episodes: int, info: Mapping[str, Any] | None = None,
+              problems: Sequence[str] = ()) -> dict:
     """The run's summary: the final evaluation per seed and mean / std over seeds of
     return, shield triggers per episode, and unsafe steps in training and evaluation (totals).
 
-    ``evals`` / ``trains`` are the rows of ``eval.jsonl`` / ``train.jsonl``."""
+    ``evals`` / ``trains`` are the rows of ``eval.jsonl`` / ``train.jsonl``; ``problems`` the
+    ways they fall short of the run's complete history (`history_problems`): the summary
+    records them as ``history_problems`` with ``history_complete`` false (and `summary_markdown`
+    says so), so a summary of an incomplete history never passes for a complete one."""
     per_seed = []
     for seed in seeds:
         ev = sorted((r for r in evals if r["seed"] == seed), key=lambda r: r["step"])
@@ -267,7 +456,8 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
             mean[k] = std[k] = None
     out = dict(info or {})
     out.update({"seeds": [int(s) for s in seeds], "eval_episodes": int(eval_episodes),
-                "per_seed": per_seed, "mean": mean, "std": std})
+                "per_seed": per_seed, "mean": mean, "std": std,
+                "history_complete": not problems, "history_problems": list(problems)})
     return out
 
 
@@ -293,6 +483,14 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
         bits.append(f"{summary['env_steps_per_s']:.0f} env-steps/s")
     lines.append(", ".join(bits))
     lines.append("")
+    if summary.get("status") not in (None, "completed"):
+        lines.append(f"**run {summary['status']}** at step {summary.get('final_step')}")
+        lines.append("")
+    if summary.get("history_problems"):
+        n = len(summary["history_problems"])
+        lines.append(f"**incomplete metrics history** ({n} problem(s)), first: "
+                     f"{summary['history_problems'][0]}")
+        lines.append("")
     header = ["seed"] + [h for _, h, _ in SUMMARY_COLUMNS]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "---|" * len(header))

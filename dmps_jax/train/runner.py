@@ -8,7 +8,7 @@ arrive, and saves an orbax checkpoint of the full ``TrainState`` (agents, optimi
 buffers, env states, noise states, rngs, step) every ``checkpoint_every`` steps and at the end,
 keeping the last ``keep_checkpoints``.
 
-Resume: ``run(..., run_dir=RUN, resume=True)`` (or ``resume(RUN)``) restores the latest
+Resume: ``run(..., run_dir=RUN, resume=True)`` (or ``resume(RUN)``) restores the newest intact
 checkpoint, cuts the metrics files back to its step (rows a killed run wrote after it are
 dropped) and continues. The config and seeds must equal the stored ones (``ValueError``
 otherwise). The restored state is the bit-exact state at that step and the same compiled chunk
@@ -16,16 +16,60 @@ body runs on it, so a resumed run ends in exactly the state (and writes exactly 
 uninterrupted run with the same seeds - bitwise on CPU. A killed run loses at most the work since
 its last checkpoint.
 
+Faults (details and reasoning in ``docs/fault_tolerance.md``). Every error below is raised with
+a one-line message; none leaves the folder in a state that a resume would continue silently
+from a different history.
+
+- One writer per folder: `run` holds an exclusive OS lock (``flock``) on ``<run>/run.lock`` for
+  its whole life; a second `run` or `resume` into the folder raises `RunLockedError` naming the
+  holder (pid, host, start time, command). The OS drops the lock of a dead process, so the lock
+  file of a killed run is taken over (with a note).
+- Verified checkpoints: each checkpoint carries a SHA-256 digest of every saved array; a restore
+  that cannot be read or whose arrays differ from their digests is damaged. Resume reports each
+  damaged checkpoint in one line, moves it (and any newer unlisted step folder) to
+  ``<run>/checkpoints_damaged/`` and continues from the newest intact one, saying so; with
+  none intact it raises `CheckpointError`.
+- Metrics: rows are appended with one ``write`` + ``fsync`` per batch; every row is validated on
+  read. On resume an unterminated last line (a crash mid-append) is cut off with a note; any
+  other damaged line, and a history up to the checkpoint with a missing, duplicated or
+  unexpected row, raises `dmps_jax.train.results.MetricsError` (file and line). A summary built
+  from an incomplete history records it (``history_complete``, ``history_problems``).
+- A checkpoint, metrics or ``run.json`` write that fails (disk full, permission) raises
+  `SaveError` at once (an asynchronous checkpoint is confirmed, at the latest, after the next
+  chunk); ``run.json`` only ever names a confirmed checkpoint (``"checkpoint"``), and the last
+  good checkpoint with the metrics up to it stays intact for a resume.
+- SIGTERM / SIGINT (when `run` runs in the main thread): the chunk in flight, compilation
+  included, is finished, its rows written, a checkpoint saved and confirmed, ``run.json`` and the
+  summary say ``"interrupted"``, and `RunInterrupted` is raised (``exit_code`` 128 + signal
+  number, ``checkpoint`` the step a resume continues from). A second signal ends the process at
+  once with the default action, which is as safe as ``kill -9``.
+
+For a driver that runs many runs (a grid) in worker processes: call ``run`` (new cell) or
+``resume`` (a cell with a ``config.json``) in each worker (spawned, never forked, because of
+JAX); catch `RunLockedError` (another worker owns the cell: skip it), `RunInterrupted` (stop the
+grid; every cell resumes later from its own checkpoint), `CheckpointError`, `SaveError` and
+`MetricsError` (the cell needs attention; the message says why). `RunError` is the common base
+of the runner's own errors. A worker killed outright needs nothing: resuming the cell continues
+it exactly.
+
 ``load_agent(run_dir, seed)`` gives back ``(env, params, pi_fn, q_fn, config)`` for evaluation
 through either shield with `dmps_jax.train.evaluate.evaluate` (see `evaluate_agent`).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
+import fcntl
+import hashlib
 import json
+import logging
 import os
+import shutil
+import signal
+import socket
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -45,6 +89,52 @@ SUMMARY_MD = "summary.md"
 PROVENANCE_FILE = "provenance.json"
 PLOTS_DIR = "plots"
 TB_DIR = "tb"
+LOCK_FILE = "run.lock"
+DAMAGED_DIR = "checkpoints_damaged"
+
+
+# ------------------------------------------------------------------------------------------
+# errors
+# ------------------------------------------------------------------------------------------
+class RunError(RuntimeError):
+    """The run cannot go on; ``str(error)`` is one line saying why."""
+
+
+class RunLockedError(RunError):
+    """Another live process writes into ``run_dir``; ``holder`` is what it recorded in the lock
+    file (pid, host, started, command; empty if it had not written it yet)."""
+
+    def __init__(self, run_dir: Path, holder: dict):
+        self.run_dir, self.holder = Path(run_dir), holder
+        who = (f"pid {holder.get('pid')} on {holder.get('host')} since {holder.get('started')}"
+               f" ({holder.get('command')})" if holder else "another process")
+        super().__init__(f"{run_dir} is in use by {who}; one writer per run folder")
+
+
+class CheckpointError(RunError):
+    """A checkpoint cannot be restored (unreadable, digest mismatch, inconsistent), or a run
+    folder has no intact checkpoint to resume from."""
+
+
+class SaveError(RunError):
+    """Writing a checkpoint, a metrics row or a run file failed (disk full, permission, ...).
+    The run stopped at once; its last confirmed checkpoint (``run.json``'s ``"checkpoint"``) and
+    the metrics up to it are intact, so it can be resumed once the cause is fixed."""
+
+
+class RunInterrupted(RunError):
+    """SIGTERM or SIGINT stopped the run cleanly. ``run_dir``; ``step`` reached; ``checkpoint``:
+    the step a resume continues from (None: from the start); ``signal``: its name;
+    ``exit_code``: 128 + the signal number (what a command-line tool should exit with)."""
+
+    def __init__(self, run_dir: Path, step: int, checkpoint: int | None,
+                 signum: signal.Signals):
+        self.run_dir, self.step, self.checkpoint = Path(run_dir), step, checkpoint
+        self.signal, self.exit_code = signum.name, 128 + int(signum)
+        ck = (f"checkpoint at step {checkpoint}" if checkpoint is not None
+              else "no checkpoint yet (a resume starts from step 0)")
+        super().__init__(f"{signum.name}: run interrupted at step {step}, {ck}; resume with: "
+                         f"python -m experiments.run --resume {run_dir}")
 
 
 # ------------------------------------------------------------------------------------------
@@ -179,27 +269,215 @@ def checkpoint_steps(run_dir: str | os.PathLike) -> list[int]:
         mgr.close()
 
 
-def _saved_steps(mgr) -> list[int]:
+def _cause(e: BaseException) -> str:
+    """One line for the innermost cause of ``e`` (tensorstore's spec dump cut off)."""
+    while (e.__cause__ or e.__context__) is not None:
+        e = e.__cause__ or e.__context__
+    text = str(e).split(" [tensorstore_spec=")[0].splitlines()
+    text = text[0] if text else ""
+    if len(text) > 300:
+        text = text[:300] + "..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+class _DropOrbaxLogs(logging.Filter):
+    """Orbax logs every failed save or restore as a full traceback through absl; the runner
+    reports those failures itself, in one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "orbax" not in Path(record.pathname).parts
+
+
+@contextlib.contextmanager
+def _quiet_orbax():
+    logger, flt = logging.getLogger("absl"), _DropOrbaxLogs()
+    logger.addFilter(flt)
     try:
-        return list(mgr.all_steps())
-    except Exception:
-        return []
+        yield
+    finally:
+        logger.removeFilter(flt)
+
+
+def array_digests(host) -> dict[str, str]:
+    """``{tree path: sha256 hex}`` of every leaf of a host tree (dtype, shape and bytes)."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(host)[0]:
+        a = np.ascontiguousarray(leaf)
+        h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a.reshape(-1).view(np.uint8)))
+        out[jax.tree_util.keystr(path)] = h.hexdigest()
+    return out
 
 
 def _save(mgr, state, meta: dict) -> None:
+    """Start an asynchronous save of ``state`` with ``meta`` and the digests of its arrays."""
     import orbax.checkpoint as ocp
     step = int(meta["step"])
+    host = state_to_host(state)
     mgr.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state_to_host(state)),
-        meta=ocp.args.JsonSave(R.to_jsonable(meta))), force=True)
+        state=ocp.args.StandardSave(host),
+        meta=ocp.args.JsonSave(R.to_jsonable(meta)),
+        digest=ocp.args.JsonSave(array_digests(host))), force=True)
 
 
 def _restore(mgr, step: int, template):
+    """``(state, meta)`` of checkpoint ``step``, verified against its digests;
+    `CheckpointError` (one line) if it cannot be read or an array differs."""
     import orbax.checkpoint as ocp
-    restored = mgr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(state_to_host(template)),
-        meta=ocp.args.JsonRestore()))
+    try:
+        restored = mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(state_to_host(template)),
+            meta=ocp.args.JsonRestore(), digest=ocp.args.JsonRestore()))
+    except Exception as e:      # orbax and tensorstore raise many types for a damaged file
+        raise CheckpointError(f"checkpoint {step} cannot be read ({_cause(e)})") from None
+    want, got = dict(restored["digest"] or {}), array_digests(restored["state"])
+    bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
+    if bad:
+        raise CheckpointError(f"checkpoint {step} is damaged: {len(bad)} array(s) differ from "
+                              f"their saved digest, the first {bad[0]}")
     return state_from_host(restored["state"], template), dict(restored["meta"])
+
+
+def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quarantine: bool):
+    """``(state, step)`` from the newest checkpoint of ``run_dir`` that restores, verifies and
+    matches ``seeds``; None if there is no checkpoint. Each damaged one is reported on stderr in
+    one line; with ``quarantine`` the damaged ones and every newer step folder are moved to
+    ``<run>/checkpoints_damaged/`` (so the resumed run can save those steps again). Raises
+    `CheckpointError` when checkpoints exist but none is intact (nothing is moved then)."""
+    steps = checkpoint_steps(run_dir)
+    if not steps:
+        return None
+    mgr = _manager(run_dir, keep=None, read_only=True)
+    found, damaged = None, []
+    try:
+        for step in reversed(steps):
+            try:
+                state, meta = _restore(mgr, step, template)
+                if int(np.asarray(state.step)) != step or meta.get("seeds") != list(seeds):
+                    raise CheckpointError(
+                        f"checkpoint {step} is inconsistent (state step "
+                        f"{int(np.asarray(state.step))}, seeds {meta.get('seeds')})")
+            except CheckpointError as e:
+                damaged.append(step)
+                print(f"warning: {run_dir}: {e}", file=sys.stderr)
+                continue
+            found = (state, step)
+            break
+    finally:
+        mgr.close()
+    if found is None:
+        raise CheckpointError(f"{run_dir} has no intact checkpoint (damaged: steps "
+                              f"{', '.join(map(str, damaged))}; see the warnings above)")
+    if damaged:
+        print(f"warning: {run_dir}: falling back to checkpoint {found[1]}, the newest intact "
+              "one", file=sys.stderr)
+    if quarantine:
+        ck_dir = run_dir / CHECKPOINT_DIR
+        for d in sorted(ck_dir.iterdir()):
+            if d.name.isdigit() and int(d.name) > found[1]:
+                dest = run_dir / DAMAGED_DIR / d.name
+                n = 1
+                while dest.exists():
+                    dest, n = run_dir / DAMAGED_DIR / f"{d.name}-{n}", n + 1
+                dest.parent.mkdir(exist_ok=True)
+                shutil.move(str(d), str(dest))
+                print(f"warning: {run_dir}: moved {d.relative_to(run_dir)} to "
+                      f"{dest.relative_to(run_dir)}", file=sys.stderr)
+    return found
+
+
+# ------------------------------------------------------------------------------------------
+# one writer per folder, signals, failed writes
+# ------------------------------------------------------------------------------------------
+def _lock_holder(fd: int) -> dict:
+    os.lseek(fd, 0, os.SEEK_SET)
+    raw = os.read(fd, 65536)
+    try:
+        holder = json.loads(raw.decode("utf-8")) if raw.strip() else {}
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        holder = {"unreadable": raw[:80].decode("utf-8", "replace")}
+    return holder if isinstance(holder, dict) else {}
+
+
+class RunLock:
+    """An exclusive ``flock`` on ``<run_dir>/run.lock``, held until `release` or the end of the
+    process (the OS then drops it, so the lock file of a killed process is simply taken over).
+    The holder writes its pid, host, start time and command into the file and empties it on
+    release. Raises `RunLockedError` while another open file holds the lock (a lock is per open
+    file, so this includes a second `run` in the same process). ``stale``: what a previous
+    holder that ended without releasing left in the file (empty dict if nothing)."""
+
+    def __init__(self, run_dir: str | os.PathLike, command: Sequence[str] | str | None = None):
+        run_dir = Path(run_dir)
+        self.path = run_dir / LOCK_FILE
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            raise RunLockedError(run_dir, holder) from None
+        self.stale = _lock_holder(fd)
+        if isinstance(command, (list, tuple)):
+            command = " ".join(map(str, command))
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "started": _dt.datetime.now().isoformat(timespec="seconds"),
+                "command": command or " ".join(sys.argv)}
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, (json.dumps(info) + "\n").encode("utf-8"))
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+class _Signals:
+    """While active (main thread only: Python sets signal handlers there alone), SIGTERM and
+    SIGINT only record themselves in ``received``, so no exception is ever raised in the middle
+    of tracing, compiling, running a chunk or writing; the first one also restores the default
+    action, so a second signal ends the process at once. The previous handlers come back on
+    exit."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __enter__(self):
+        self.received: signal.Signals | None = None
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.received = signal.Signals(signum)
+        for sig in self._old:
+            signal.signal(sig, signal.SIG_DFL)
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def _writing(what: str):
+    """Turn an ``OSError`` while writing ``what`` into a one-line `SaveError`."""
+    try:
+        yield
+    except OSError as e:
+        raise SaveError(f"cannot write {what}: {e.strerror or e} (errno {e.errno})") from None
+
+
+def eval_steps(config) -> list[int]:
+    """The env steps at which the trainer evaluates (the ends of the chunks where
+    ``t % eval_every == 0`` after warm-up, and the last step): one eval row per seed each."""
+    c = config
+    return [t for t in range(c.chunk_steps, c.total_steps + 1, c.chunk_steps)
+            if (t % c.eval_every == 0 and t >= c.warmup_steps) or t == c.total_steps]
 
 
 # ------------------------------------------------------------------------------------------
@@ -208,7 +486,8 @@ def _restore(mgr, step: int, template):
 @dataclasses.dataclass
 class RunResult:
     """What `run` returns: the folder, the final ``TrainState`` (device arrays), the summary
-    dict (also in ``summary.json``), the config, the seeds and the trainer."""
+    dict (also in ``summary.json``), the config, the seeds, the trainer, whether all steps ran
+    and the ``status`` written to ``run.json`` ("completed" or "stopped" at ``stop_at_step``)."""
 
     run_dir: Path
     state: Any
@@ -217,6 +496,7 @@ class RunResult:
     seeds: list[int]
     trainer: Any
     completed: bool
+    status: str
 
     @property
     def summary_markdown(self) -> str:
@@ -238,21 +518,56 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
     stored seeds on resume) and write the results folder; returns a `RunResult`.
 
     ``run_dir``: the folder (default `default_run_dir` under ``out``). ``resume=True``: continue
-    the run in ``run_dir`` from its latest checkpoint (``config`` may be ``None`` to take the
-    stored one; otherwise it must equal it). ``checkpoint_every``: env steps between checkpoints
-    (a multiple of ``config.chunk_steps``; default ``config.eval_every``); a checkpoint is also
-    written after the last step. ``stop_at_step``: stop after the chunk that reaches this step
-    (as if killed there; rows after the last checkpoint are dropped on resume).
-    ``tensorboard``: also log scalars to ``<run>/tb``. ``trainer``: reuse a `Trainer` made for
-    this same config (its compiled chunk function is reused; e.g. several runs in one process).
-    """
-    from dmps_jax.train.loop import make_train
+    the run in ``run_dir`` from its newest intact checkpoint (``config`` may be ``None`` to take
+    the stored one; otherwise it must equal it). ``checkpoint_every``: env steps between
+    checkpoints (a multiple of ``config.chunk_steps``; default ``config.eval_every``); a
+    checkpoint is also written after the last step and on SIGTERM / SIGINT. ``stop_at_step``:
+    stop after the chunk that reaches this step (as if killed there; rows after the last
+    checkpoint are dropped on resume). ``tensorboard``: also log scalars to ``<run>/tb``.
+    ``trainer``: reuse a `Trainer` made for this same config (its compiled chunk function is
+    reused; e.g. several runs in one process).
 
+    Raises (see the module docstring): `RunLockedError`, `CheckpointError`, `SaveError`,
+    `RunInterrupted`, `dmps_jax.train.results.MetricsError`; ``ValueError`` for bad arguments
+    or a config / seeds that differ from the stored ones; ``FileExistsError`` for a new run in a
+    folder that holds one.
+    """
     t_start = time.time()
     if resume:
         if run_dir is None:
             raise ValueError("resume=True needs run_dir")
         run_dir = Path(run_dir)
+        config_from_run(run_dir)            # FileNotFoundError before any lock file is made
+    else:
+        if config is None:
+            raise ValueError("config is required unless resume=True")
+        run_dir = Path(run_dir) if run_dir is not None else default_run_dir(config, out)
+        if (run_dir / CONFIG_FILE).exists():
+            raise FileExistsError(f"{run_dir} already holds a run; pass resume=True to continue "
+                                  "it or choose another folder")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir, command)
+    try:
+        if lock.stale:
+            print(f"note: {run_dir}: taking over {LOCK_FILE} from pid {lock.stale.get('pid')} "
+                  f"on {lock.stale.get('host')}, which ended without releasing it",
+                  file=sys.stderr)
+        with _Signals() as signals, _quiet_orbax():
+            return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
+                               keep_checkpoints, tensorboard, progress, stop_at_step, command,
+                               trainer, signals, t_start)
+    finally:
+        lock.release()
+
+
+def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
+                tensorboard, progress, stop_at_step, command, trainer, signals: _Signals,
+                t_start: float) -> RunResult:
+    """`run` once the folder's lock is held."""
+    from dmps_jax.train.loop import make_train
+
+    stored_run: dict = {}
+    if resume:
         stored_cfg = config_from_run(run_dir)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
         if config is None:
@@ -270,71 +585,90 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
                              f"the stored seeds {stored_seeds}")
         if checkpoint_every is None:
             checkpoint_every = stored_run.get("checkpoint_every")
+    elif (run_dir / CONFIG_FILE).exists():          # written since the check before the lock
+        raise FileExistsError(f"{run_dir} already holds a run; pass resume=True to continue "
+                              "it or choose another folder")
     else:
-        if config is None:
-            raise ValueError("config is required unless resume=True")
         seeds = 1 if seeds is None else seeds
-        run_dir = Path(run_dir) if run_dir is not None else default_run_dir(config, out)
-        if (run_dir / CONFIG_FILE).exists():
-            raise FileExistsError(f"{run_dir} already holds a run; pass resume=True to continue "
-                                  "it or choose another folder")
     seeds = seed_list(seeds)
     checkpoint_every = validate_checkpoint_every(config, checkpoint_every)
     if stop_at_step is not None and stop_at_step % config.chunk_steps:
         raise ValueError(f"stop_at_step must be a multiple of chunk_steps={config.chunk_steps}")
-
-    run_dir.mkdir(parents=True, exist_ok=True)
     if trainer is None:
         trainer = make_train(config)
     elif _config_dict(trainer.config) != _config_dict(config):
         raise ValueError("trainer.config differs from config")
-    keys = seed_keys(seeds)
+    total, chunk = int(config.total_steps), int(config.chunk_steps)
 
-    mgr = _manager(run_dir, keep=keep_checkpoints)
-    start_step = 0
-    prev_sessions: list = []
-    latest = mgr.latest_step() if resume else None
-    if latest is None:
-        state = trainer.init(keys)
+    start_step, checkpoint, prev_sessions = 0, None, []
+    restored = (_restore_newest_intact(run_dir, abstract_state(trainer, seeds), seeds,
+                                       quarantine=True) if resume else None)
+    recorded = stored_run.get("checkpoint")
+    if restored is None:
+        if recorded is not None:
+            raise CheckpointError(f"{run_dir}: {RUN_FILE} records checkpoint {recorded} but "
+                                  f"{CHECKPOINT_DIR}/ holds none")
+        state = trainer.init(seed_keys(seeds))
+    else:
+        state, start_step = restored
+        checkpoint = start_step
+        if recorded is not None and start_step < recorded:
+            print(f"warning: {run_dir}: {RUN_FILE} records checkpoint {recorded}; resuming from "
+                  f"checkpoint {start_step}, the newest intact one", file=sys.stderr)
     if resume:
-        if latest is not None:
-            state, meta = _restore(mgr, latest, abstract_state(trainer, seeds))
-            start_step = int(np.asarray(state.step))
-            if start_step != latest or meta.get("seeds", seeds) != seeds:
-                raise RuntimeError(f"checkpoint {latest} in {run_dir} is inconsistent "
-                                   f"(state step {start_step}, seeds {meta.get('seeds')})")
-        for f in R.METRIC_FILES:
-            R.truncate_jsonl(run_dir / f, start_step)
+        with _writing(f"the metrics files of {run_dir}"):
+            for f in R.METRIC_FILES:
+                cut = R.truncate_jsonl(run_dir / f, start_step)
+                if cut.torn_tail:
+                    print(f"note: {run_dir / f}: cut off a torn last row (a writer killed "
+                          "mid-append)", file=sys.stderr)
+        problems = R.history_problems(run_dir, seeds, chunk, eval_steps(config), start_step)
+        if problems:
+            raise R.MetricsError(f"cannot resume exactly: the metrics history up to step "
+                                 f"{start_step} is incomplete: {R.problems_line(problems)}")
         if (run_dir / PROVENANCE_FILE).exists():
             old = R.read_json(run_dir / PROVENANCE_FILE)
             prev_sessions = old.pop("previous_sessions", []) + [old]
-    else:
-        for f in R.METRIC_FILES:
-            (run_dir / f).parent.mkdir(parents=True, exist_ok=True)
-            (run_dir / f).write_text("")
-    R.write_json(run_dir / CONFIG_FILE, _config_dict(config))
     run_info = {"seeds": seeds, "checkpoint_every": checkpoint_every,
-                "keep_checkpoints": keep_checkpoints, "status": "running",
-                "step": start_step, "total_steps": config.total_steps}
-    R.write_json(run_dir / RUN_FILE, run_info)
+                "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
+                "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid()}
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
         start_step if resume else None))
-    R.write_json(run_dir / PROVENANCE_FILE, {**prov, "previous_sessions": prev_sessions})
+    with _writing(f"the run files of {run_dir}"):
+        if not resume:
+            for f in R.METRIC_FILES:
+                (run_dir / f).parent.mkdir(parents=True, exist_ok=True)
+                (run_dir / f).write_text("")
+        R.write_json(run_dir / CONFIG_FILE, _config_dict(config))
+        R.write_json(run_dir / RUN_FILE, run_info)
+        R.write_json(run_dir / PROVENANCE_FILE, {**prov, "previous_sessions": prev_sessions})
 
     writers = {f: R.JsonlWriter(run_dir / f) for f in R.METRIC_FILES}
     tb = R.TensorBoardLogger(run_dir / TB_DIR) if tensorboard else None
-    total = int(config.total_steps)
-    chunk = int(config.chunk_steps)
-    step = start_step
+    mgr = _manager(run_dir, keep=keep_checkpoints)
+    step, pending = start_step, None
     last_eval: list[dict] = []
     t_loop = time.time()
-    first_chunk_s = None
-    t_after_first = None
+    first_chunk_s = t_after_first = None
     steps_after_first = 0
-    bar = _progress(total, start_step, progress,
-                    f"{config.env} {config.method} x{len(seeds)}")
+    bar = _progress(total, start_step, progress, f"{config.env} {config.method} x{len(seeds)}")
+
+    def confirm(saving: int) -> None:
+        """Wait for the save of ``saving``; record it in run.json once it is on disk."""
+        nonlocal checkpoint
+        try:
+            mgr.wait_until_finished()
+        except Exception as e:
+            raise SaveError(f"checkpoint save at step {saving} in {run_dir} failed "
+                            f"({_cause(e)}); the last good checkpoint is "
+                            f"{'none' if checkpoint is None else f'step {checkpoint}'}") from None
+        checkpoint = saving
+        run_info.update(step=step, checkpoint=saving)
+        with _writing(run_dir / RUN_FILE):
+            R.write_json(run_dir / RUN_FILE, run_info)
+
     try:
-        while step < total:
+        while step < total and signals.received is None:
             t0 = time.time()
             state, metrics = trainer.run_chunk(state)
             metrics = jax.device_get(metrics)
@@ -350,9 +684,9 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
             evs = R.eval_rows(metrics, seeds)
             eps = R.episode_rows(metrics, seeds)
             trs = R.train_rows(metrics, seeds)
-            writers[R.EVAL_FILE].write(evs)
-            writers[R.EPISODES_FILE].write(eps)
-            writers[R.TRAIN_FILE].write(trs)
+            for f, rows in ((R.EVAL_FILE, evs), (R.EPISODES_FILE, eps), (R.TRAIN_FILE, trs)):
+                with _writing(run_dir / f):
+                    writers[f].write(rows)
             if tb is not None:
                 tb.log(evs, eps, trs)
             if evs:
@@ -366,20 +700,28 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
             post["unsafe"] = sum(r["unsafe"] for r in trs)
             bar.set_postfix(post, refresh=False)
             bar.update(chunk)
-            if step % checkpoint_every == 0 or step == total:
-                _save(mgr, state, {"step": step, "seeds": seeds,
-                                   "config": _config_dict(config)})
-                run_info["step"] = step
-                R.write_json(run_dir / RUN_FILE, run_info)
+            if pending is not None:
+                confirm(pending)
+                pending = None
+            if step % checkpoint_every == 0 or step == total or signals.received is not None:
+                try:
+                    _save(mgr, state, {"step": step, "seeds": seeds,
+                                       "config": _config_dict(config)})
+                except Exception as e:
+                    raise SaveError(f"checkpoint save at step {step} in {run_dir} failed "
+                                    f"({_cause(e)})") from None
+                pending = step
             if stop_at_step is not None and step >= stop_at_step:
                 break
-    except KeyboardInterrupt:
-        bar.close()
-        last = max([s for s in [start_step if resume else None, *_saved_steps(mgr)]
-                    if s is not None], default=None)
-        print(f"\ninterrupted at step {step}; last checkpoint: "
-              f"{'none' if last is None else f'step {last}'}; resume with:\n"
-              f"  python -m experiments.run --resume {run_dir}", file=sys.stderr)
+        if pending is not None:
+            confirm(pending)
+            pending = None
+    except SaveError as e:
+        with contextlib.suppress(Exception):    # the save in flight, if any, is abandoned
+            mgr.wait_until_finished()
+        run_info.update(status="failed", error=str(e))
+        with contextlib.suppress(OSError):      # the disk may be full: the error is what counts
+            R.write_json(run_dir / RUN_FILE, run_info)
         raise
     finally:
         bar.close()
@@ -387,10 +729,12 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
             w.close()
         if tb is not None:
             tb.close()
-        mgr.wait_until_finished()
-        mgr.close()
+        with contextlib.suppress(Exception):    # every save was confirmed or has failed above
+            mgr.close()
 
     completed = step >= total
+    status = ("completed" if completed else "interrupted" if signals.received is not None
+              else "stopped")
     wall = time.time() - t_start
     loop_s = time.time() - t_loop
     rate = (steps_after_first / (time.time() - t_after_first)
@@ -398,31 +742,42 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
     sessions_wall = sum(s.get("wall_time_s") or 0.0 for s in prev_sessions) + wall
     info = {
         "env": config.env, "method": config.method, "profile": config.profile,
-        "total_steps": total, "final_step": step, "completed": completed,
+        "total_steps": total, "final_step": step, "completed": completed, "status": status,
+        "checkpoint": checkpoint,
         "wall_time_s": sessions_wall, "session_wall_time_s": wall, "loop_time_s": loop_s,
         "first_chunk_s": first_chunk_s, "env_steps_per_s": rate,
         "env_steps_per_s_note": "all seeds' steps count once (steps of one seed); updates and "
                                 "evaluations included; the first (compiling) chunk excluded",
         "run_dir": str(run_dir),
     }
-    summary = write_results(run_dir, config, seeds, info)
-    run_info.update(status="completed" if completed else "stopped", step=step)
-    R.write_json(run_dir / RUN_FILE, run_info)
-    R.write_json(run_dir / PROVENANCE_FILE, {
-        **prov, "wall_time_s": wall, "final_step": step, "completed": completed,
-        "env_steps_per_s": rate, "first_chunk_s": first_chunk_s,
-        "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": prev_sessions})
+    with _writing(f"the results of {run_dir}"):
+        summary = write_results(run_dir, config, seeds, info)
+        run_info.update(status=status, step=step)
+        R.write_json(run_dir / RUN_FILE, run_info)
+        R.write_json(run_dir / PROVENANCE_FILE, {
+            **prov, "wall_time_s": wall, "final_step": step, "completed": completed,
+            "status": status, "env_steps_per_s": rate, "first_chunk_s": first_chunk_s,
+            "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": prev_sessions})
+    if signals.received is not None:
+        raise RunInterrupted(run_dir, step, checkpoint, signals.received)
     return RunResult(run_dir=run_dir, state=state, summary=summary, config=config, seeds=seeds,
-                     trainer=trainer, completed=completed)
+                     trainer=trainer, completed=completed, status=status)
 
 
 def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
                   info: dict | None = None) -> dict:
-    """(Re)write summary.json, summary.md and the plots from the metrics files."""
+    """(Re)write summary.json, summary.md and the plots from the metrics files. The history is
+    checked up to ``info["final_step"]`` (default ``config.total_steps``): damaged lines are left
+    out, and any problem is recorded in the summary and printed as one warning line."""
     run_dir = Path(run_dir)
-    evals = R.read_jsonl(run_dir / R.EVAL_FILE)
-    trains = R.read_jsonl(run_dir / R.TRAIN_FILE)
-    summary = R.summarize(evals, trains, seeds, config.eval_episodes, info)
+    upto = (info or {}).get("final_step", config.total_steps)
+    problems = R.history_problems(run_dir, seeds, config.chunk_steps, eval_steps(config), upto)
+    if problems:
+        print(f"warning: {run_dir}: summary of an incomplete metrics history: "
+              f"{R.problems_line(problems)}", file=sys.stderr)
+    evals = R.scan_jsonl(run_dir / R.EVAL_FILE).rows
+    trains = R.scan_jsonl(run_dir / R.TRAIN_FILE).rows
+    summary = R.summarize(evals, trains, seeds, config.eval_episodes, info, problems)
     R.write_json(run_dir / SUMMARY_JSON, summary)
     (run_dir / SUMMARY_MD).write_text(R.summary_markdown(summary))
     R.plot_learning_curves(evals, run_dir / PLOTS_DIR,
@@ -439,26 +794,31 @@ def resume(run_dir: str | os.PathLike, **kwargs) -> RunResult:
 # loading a trained agent back
 # ------------------------------------------------------------------------------------------
 def load_state(run_dir: str | os.PathLike, step: int | None = None):
-    """``(trainer, state, config, seeds, step)`` from a run's checkpoint (latest by default)."""
+    """``(trainer, state, config, seeds, step)`` from a run's checkpoint: ``step``, or by default
+    the newest intact one (damaged ones are reported on stderr and skipped, not moved).
+    `CheckpointError` if that checkpoint is damaged or none is intact."""
     from dmps_jax.train.loop import make_train
 
     run_dir = Path(run_dir)
     config = config_from_run(run_dir)
     run_info = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
     seeds = run_info.get("seeds", [0])
-    mgr = _manager(run_dir, keep=None, read_only=True)
-    try:
-        steps = sorted(mgr.all_steps())
-        if not steps:
-            raise FileNotFoundError(f"{run_dir} has no checkpoint")
+    steps = checkpoint_steps(run_dir)
+    if not steps:
+        raise FileNotFoundError(f"{run_dir} has no checkpoint")
+    if step is not None and step not in steps:
+        raise ValueError(f"no checkpoint at step {step} in {run_dir}; have {steps}")
+    trainer = make_train(config)
+    template = abstract_state(trainer, seeds)
+    with _quiet_orbax():
         if step is None:
-            step = steps[-1]
-        elif step not in steps:
-            raise ValueError(f"no checkpoint at step {step} in {run_dir}; have {steps}")
-        trainer = make_train(config)
-        state, _ = _restore(mgr, step, abstract_state(trainer, seeds))
-    finally:
-        mgr.close()
+            state, step = _restore_newest_intact(run_dir, template, seeds, quarantine=False)
+        else:
+            mgr = _manager(run_dir, keep=None, read_only=True)
+            try:
+                state, _ = _restore(mgr, step, template)
+            finally:
+                mgr.close()
     return trainer, state, config, seeds, step
 
 
