@@ -65,6 +65,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -270,13 +271,21 @@ def checkpoint_steps(run_dir: str | os.PathLike) -> list[int]:
 
 
 def _cause(e: BaseException) -> str:
-    """One line for the innermost cause of ``e`` (tensorstore's spec dump cut off)."""
+    """One line for the innermost cause of ``e``: the OS error first where there is one
+    (tensorstore reports it as ``os_error_code``), its spec dump cut off."""
     while (e.__cause__ or e.__context__) is not None:
         e = e.__cause__ or e.__context__
-    text = str(e).split(" [tensorstore_spec=")[0].splitlines()
-    text = text[0] if text else ""
-    if len(text) > 300:
-        text = text[:300] + "..."
+    if isinstance(e, OSError) and e.errno:
+        return f"{e.strerror} (errno {e.errno})"
+    text = str(e)
+    code = re.search(r"os_error_code='(\d+)'", text)
+    lines = text.split(" [tensorstore_spec=")[0].splitlines()
+    text = lines[0] if lines else ""
+    if len(text) > 200:
+        text = text[:200] + "..."
+    if code:
+        errno = int(code.group(1))
+        return f"{os.strerror(errno)} (errno {errno}): {text}"
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
@@ -368,9 +377,6 @@ def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quaran
     if found is None:
         raise CheckpointError(f"{run_dir} has no intact checkpoint (damaged: steps "
                               f"{', '.join(map(str, damaged))}; see the warnings above)")
-    if damaged:
-        print(f"warning: {run_dir}: falling back to checkpoint {found[1]}, the newest intact "
-              "one", file=sys.stderr)
     if quarantine:
         ck_dir = run_dir / CHECKPOINT_DIR
         for d in sorted(ck_dir.iterdir()):
@@ -613,8 +619,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         state, start_step = restored
         checkpoint = start_step
         if recorded is not None and start_step < recorded:
-            print(f"warning: {run_dir}: {RUN_FILE} records checkpoint {recorded}; resuming from "
-                  f"checkpoint {start_step}, the newest intact one", file=sys.stderr)
+            print(f"warning: {run_dir}: resuming from checkpoint {start_step}, the newest intact "
+                  f"one ({RUN_FILE} records checkpoint {recorded})", file=sys.stderr)
     if resume:
         with _writing(f"the metrics files of {run_dir}"):
             for f in R.METRIC_FILES:
@@ -719,6 +725,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     except SaveError as e:
         with contextlib.suppress(Exception):    # the save in flight, if any, is abandoned
             mgr.wait_until_finished()
+        for tmp in (run_dir / CHECKPOINT_DIR).glob("*.orbax-checkpoint-tmp*"):
+            shutil.rmtree(tmp, ignore_errors=True)  # a failed save's partial files: space back
         run_info.update(status="failed", error=str(e))
         with contextlib.suppress(OSError):      # the disk may be full: the error is what counts
             R.write_json(run_dir / RUN_FILE, run_info)
