@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import resource
 import shutil
 import signal
@@ -42,20 +43,37 @@ def tiny():
     return make_config(ENV, "td3", "quick", **TINY)
 
 
+CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                 "jax_persistent_cache_min_entry_size_bytes")
+
+
 @pytest.fixture(scope="module")
-def full(tmp_path_factory):
+def compile_cache(tmp_path_factory):
+    """A persistent compilation cache shared by this file's processes: the chunk is compiled
+    once for the CLI processes and the in-process reference run."""
+    cache = tmp_path_factory.mktemp("jax_cache")
+    old = {k: getattr(jax.config, k) for k in CACHE_OPTIONS}
+    for k, v in zip(CACHE_OPTIONS, (str(cache), 0, 0)):
+        jax.config.update(k, v)
+    yield cache
+    for k, v in old.items():
+        jax.config.update(k, v)
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory, compile_cache):
     """The uninterrupted reference run (checkpoints every chunk); its trainer is reused."""
     return runner.run(tiny(), 1, run_dir=tmp_path_factory.mktemp("full") / "run",
                       checkpoint_every=250, progress=False)
 
 
-def _assert_same_as_full(full, run_dir):
-    """The run in ``run_dir`` finished exactly like ``full``: bitwise final state, identical
-    metrics, a complete history and the same summary numbers."""
-    _, state, _, _, step = runner.load_state(run_dir)
-    assert step == full.config.total_steps
+def _assert_same_as_full(full, result):
+    """The run of ``result`` (a `RunResult`) finished exactly like ``full``: bitwise final state,
+    identical metrics, a complete history and the same summary numbers."""
+    run_dir = result.run_dir
+    assert result.completed and result.status == "completed"
     la, ta = jax.tree_util.tree_flatten(full.state)
-    lb, tb = jax.tree_util.tree_flatten(state)
+    lb, tb = jax.tree_util.tree_flatten(result.state)
     assert ta == tb
     for x, y in zip(la, lb):
         if runner._is_key(x):
@@ -79,6 +97,52 @@ def _partial(full, run_dir, stop_at_step=750):
     """A run of the same config stopped after ``stop_at_step`` (checkpoints every chunk)."""
     return runner.run(full.config, 1, run_dir=run_dir, checkpoint_every=250, progress=False,
                       stop_at_step=stop_at_step, trainer=full.trainer)
+
+
+# ------------------------------------------------------------------------------ signals (CLI)
+def _cli(args, cache: Path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_COMPILATION_CACHE_DIR": str(cache),
+           **{k.upper(): "0" for k in CACHE_OPTIONS[1:]}}
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(cond, proc, timeout=300.0) -> bool:
+    """Poll ``cond`` until it holds (True) or ``proc`` has ended (False)."""
+    t0 = time.time()
+    while not cond():
+        if proc.poll() is not None:
+            return False
+        assert time.time() - t0 < timeout
+        time.sleep(0.01)
+    return True
+
+
+def test_sigint_during_compilation_and_a_second_writer(compile_cache, tmp_path, request):
+    """A real CLI process: while it compiles its first chunk a second writer is refused, then
+    SIGINT: no crash, exit 130, one line, a checkpoint after the first chunk; the resumed run
+    ends exactly like the uninterrupted one. (First in this file: its compilation fills the
+    cache the in-process reference run then reads.)"""
+    run_dir = tmp_path / "run"
+    proc = _cli([*CLI_TINY, "--run-dir", str(run_dir)], compile_cache)
+    try:
+        assert _wait_for(lambda: (run_dir / "run.json").exists(), proc), proc.communicate()
+        with pytest.raises(runner.RunLockedError, match=f"pid {proc.pid} "):
+            runner.resume(run_dir, progress=False)       # refused before any compilation
+        time.sleep(3.0)             # into the first chunk's compilation (it takes >10 s here)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    line = _one_line(err)
+    assert line.startswith("SIGINT: run interrupted at step 250, checkpoint at step 250")
+    assert line.endswith(f"--resume {run_dir}")
+    assert R.read_json(run_dir / "run.json")["status"] == "interrupted"
+    full = request.getfixturevalue("full")
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
+
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -111,17 +175,50 @@ def test_damaged_checkpoints_fall_back(full, tmp_path, capsys):
     _flip_byte(part.run_dir / "checkpoints" / "750")
     _truncate(part.run_dir / "checkpoints" / "500")
     capsys.readouterr()
-    runner.resume(part.run_dir, progress=False, trainer=full.trainer)
+    result = runner.resume(part.run_dir, progress=False, trainer=full.trainer)
     err = capsys.readouterr().err
     assert "Traceback" not in err
     lines = err.strip().splitlines()
     assert len(lines) == 5, lines       # 2 damaged, 2 moved, 1 resuming from
-    assert "checkpoint 750 is damaged: 1 array(s) differ from their saved digest" in lines[0]
+    # which of the equal-sized buffer files is largest varies; zstd notices some flips itself
+    assert re.search(r"checkpoint 750 (is damaged: 1 array\(s\) differ from their saved "
+                     r"digest|cannot be read)", lines[0]), lines[0]
     assert "checkpoint 500 cannot be read" in lines[1]
     assert "resuming from checkpoint 250, the newest intact one" in lines[-1]
     assert sorted(p.name for p in (part.run_dir / "checkpoints_damaged").iterdir()) == [
         "500", "750"]
-    _assert_same_as_full(full, part.run_dir)
+    _assert_same_as_full(full, result)
+
+
+def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
+    """One byte flipped at 24 places across a checkpoint's data files (random arrays, which
+    zstd stores nearly raw): each restore either raises `CheckpointError` or gives back the
+    saved arrays bit for bit; the digest catches what the decoder does not."""
+    rng = np.random.default_rng(0)
+    host = {"buffer": rng.normal(size=(4000, 4)).astype(np.float32),
+            "count": np.arange(7, dtype=np.int32), "step": np.int32(250)}
+    mgr = runner._manager(tmp_path, keep=1)
+    runner._save(mgr, host, {"step": 250})
+    mgr.wait_until_finished()
+    files = sorted((tmp_path / "checkpoints" / "250").glob("state/ocdbt.process_0/d/*"))
+    places = [(f, i) for f in files for i in np.linspace(0, f.stat().st_size - 1, 24 // len(
+        files) + 1, dtype=int)]
+    outcomes = []
+    for f, i in places:
+        data = bytearray(f.read_bytes())
+        data[i] ^= 0x5A
+        f.write_bytes(bytes(data))
+        try:
+            restored, _ = runner._restore(mgr, 250, host)
+            for k in host:
+                assert np.asarray(restored[k]).tobytes() == host[k].tobytes(), (f, i, k)
+            outcomes.append("harmless")
+        except runner.CheckpointError as e:
+            outcomes.append("digest" if "digest" in str(e) else "unreadable")
+        data[i] ^= 0x5A
+        f.write_bytes(bytes(data))
+    mgr.close()
+    assert "digest" in outcomes, outcomes
 
 
 def test_no_intact_checkpoint_stops_with_one_line(full, tmp_path, capsys):
@@ -134,7 +231,7 @@ def test_no_intact_checkpoint_stops_with_one_line(full, tmp_path, capsys):
     assert "\n" not in str(e.value)
     assert "checkpoint 500 cannot be read" in capsys.readouterr().err
     assert runner.checkpoint_steps(part.run_dir) == [250, 500]      # nothing moved
-    with pytest.raises(runner.CheckpointError, match="differ from their saved digest"):
+    with pytest.raises(runner.CheckpointError, match="checkpoint 250 (is damaged|cannot be)"):
         runner.load_state(part.run_dir, step=250)
     # a run.json that names a checkpoint which is gone is not restarted from scratch
     shutil.rmtree(part.run_dir / "checkpoints")
@@ -222,8 +319,7 @@ def test_one_writer_per_run_folder(full, tmp_path, capsys):
     _partial(full, run_dir, stop_at_step=250)
     assert "taking over run.lock from pid 999999" in capsys.readouterr().err
     assert (run_dir / runner.LOCK_FILE).read_text() == ""           # released
-    runner.resume(run_dir, progress=False, trainer=full.trainer)
-    _assert_same_as_full(full, run_dir)
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
 
 
 # ------------------------------------------------------------------------------ failed saves
@@ -260,8 +356,7 @@ def _check_failed_save(full, run_dir, err_match, capsys, status="failed"):
     if status == "failed":
         assert err_match in info["error"]
     capsys.readouterr()
-    runner.resume(run_dir, progress=False, trainer=full.trainer)
-    _assert_same_as_full(full, run_dir)
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
 
 
 def test_failed_checkpoint_save_stops_at_once(full, tmp_path, capsys):
@@ -294,7 +389,7 @@ def tiny_tmpfs(tmp_path):
         subprocess.run(["umount", "-l", str(mnt)], check=True)
 
 
-@pytest.mark.parametrize("free_kb", [24, 0])
+@pytest.mark.parametrize("free_kb", [24, pytest.param(0, marks=pytest.mark.slow)])
 def test_full_disk_stops_at_once(full, tiny_tmpfs, capsys, free_kb):
     """A disk that fills up before the last chunk (24 KiB left: the checkpoint cannot be
     written; nothing left: neither can rows nor run.json) stops the run with one line."""
@@ -327,7 +422,8 @@ def test_full_disk_stops_at_once(full, tiny_tmpfs, capsys, free_kb):
 
 
 # ------------------------------------------------------------------------------ signals
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM,
+                                 pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
 def test_signal_checkpoints_and_marks_interrupted(full, tmp_path, sig):
     """The signal arrives in the middle of chunk 2: the chunk is finished, saved at step 500,
     the run marked interrupted, and `RunInterrupted` says how to resume."""
@@ -350,50 +446,7 @@ def test_signal_checkpoints_and_marks_interrupted(full, tmp_path, sig):
     assert info["status"] == "interrupted" and info["checkpoint"] == 500
     s = R.read_json(run_dir / "summary.json")
     assert s["status"] == "interrupted" and s["history_complete"] and s["final_step"] == 500
-    runner.resume(run_dir, progress=False, trainer=full.trainer)
-    _assert_same_as_full(full, run_dir)
-
-
-def _cli(args, **kw):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-def _wait_for(cond, proc, timeout=300.0) -> bool:
-    """Poll ``cond`` until it holds (True) or ``proc`` has ended (False)."""
-    t0 = time.time()
-    while not cond():
-        if proc.poll() is not None:
-            return False
-        assert time.time() - t0 < timeout
-        time.sleep(0.01)
-    return True
-
-
-def test_sigint_during_compilation_and_a_second_writer(full, tmp_path):
-    """A real CLI process: while it compiles its first chunk a second writer is refused, then
-    SIGINT: no crash, exit 130, one line, a checkpoint after the first chunk; the resumed run
-    ends exactly like the uninterrupted one."""
-    run_dir = tmp_path / "run"
-    proc = _cli([*CLI_TINY, "--run-dir", str(run_dir)])
-    try:
-        assert _wait_for(lambda: (run_dir / "run.json").exists(), proc), proc.communicate()
-        with pytest.raises(runner.RunLockedError, match=f"pid {proc.pid} "):
-            runner.resume(run_dir, progress=False, trainer=full.trainer)
-        time.sleep(3.0)             # into the first chunk's compilation (it takes >10 s here)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, err
-    line = _one_line(err)
-    assert line.startswith("SIGINT: run interrupted at step 250, checkpoint at step 250")
-    assert line.endswith(f"--resume {run_dir}")
-    assert R.read_json(run_dir / "run.json")["status"] == "interrupted"
-    runner.resume(run_dir, progress=False, trainer=full.trainer)
-    _assert_same_as_full(full, run_dir)
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
 
 
 def _saving(run_dir: Path) -> bool:
@@ -402,16 +455,16 @@ def _saving(run_dir: Path) -> bool:
 
 
 @pytest.mark.slow
-def test_kill_9_at_random_moments(full, tmp_path):
+def test_kill_9_at_random_moments(full, compile_cache, tmp_path):
     """kill -9 of the CLI at random moments (every other one while a checkpoint is being
-    written), a resume after each, then a last resume to the end: the run ends exactly like the
-    uninterrupted one."""
+    written), a CLI resume after each, then a last resume to the end: the run ends exactly like
+    the uninterrupted one."""
     run_dir = tmp_path / "run"
     rng = random.Random(12)
     args = [*CLI_TINY, "--run-dir", str(run_dir)]
     kills = []
     for attempt in range(6):
-        proc = _cli(args)
+        proc = _cli(args, compile_cache)
         try:
             if attempt % 2:
                 alive = _wait_for(lambda: _saving(run_dir), proc)
@@ -424,8 +477,5 @@ def test_kill_9_at_random_moments(full, tmp_path):
                 kills.append("mid-save" if attempt % 2 and alive else "random")
             proc.communicate()
         args = ["--resume", str(run_dir), "--no-progress"]
-    proc = _cli(args)
-    out, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err
     assert len(kills) >= 3, kills
-    _assert_same_as_full(full, run_dir)
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
