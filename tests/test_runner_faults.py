@@ -182,7 +182,7 @@ def test_damaged_checkpoints_fall_back(full, tmp_path, capsys):
     assert len(lines) == 5, lines       # 2 damaged, 2 moved, 1 resuming from
     # which of the equal-sized buffer files is largest varies; zstd notices some flips itself
     assert re.search(r"checkpoint 750 (is damaged: 1 array\(s\) differ from their saved "
-                     r"digest|cannot be read)", lines[0]), lines[0]
+                     r"checksum|cannot be read)", lines[0]), lines[0]
     assert "checkpoint 500 cannot be read" in lines[1]
     assert "resuming from checkpoint 250, the newest intact one" in lines[-1]
     assert sorted(p.name for p in (part.run_dir / "checkpoints_damaged").iterdir()) == [
@@ -193,7 +193,7 @@ def test_damaged_checkpoints_fall_back(full, tmp_path, capsys):
 def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
     """One byte flipped at 24 places across a checkpoint's data files (random arrays, which
     zstd stores nearly raw): each restore either raises `CheckpointError` or gives back the
-    saved arrays bit for bit; the digest catches what the decoder does not."""
+    saved arrays bit for bit; the checksum catches what the decoder does not."""
     rng = np.random.default_rng(0)
     host = {"buffer": rng.normal(size=(4000, 4)).astype(np.float32),
             "count": np.arange(7, dtype=np.int32), "step": np.int32(250)}
@@ -214,11 +214,11 @@ def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
                 assert np.asarray(restored[k]).tobytes() == host[k].tobytes(), (f, i, k)
             outcomes.append("harmless")
         except runner.CheckpointError as e:
-            outcomes.append("digest" if "digest" in str(e) else "unreadable")
+            outcomes.append("checksum" if "checksum" in str(e) else "unreadable")
         data[i] ^= 0x5A
         f.write_bytes(bytes(data))
     mgr.close()
-    assert "digest" in outcomes, outcomes
+    assert "checksum" in outcomes, outcomes
 
 
 def test_no_intact_checkpoint_stops_with_one_line(full, tmp_path, capsys):

@@ -24,8 +24,8 @@ from a different history.
   its whole life; a second `run` or `resume` into the folder raises `RunLockedError` naming the
   holder (pid, host, start time, command). The OS drops the lock of a dead process, so the lock
   file of a killed run is taken over (with a note).
-- Verified checkpoints: each checkpoint carries a SHA-256 digest of every saved array; a restore
-  that cannot be read or whose arrays differ from their digests is damaged. Resume reports each
+- Verified checkpoints: each checkpoint carries a CRC-32 checksum of every saved array; a
+  restore that cannot be read or whose arrays differ from their checksums is damaged. Resume reports each
   damaged checkpoint in one line, moves it (and any newer unlisted step folder) to
   ``<run>/checkpoints_damaged/`` and continues from the newest intact one, saying so; with
   none intact it raises `CheckpointError`.
@@ -61,7 +61,6 @@ import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -72,6 +71,7 @@ import socket
 import sys
 import threading
 import time
+import zlib
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -113,7 +113,7 @@ class RunLockedError(RunError):
 
 
 class CheckpointError(RunError):
-    """A checkpoint cannot be restored (unreadable, digest mismatch, inconsistent), or a run
+    """A checkpoint cannot be restored (unreadable, checksum mismatch, inconsistent), or a run
     folder has no intact checkpoint to resume from."""
 
 
@@ -307,43 +307,44 @@ def _quiet_orbax():
         logger.removeFilter(flt)
 
 
-def array_digests(host) -> dict[str, str]:
-    """``{tree path: sha256 hex}`` of every leaf of a host tree (dtype, shape and bytes)."""
+def array_checksums(host) -> dict[str, str]:
+    """``{tree path: "<dtype><shape>:<crc32>"}`` of every leaf of a host tree. CRC-32 catches
+    every burst of damage up to 32 bits and any other accidental change but for 1 in 2^32, and
+    runs at memory speed (a paper-profile state of 5 seeds is 0.4-0.8 GB)."""
     out = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(host)[0]:
         a = np.ascontiguousarray(leaf)
-        h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
-        h.update(memoryview(a.reshape(-1).view(np.uint8)))
-        out[jax.tree_util.keystr(path)] = h.hexdigest()
+        crc = zlib.crc32(memoryview(a.reshape(-1).view(np.uint8)))
+        out[jax.tree_util.keystr(path)] = f"{a.dtype.str}{list(a.shape)}:{crc:08x}"
     return out
 
 
 def _save(mgr, state, meta: dict) -> None:
-    """Start an asynchronous save of ``state`` with ``meta`` and the digests of its arrays."""
+    """Start an asynchronous save of ``state`` with ``meta`` and the checksums of its arrays."""
     import orbax.checkpoint as ocp
     step = int(meta["step"])
     host = state_to_host(state)
     mgr.save(step, args=ocp.args.Composite(
         state=ocp.args.StandardSave(host),
         meta=ocp.args.JsonSave(R.to_jsonable(meta)),
-        digest=ocp.args.JsonSave(array_digests(host))), force=True)
+        checksum=ocp.args.JsonSave(array_checksums(host))), force=True)
 
 
 def _restore(mgr, step: int, template):
-    """``(state, meta)`` of checkpoint ``step``, verified against its digests;
+    """``(state, meta)`` of checkpoint ``step``, verified against its checksums;
     `CheckpointError` (one line) if it cannot be read or an array differs."""
     import orbax.checkpoint as ocp
     try:
         restored = mgr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(state_to_host(template)),
-            meta=ocp.args.JsonRestore(), digest=ocp.args.JsonRestore()))
+            meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
     except Exception as e:      # orbax and tensorstore raise many types for a damaged file
         raise CheckpointError(f"checkpoint {step} cannot be read ({_cause(e)})") from None
-    want, got = dict(restored["digest"] or {}), array_digests(restored["state"])
+    want, got = dict(restored["checksum"] or {}), array_checksums(restored["state"])
     bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
     if bad:
         raise CheckpointError(f"checkpoint {step} is damaged: {len(bad)} array(s) differ from "
-                              f"their saved digest, the first {bad[0]}")
+                              f"their saved checksum, the first {bad[0]}")
     return state_from_host(restored["state"], template), dict(restored["meta"])
 
 
