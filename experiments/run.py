@@ -10,7 +10,10 @@ Every `TrainConfig` field is an option ``--field-name VALUE`` (tuples as ``256,2
 ``true``/``false``); unset fields take the profile's value. Bad values stop with a message and exit
 code 2 before anything is compiled. The results folder (default ``runs/<env>_<method>_<profile>_
 <timestamp>``, git-ignored) holds config.json, provenance.json, metrics/*.jsonl, summary.json,
-summary.md, plots/*.png and orbax checkpoints; see `dmps_jax.train.results`.
+summary.md, plots/*.png and orbax checkpoints; see `dmps_jax.train.results`. SIGTERM or Ctrl-C
+saves a checkpoint and exits 143 / 130 with the resume command; faults the run cannot go on
+from (a folder in use, no intact checkpoint, a failed save, a damaged metrics history) exit 1
+with one line (see `main` and ``docs/fault_tolerance.md``).
 """
 from __future__ import annotations
 
@@ -236,8 +239,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                         help="the run folder itself (default <out>/<env>_<method>_<profile>_"
                              "<timestamp>)")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
-                        help="continue a run from its latest checkpoint (its stored config; any "
-                             "field given must match it)")
+                        help="continue a run from its newest intact checkpoint (its stored "
+                             "config; any field given must match it)")
     parser.add_argument("--checkpoint-every", type=_positive_int, default=None,
                         help="env steps between checkpoints, a multiple of chunk_steps "
                              "(default eval_every)")

@@ -449,6 +449,15 @@ def test_signal_checkpoints_and_marks_interrupted(full, tmp_path, sig):
     _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
 
 
+def test_signal_during_the_last_chunk_completes(full, tmp_path):
+    def hook(i):
+        if i == 4:
+            os.kill(os.getpid(), signal.SIGTERM)
+    result = runner.run(full.config, 1, run_dir=tmp_path / "run", checkpoint_every=250,
+                        progress=False, trainer=_Hooked(full.trainer, hook))
+    _assert_same_as_full(full, result)
+
+
 def _saving(run_dir: Path) -> bool:
     ck = run_dir / "checkpoints"
     return ck.exists() and any(".orbax-checkpoint-tmp" in p.name for p in ck.iterdir())

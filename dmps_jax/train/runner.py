@@ -767,7 +767,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             **prov, "wall_time_s": wall, "final_step": step, "completed": completed,
             "status": status, "env_steps_per_s": rate, "first_chunk_s": first_chunk_s,
             "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": prev_sessions})
-    if signals.received is not None:
+    if status == "interrupted":             # a signal during the last chunk: completed anyway
         raise RunInterrupted(run_dir, step, checkpoint, signals.received)
     return RunResult(run_dir=run_dir, state=state, summary=summary, config=config, seeds=seeds,
                      trainer=trainer, completed=completed, status=status)
