@@ -198,9 +198,9 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
 
 
 class JsonlWriter:
-    """Append rows to a ``.jsonl`` file, one JSON object a line. Each `write` is one ``write(2)``
-    of whole lines followed by ``fsync``, so rows that `write` returned from survive a crash or a
-    power cut. A crash inside the call can leave at most an unterminated last line, which
+    """Append rows to a ``.jsonl`` file, one JSON object a line. Each `write` appends its whole
+    lines in one ``write(2)`` (repeated only for a partial write) followed by ``fsync``, so rows
+    that `write` returned from survive a crash or a power cut. A crash inside the call can leave at most an unterminated last line, which
     `truncate_jsonl` (resume) removes and `scan_jsonl` reports; a failed write (disk full) is
     cut back to the previous end of the file before the ``OSError`` propagates, so no partial row
     remains. Opening a file whose last line is torn raises `MetricsError`."""
