@@ -124,7 +124,11 @@ def test_sigint_during_compilation_and_a_second_writer(compile_cache, tmp_path, 
     ends exactly like the uninterrupted one. (First in this file: its compilation fills the
     cache the in-process reference run then reads.)"""
     run_dir = tmp_path / "run"
-    proc = _cli([*CLI_TINY, "--run-dir", str(run_dir)], compile_cache)
+    # the chunk must really be compiled: if this process has already filled the shared cache
+    # (another order of tests, pytest-xdist), the CLI gets a cold cache of its own
+    warm = any(compile_cache.glob("jit__run_chunk*"))
+    proc = _cli([*CLI_TINY, "--run-dir", str(run_dir)],
+                tmp_path / "cold_cache" if warm else compile_cache)
     try:
         assert _wait_for(lambda: (run_dir / "run.json").exists(), proc), proc.communicate()
         with pytest.raises(runner.RunLockedError, match=f"pid {proc.pid} "):
