@@ -106,8 +106,9 @@ ROW_FIELDS = {
                 "length": float, "triggers_per_episode": float, "unsafe_per_episode": float},
     EPISODES_FILE: {"step": int, "seed": int, "return": float, "length": int, "triggers": int,
                     "unsafe": int},
-    TRAIN_FILE: {"step": int, "seed": int, "triggers": int, "unsafe": int, "episodes": int,
-                 "critic_loss": float, "actor_loss": float},
+    TRAIN_FILE: {"step": int, "seed": int, "triggers": int, "unsafe": int,
+                 "fallback_uncertified": int, "episodes": int, "critic_loss": float,
+                 "actor_loss": float},
 }
 
 
@@ -446,8 +447,7 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
             (r["unsafe_per_episode"] or 0.0) * eval_episodes for r in ev)))
         row["train_unsafe_total"] = int(sum(r["unsafe"] for r in tr))
         row["train_triggers_total"] = int(sum(r["triggers"] for r in tr))
-        row["train_fallback_uncertified_total"] = int(sum(r.get("fallback_uncertified", 0)
-                                                          for r in tr))
+        row["train_fallback_uncertified_total"] = int(sum(r["fallback_uncertified"] for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
         row["evaluations"] = len(ev)
         per_seed.append(row)
