@@ -158,3 +158,14 @@ class SafeEnv:
         obs = jnp.where(done, reset_obs, final_obs)
         state_out = tree_select(done, reset_state, next_state)
         return obs, state_out, jnp.asarray(reward, jnp.float32), terminated, truncated, info
+
+    # ---- spaces (gymnax style, `dmps_jax.envs.spaces`) ----------------------------------
+    def action_space(self, params: EnvParams):
+        """The `spaces.Box` [-1, 1]^action_dim of normalised actions."""
+        from dmps_jax.envs.spaces import Box, action_bounds
+        return Box(*action_bounds(self))
+
+    def observation_space(self, params: EnvParams):
+        """The `spaces.Box` of ``observation`` (`spaces.observation_bounds`)."""
+        from dmps_jax.envs.spaces import Box, observation_bounds
+        return Box(*observation_bounds(self, params))
