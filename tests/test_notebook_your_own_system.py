@@ -1,4 +1,5 @@
-"""`notebooks/your_own_system.ipynb`: it runs in a real Jupyter kernel and draws (PNG outputs),
+"""`notebooks/your_own_system.ipynb`: it runs in a real Jupyter kernel and draws (PNG outputs;
+slow: ``tests/test_notebooks.py`` runs its cells in the default suite),
 and its system, taken from the notebook's own first code cell, stays safe under hypothesis-drawn
 proposals (garbage included) through MPS and DMPS, jitted and vmapped."""
 import json
@@ -8,6 +9,7 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -65,6 +67,7 @@ def test_property_notebook_system_never_enters_the_disk(proposals, ys):
         assert bool(jnp.all(safe))
 
 
+@pytest.mark.slow
 def test_notebook_runs_in_a_kernel_and_draws(monkeypatch):
     import nbclient
     import nbformat

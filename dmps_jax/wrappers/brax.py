@@ -1,0 +1,179 @@
+"""brax adapters: any benchmark as a brax ``Env``, and the MPS / DMPS shields as brax ``Wrapper``s.
+
+    from brax.training.agents.ppo import train as ppo
+    from dmps_jax.wrappers.brax import BraxEnv, MPSShieldWrapper
+    env = MPSShieldWrapper(BraxEnv("single-gate-point"))
+    make_policy, params, metrics = ppo.train(env, num_timesteps=..., episode_length=500, ...)
+    metrics["eval/episode_cost"]      # summed per-step cost of the evaluation episodes
+
+Needs the ``[brax]`` extra (``brax>=0.14,<0.15``). brax 0.14's trainers call
+``jax.device_put_replicated``, which jax 0.10 removed; importing this module reinstates it (only
+if it is missing) as the replacement jax documents: ``jax.device_put`` of the stacked copies
+with a ``NamedSharding`` over the devices (`_device_put_replicated`).
+
+`BraxEnv` (one unbatched copy; brax's training wrappers add ``vmap``, the time limit and the
+auto-reset):
+
+- ``state.pipeline_state``: the benchmark's state pytree; ``state.obs`` its observation;
+- ``step``: the documented clamp of the action (`dmps_jax.envs.sanitize_action`), then the
+  benchmark's ``dynamics`` and ``reward``; ``done`` = task success (1.0); there is no time
+  limit and no reset inside (pass ``episode_length`` to the trainer);
+- ``state.metrics``: ``cost`` (1.0 if the state entered is unsafe; brax sums metrics into
+  episode totals, so ``eval/episode_cost`` counts unsafe steps).
+
+`MPSShieldWrapper(env)` and `DMPSShieldWrapper(env, critic=None, actor=None, planner=None)`
+wrap a `BraxEnv` (before brax's training wrappers, so they see one copy's state): the proposal
+is checked on ``state.pipeline_state`` and the shield's action is passed on. Their metrics, all
+float32 scalars per step (episode sums in brax's episode metrics): ``shield_triggered``,
+``shield_reason_<name>`` (one per code of `dmps_jax.shield.REASONS`, 1.0 on the step whose
+proposal got that code), and every other scalar field of the shield's `ShieldInfo` as
+``shield_<field>`` (DMPS: the planner's scalar `PlanInfo` fields as ``shield_plan_<field>``).
+The executed action is in ``state.info["shield_action"]``. The DMPS critic and actor are as
+in `dmps_jax.wrappers.gymnasium` (default: critic 0, actor 0). Under brax's ``VmapWrapper`` the
+planner's ``cond`` becomes a ``select``: DMPS pays one planner call per copy and step.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State, Wrapper
+
+from dmps_jax.envs import SafeEnv, make, sanitize_action
+from dmps_jax.shield import REASONS, dmps_shield, mps_shield
+from dmps_jax.wrappers.gymnasium import ShieldConfig
+
+
+def _device_put_replicated(x, devices):
+    """``jax.device_put_replicated`` (removed in jax 0.10): one copy of every leaf of ``x`` per
+    device, stacked on a leading axis sharded over ``devices``."""
+    devices = list(devices)
+    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("devices",)),
+                                          jax.sharding.PartitionSpec("devices"))
+    return jax.tree_util.tree_map(
+        lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+
+try:
+    jax.device_put_replicated
+except AttributeError:
+    jax.device_put_replicated = _device_put_replicated
+
+
+class BraxEnv(Env):
+    """A benchmark (``name``) or any `SafeEnv` with its params, as a brax ``Env``."""
+
+    def __init__(self, name: str | SafeEnv, params: Any = None):
+        if isinstance(name, SafeEnv):
+            if params is None:
+                raise ValueError("BraxEnv(env, params): give the params of a SafeEnv instance")
+            self.safe_env, self.params = name, params
+        else:
+            self.safe_env, default = make(name)
+            self.params = default if params is None else params
+
+    def reset(self, rng: jax.Array) -> State:
+        obs, s = self.safe_env.reset(rng, self.params)
+        zero = jnp.zeros((), jnp.float32)
+        return State(pipeline_state=s, obs=obs, reward=zero, done=zero,
+                     metrics={"cost": zero}, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        env, params = self.safe_env, self.params
+        env.check_action_shape(action)
+        action = sanitize_action(action)
+        nxt = env.dynamics(state.pipeline_state, action, params)
+        reward, terminated = env.reward(state.pipeline_state, action, nxt, params)
+        cost = (~env.is_safe(nxt, params)).astype(jnp.float32)
+        return state.replace(pipeline_state=nxt, obs=env.observation(nxt, params),
+                             reward=jnp.asarray(reward, jnp.float32),
+                             done=jnp.asarray(terminated, jnp.float32),
+                             metrics={**state.metrics, "cost": cost})
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.safe_env.obs_dim)
+
+    @property
+    def action_size(self) -> int:
+        return int(self.safe_env.action_dim)
+
+    @property
+    def backend(self) -> str:
+        return "dmps_jax"
+
+
+def _shield_metrics(info) -> dict:
+    """A `ShieldInfo` as float32 scalar metrics (see the module docstring)."""
+    out = {"shield_triggered": jnp.asarray(info.triggered, jnp.float32)}
+    for code, name in enumerate(REASONS):
+        out[f"shield_reason_{name}"] = (info.reason == code).astype(jnp.float32)
+
+    def add(prefix, record):
+        for field in dataclasses.fields(record):
+            value = getattr(record, field.name)
+            if value is None or (prefix == "shield_" and field.name in ("triggered", "reason")):
+                continue
+            if dataclasses.is_dataclass(value):
+                add(f"{prefix}{field.name}_", value)
+            elif jnp.ndim(value) == 0:
+                out[f"{prefix}{field.name}"] = jnp.asarray(value, jnp.float32)
+    add("shield_", info)
+    return out
+
+
+class _ShieldWrapper(Wrapper):
+    """Shared part of the two shield wrappers: ``_shield(state, action, key) -> (action,
+    ShieldInfo)`` is the subclass's."""
+
+    def __init__(self, env: BraxEnv):
+        super().__init__(env)
+        if not isinstance(env, BraxEnv):
+            raise TypeError("shield wrappers wrap a dmps_jax BraxEnv itself (inside brax's "
+                            f"training wrappers), got {type(env).__name__}")
+
+    def _shield(self, state, action, key):
+        raise NotImplementedError
+
+    def reset(self, rng: jax.Array) -> State:
+        key, rng = jax.random.split(rng)
+        state = self.env.reset(rng)
+        names = jax.eval_shape(
+            lambda s: _shield_metrics(self._shield(s, jnp.zeros(self.action_size), key)[1]),
+            state)
+        zeros = {k: jnp.zeros((), jnp.float32) for k in names}
+        state.info["shield_key"] = key
+        state.info["shield_action"] = jnp.zeros(self.action_size, jnp.float32)
+        return state.replace(metrics={**state.metrics, **zeros})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        key, sub = jax.random.split(state.info["shield_key"])
+        executed, info = self._shield(state, action, sub)
+        nstate = self.env.step(state, executed)
+        nstate.info["shield_key"] = key
+        nstate.info["shield_action"] = executed
+        return nstate.replace(metrics={**nstate.metrics, **_shield_metrics(info)})
+
+
+class MPSShieldWrapper(_ShieldWrapper):
+    """MPS: the proposal if it is recoverable, else the benchmark's backup action."""
+
+    def _shield(self, state, action, key):
+        inner = self.env
+        return mps_shield(inner.safe_env, inner.params, state.pipeline_state, action)
+
+
+class DMPSShieldWrapper(_ShieldWrapper):
+    """DMPS: the proposal if it is recoverable, else the first action of a recoverable plan."""
+
+    def __init__(self, env: BraxEnv, critic=None, actor=None, planner=None):
+        super().__init__(env)
+        self.shield = ShieldConfig.build(env.safe_env, "dmps", critic, actor, planner)
+
+    def _shield(self, state, action, key):
+        inner, s = self.env, self.shield
+        return dmps_shield(inner.safe_env, inner.params, state.pipeline_state, action, s.critic,
+                           s.actor, key, s.planner)
