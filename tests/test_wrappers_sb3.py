@@ -1,0 +1,56 @@
+"""A third-party agent through the shield: stable-baselines3's PPO (torch, CPU) trains on
+gymnasium-made, MPS-shielded benchmarks with zero unsafe steps (counted from ``info["cost"]``
+on every training step by an SB3 callback)."""
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dmps_jax
+
+import stable_baselines3 as sb3  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.env_checker import check_env  # noqa: E402
+
+gym.register_envs(dmps_jax)
+
+
+class CostCounter(BaseCallback):
+    """Sums ``info["cost"]`` and the shield triggers over every step SB3 takes."""
+
+    def __init__(self):
+        super().__init__()
+        self.steps = self.cost = self.triggers = 0
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            self.steps += 1
+            self.cost += info["cost"]
+            self.triggers += info["triggered"]
+        return True
+
+
+def _train(env_id: str, timesteps: int, **make_kwargs) -> CostCounter:
+    env = gym.make(env_id, shield="mps", **make_kwargs)
+    model = sb3.PPO("MlpPolicy", env, n_steps=128, batch_size=64, n_epochs=2, seed=0,
+                    device="cpu", policy_kwargs={"net_arch": [16, 16]})
+    counter = CostCounter()
+    model.learn(total_timesteps=timesteps, callback=counter)
+    action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
+    assert env.action_space.contains(action.astype(np.float32))
+    return counter
+
+
+def test_sb3_env_checker_accepts_the_wrapper():
+    check_env(gym.make("dmps_jax/road-v0").unwrapped, warn=True)
+
+
+def test_sb3_ppo_trains_through_the_shield_short():
+    counter = _train("dmps_jax/road-v0", 512)
+    assert counter.steps >= 512 and counter.cost == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", ["dmps_jax/road-v0", "dmps_jax/single-gate-point-v0"])
+def test_sb3_ppo_trains_a_few_thousand_steps_with_zero_unsafe(env_id):
+    counter = _train(env_id, 3000)
+    assert counter.steps >= 3000 and counter.cost == 0 and counter.triggers > 0
