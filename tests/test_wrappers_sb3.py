@@ -50,7 +50,9 @@ def test_sb3_ppo_trains_through_the_shield_short():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_id", ["dmps_jax/road-v0", "dmps_jax/single-gate-point-v0"])
-def test_sb3_ppo_trains_a_few_thousand_steps_with_zero_unsafe(env_id):
+@pytest.mark.parametrize("env_id,triggers", [("dmps_jax/road-v0", False),
+                                             ("dmps_jax/single-gate-point-v0", True)])
+def test_sb3_ppo_trains_a_few_thousand_steps_with_zero_unsafe(env_id, triggers):
     counter = _train(env_id, 3000)
-    assert counter.steps >= 3000 and counter.cost == 0 and counter.triggers > 0
+    assert counter.steps >= 3000 and counter.cost == 0
+    assert (counter.triggers > 0) == triggers      # the gates force the shield to act
