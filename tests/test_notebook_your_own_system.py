@@ -3,7 +3,6 @@ slow: ``tests/test_notebooks.py`` runs its cells in the default suite),
 and its system, taken from the notebook's own first code cell, stays safe under hypothesis-drawn
 proposals (garbage included) through MPS and DMPS, jitted and vmapped."""
 import json
-import os
 import pathlib
 
 import jax

@@ -73,8 +73,9 @@ _FORKED_AFTER_JAX_STARTED = False
 
 def _after_fork_in_child() -> None:
     global _FORKED_AFTER_JAX_STARTED
-    from jax._src import xla_bridge
-    _FORKED_AFTER_JAX_STARTED = xla_bridge.backends_are_initialized()
+    from jax._src import xla_bridge  # no public API tells this without starting a backend
+    started = getattr(xla_bridge, "backends_are_initialized", lambda: True)
+    _FORKED_AFTER_JAX_STARTED = started()
 
 
 if hasattr(os, "register_at_fork"):
