@@ -6,8 +6,8 @@
     obs, reward, terminated, truncated, info = env.step(agent_action)
     envs = gymnasium.make_vec("dmps_jax/single-gate-point-v0", num_envs=64)   # one compile
 
-Ids (`dmps_jax.wrappers.registration.GYM_IDS`): ``dmps_jax/<benchmark>-v0`` for the 13 benchmarks with ``+`` spelled ``-plus``
-(gymnasium ids cannot hold ``+``): ``obstacle``, ``obstacle2``, ``mount-car``, ``road``,
+Ids (`dmps_jax.wrappers.registration.GYM_IDS`): ``dmps_jax/<benchmark>-v0`` for the 13
+benchmarks, ``+`` spelled ``-plus`` (gymnasium ids cannot hold ``+``): ``obstacle``, ``obstacle2``, ``mount-car``, ``road``,
 ``road2d``, ``{dynamic-obstacles,single-gate,double-gates,double-gates-plus}-{point,car}``.
 ``gymnasium.register_envs(dmps_jax)`` is the linter-friendly way to import them.
 
@@ -38,8 +38,9 @@ over the episode so far), ``action``; with a shield also every field of the shie
 ``plan``, a dict of the planner's `PlanInfo`). A ``step`` after ``terminated`` raises
 ``RuntimeError`` until ``reset``.
 
-Compilation: all instances with the same benchmark, shield and planner share one compiled step
-(``SyncVectorEnv`` copies do not recompile). JAX and ``fork`` do not mix: an
+Compilation: all instances with the same benchmark, shield, planner (and DMPS critic / actor
+functions; new weights are fine) share one compiled step (``SyncVectorEnv`` copies do not
+recompile). JAX and ``fork`` do not mix: an
 ``AsyncVectorEnv`` must use ``context="spawn"`` (``gymnasium.make_vec(id, n,
 vectorization_mode="async", vector_kwargs={"context": "spawn"})``); an env created in a process
 forked after JAX started raises ``RuntimeError`` instead of hanging. The native vector env
