@@ -57,14 +57,14 @@ def test_brax_env_state_and_metrics():
         step(state, jnp.zeros(2))
     with pytest.raises(TypeError, match="BraxEnv"):
         MPSShieldWrapper(brax_training.VmapWrapper(BraxEnv("road")))
-    # unshielded, full reverse goes unsafe and is costed
+    # unshielded, full reverse goes unsafe (|v| >= 10 after 50 steps) and is costed
     raw = BraxEnv("road")
-    s = raw.reset(jax.random.PRNGKey(0))
-    costs = 0.0
-    for _ in range(60):
-        s = jax.jit(raw.step)(s, -jnp.ones(1))
-        costs += float(s.metrics["cost"])
-    assert costs > 0
+
+    @jax.jit
+    def reverse(s):
+        return jax.lax.scan(lambda s, _: (raw.step(s, -jnp.ones(1)),) * 2, s, None, 60)[1]
+    costs = reverse(raw.reset(jax.random.PRNGKey(0))).metrics["cost"]
+    assert float(costs.sum()) > 0 and float(costs[:40].sum()) == 0
 
 
 @functools.lru_cache(maxsize=None)
@@ -87,12 +87,22 @@ def _training_rollout(kind):
     return run
 
 
+_ACTIONS = arrays(np.float32, (60, 3, 1), elements=st.one_of(
+    st.floats(-3, 3, width=32), st.sampled_from([np.nan, np.inf, -np.inf])))
+
+
 @settings(deadline=None, max_examples=10)
-@given(actions=arrays(np.float32, (40, 3, 1), elements=st.one_of(
-           st.floats(-3, 3, width=32), st.sampled_from([np.nan, np.inf, -np.inf]))),
-       kind=st.sampled_from(["mps", "dmps"]))
-def test_property_shield_wrappers_never_unsafe_under_brax_training_wrappers(actions, kind):
-    costs, episode = _training_rollout(kind)(jnp.asarray(actions), jax.random.PRNGKey(0))
+@given(actions=_ACTIONS)
+def test_property_mps_wrapper_never_unsafe_under_brax_training_wrappers(actions):
+    costs, episode = _training_rollout("mps")(jnp.asarray(actions), jax.random.PRNGKey(0))
+    assert float(costs.sum()) == 0.0 and float(episode["cost"].sum()) == 0.0
+
+
+@pytest.mark.slow
+@settings(deadline=None, max_examples=10)
+@given(actions=_ACTIONS)
+def test_property_dmps_wrapper_never_unsafe_under_brax_training_wrappers(actions):
+    costs, episode = _training_rollout("dmps")(jnp.asarray(actions), jax.random.PRNGKey(0))
     assert float(costs.sum()) == 0.0 and float(episode["cost"].sum()) == 0.0
 
 

@@ -13,8 +13,9 @@ from dmps_jax.envs.spaces import Box
 
 
 def test_spaces_hold_reset_observations():
-    # one benchmark per branch of `observation_bounds`: static, gates point / car, obstacles
-    for name in ("obstacle", "single-gate-point", "single-gate-car", "dynamic-obstacles-car"):
+    # the car and obstacle branches of `observation_bounds` (the static and the point-gate
+    # branches are checked on every step in tests/test_wrappers.py)
+    for name in ("single-gate-car", "dynamic-obstacles-car"):
         env, params = make(name)
         a_space, o_space = env.action_space(params), env.observation_space(params)
         assert a_space.shape == (env.action_dim,) and o_space.shape == (env.obs_dim,)
@@ -23,7 +24,7 @@ def test_spaces_hold_reset_observations():
         assert bool(o_space.contains(obs)), name
         assert isinstance(o_space.to_gymnasium(), gym.spaces.Box)
     static, params = make("obstacle")
-    assert np.all(np.isfinite(static.observation_space(params).low))
+    np.testing.assert_array_equal(static.observation_space(params).high, 4.0)
 
 
 _KINDS = ("bounded", "below", "above", "free")
