@@ -145,3 +145,11 @@ def test_brax_trainers_on_single_gate(algo, kind):
                                               hidden_layer_sizes=(16, 16)))
     assert env.counts["steps"] >= 2000 and env.counts["unsafe"] == 0
     assert metrics["eval/episode_cost"] == 0.0
+
+
+def test_brax_env_refuses_untested_params():
+    env = BraxEnv("road")
+    with pytest.raises(ValueError, match="max_steps"):
+        BraxEnv(env.safe_env, env.params.replace(max_steps=0))
+    with pytest.raises(ValueError, match="params"):
+        BraxEnv(env.safe_env)

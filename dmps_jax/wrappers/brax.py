@@ -64,16 +64,18 @@ except AttributeError:
 
 
 class BraxEnv(Env):
-    """A benchmark (``name``) or any `SafeEnv` with its params, as a brax ``Env``."""
+    """A benchmark (``name``) or any `SafeEnv` with its params, as a brax ``Env``; ``params``
+    must pass ``SafeEnv.validate_params`` (``ValueError`` otherwise)."""
 
     def __init__(self, name: str | SafeEnv, params: Any = None):
         if isinstance(name, SafeEnv):
             if params is None:
                 raise ValueError("BraxEnv(env, params): give the params of a SafeEnv instance")
-            self.safe_env, self.params = name, params
+            self.safe_env = name
         else:
             self.safe_env, default = make(name)
-            self.params = default if params is None else params
+            params = default if params is None else params
+        self.params = self.safe_env.validate_params(params)
 
     def reset(self, rng: jax.Array) -> State:
         obs, s = self.safe_env.reset(rng, self.params)

@@ -59,13 +59,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs import make, sanitize_action
+from dmps_jax.envs.base import MAX_STEPS_COUNT
 from dmps_jax.shield import dmps_shield_batch, mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 
 SHIELDS = ("mps", "dmps", None)
 RENDER_MODES = (None, "rgb_array")
-#: an internal time limit that is never reached (time limits are gymnasium's)
-NO_TIME_LIMIT = np.iinfo(np.int32).max
+#: the internal time limit of the single env: the step counter's saturation value, never reached
+#: in practice (time limits are gymnasium's ``TimeLimit``)
+NO_TIME_LIMIT = MAX_STEPS_COUNT
 
 
 # ---- fork guard ---------------------------------------------------------------------------
@@ -232,7 +234,7 @@ class ShieldedGymEnv(gym.Env):
         if render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be one of {RENDER_MODES}, got {render_mode!r}")
         self.env, params = make(name)
-        self.params = params.replace(max_steps=NO_TIME_LIMIT)
+        self.params = self.env.validate_params(params.replace(max_steps=NO_TIME_LIMIT))
         self.shield = ShieldConfig.build(self.env, shield, critic, actor, planner)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": render_fps(params)}

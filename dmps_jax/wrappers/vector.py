@@ -61,7 +61,7 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         if not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be a positive int, got "
                              f"{max_episode_steps!r}")
-        self.params = params.replace(max_steps=int(max_episode_steps))
+        self.params = self.env.validate_params(params.replace(max_steps=int(max_episode_steps)))
         self.shield = ShieldConfig.build(self.env, shield, critic, actor, planner)
         self.num_envs = int(num_envs)
         self.render_mode = None
