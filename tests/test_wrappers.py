@@ -232,12 +232,15 @@ def test_property_mps_vector_env_never_unsafe(actions):
         assert not info["unsafe"].any() and info["cost"].sum() == 0.0
 
 
+_SMALL_PLANNER = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
+
+
 @settings(deadline=None, max_examples=10)
 @given(actions=_ROAD_ACTIONS)
 def test_property_dmps_default_critic_never_unsafe(actions):
     # the single env and a one-copy vector env share one compiled DMPS step
-    env = ShieldedGymEnv("road", shield="dmps")
-    envs = ShieldedVectorEnv("road", num_envs=1, shield="dmps")
+    env = ShieldedGymEnv("road", shield="dmps", planner=_SMALL_PLANNER)
+    envs = ShieldedVectorEnv("road", num_envs=1, shield="dmps", planner=_SMALL_PLANNER)
     env.reset(seed=0)
     envs.reset(seed=0)
     for a in actions:
@@ -259,8 +262,7 @@ def test_dmps_with_a_user_critic_and_actor():
     def actor(w, obs):
         return w[:1]
 
-    planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
-    env = ShieldedGymEnv("road", shield="dmps", planner=planner,
+    env = ShieldedGymEnv("road", shield="dmps", planner=_SMALL_PLANNER,
                          critic=jax.tree_util.Partial(critic, weights),
                          actor=jax.tree_util.Partial(actor, weights))
     env.reset(seed=0)
