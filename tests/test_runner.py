@@ -38,6 +38,7 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
         "episode_mask": mask,
         "train_triggers": np.array([3, 4][:S], np.int32),
         "train_unsafe": np.array([0, 1][:S], np.int32),
+        "train_fallback_uncertified": np.array([0, 0][:S], np.int32),
         "critic_loss": np.array([0.5, 0.25][:S], np.float32),
         "actor_loss": np.array([-1.0, np.nan][:S], np.float32),
         "eval_ran": np.array(eval_ran),
