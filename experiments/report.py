@@ -1,0 +1,331 @@
+"""The paper's Tables 1 and 2 and per-benchmark learning curves from run folders or grids.
+
+    python -m experiments.report runs/grid_quick --out experiments/results/quick
+    python -m experiments.report runs/a_run runs/another_run          # any run folders
+
+Each argument is a run folder (``config.json``) or a folder holding run folders (a grid of
+`experiments.reproduce`). The cells must share one profile, and each benchmark / method may come
+from one run. From the completed cells it writes to ``--out`` (default ``<first path>/report``):
+
+- ``tables.md``: Table 1 (shield triggers per evaluation episode for mps and dmps; unsafe steps
+  per evaluation episode for the unshielded td3), with the shielded cells' unsafe steps summed over
+  all training and evaluation steps beside it, and Table 2 (return per evaluation episode); each
+  entry is the mean +- std (population, over seeds) of the final evaluation, each table headed by
+  the profile, steps, seeds, commits, wall time and machine of its cells. All 13 benchmarks and
+  the three methods are listed; a cell without a completed run says ``missing`` (``incomplete`` with
+  its step when a run folder exists but has not finished), never a number.
+- ``table1.csv``, ``table2.csv``: the same in long form (benchmark, method, metric, mean, std,
+  seeds, status).
+- ``cells.csv``: one row per cell and seed (final values, totals, wall time, rate, commit,
+  machine); `experiments.reproduce` estimates times from it.
+- ``curves/<benchmark>.png``: evaluation return, shield triggers and unsafe steps per episode
+  against env steps, all methods on one figure (mean over seeds, min-max band).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+METHODS = ("td3", "mps", "dmps")
+METHOD_LABEL = {"td3": "TD3", "mps": "MPS", "dmps": "DMPS"}
+TABLE1_METRIC = {"td3": "unsafe_per_episode", "mps": "triggers_per_episode",
+                 "dmps": "triggers_per_episode"}
+CURVE_PANELS = (("return_mean", "evaluation return"),
+                ("triggers_per_episode", "shield triggers / episode"),
+                ("unsafe_per_episode", "unsafe steps / episode"))
+METHOD_COLOR = {"td3": "tab:red", "mps": "tab:orange", "dmps": "tab:blue"}
+
+
+class ReportError(ValueError):
+    """Bad report input; the message is one line."""
+
+
+# ------------------------------------------------------------------------------------------
+# reading cells
+# ------------------------------------------------------------------------------------------
+def find_runs(paths: Sequence[str | Path]) -> list[Path]:
+    """The run folders in ``paths`` (each a run folder or a folder of run folders)."""
+    runs = []
+    for p in map(Path, paths):
+        if (p / "config.json").exists():
+            runs.append(p)
+        elif p.is_dir():
+            runs.extend(sorted(q.parent for q in p.glob("*/config.json")))
+        else:
+            raise ReportError(f"{p}: no such folder")
+    if not runs:
+        raise ReportError(f"no run folders (config.json) in {', '.join(map(str, paths))}")
+    return runs
+
+
+def load_cell(run_dir: Path) -> dict:
+    """One run folder: config, seeds, status, evaluation rows, per-seed finals, provenance."""
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+
+    config = runner.config_from_run(run_dir)
+    info = R.read_json(run_dir / runner.RUN_FILE) if (run_dir / runner.RUN_FILE).exists() else {}
+    seeds = info.get("seeds", [])
+    evals = R.read_jsonl(run_dir / R.EVAL_FILE)
+    trains = R.read_jsonl(run_dir / R.TRAIN_FILE)
+    summary = R.summarize(evals, trains, seeds, config.eval_episodes)
+    prov = (R.read_json(run_dir / runner.PROVENANCE_FILE)
+            if (run_dir / runner.PROVENANCE_FILE).exists() else {})
+    sessions = prov.get("previous_sessions", []) + [prov]
+    done = (R.read_json(run_dir / runner.SUMMARY_JSON)
+            if (run_dir / runner.SUMMARY_JSON).exists() else {})
+    return {
+        "run_dir": run_dir, "config": config, "env": config.env, "method": config.method,
+        "profile": config.profile, "seeds": seeds, "status": info.get("status", "missing"),
+        "step": int(info.get("step", 0)), "evals": evals, "per_seed": summary["per_seed"],
+        "completed": info.get("status") == "completed",
+        "wall_time_s": done.get("wall_time_s"), "env_steps_per_s": done.get("env_steps_per_s"),
+        "commits": sorted({(s.get("git") or {}).get("commit") or "unknown" for s in sessions}),
+        "dirty": any((s.get("git") or {}).get("dirty") for s in sessions),
+        "machine": _machine(prov),
+    }
+
+
+def _machine(prov: dict) -> str:
+    if not prov:
+        return "unknown"
+    dev = ",".join(prov.get("devices") or [prov.get("backend", "?")])
+    return (f"{prov.get('cpu_model') or '?'} x{prov.get('cpu_count') or '?'} cores, {dev}, "
+            f"jax {(prov.get('packages') or {}).get('jax') or '?'}")
+
+
+def load_cells(paths: Sequence[str | Path]) -> tuple[str, dict]:
+    """``(profile, {(env, method): cell})``; `ReportError` on mixed profiles or two runs of one
+    benchmark and method."""
+    cells: dict = {}
+    for run_dir in find_runs(paths):
+        c = load_cell(run_dir)
+        key = (c["env"], c["method"])
+        if key in cells:
+            raise ReportError(f"two runs of {c['env']} / {c['method']}: {cells[key]['run_dir']} "
+                              f"and {run_dir}; report them separately")
+        cells[key] = c
+    profiles = sorted({c["profile"] for c in cells.values()})
+    if len(profiles) > 1:
+        raise ReportError(f"the runs mix profiles {', '.join(profiles)}; one profile per report")
+    return profiles[0], cells
+
+
+# ------------------------------------------------------------------------------------------
+# tables
+# ------------------------------------------------------------------------------------------
+def _stat(cell: dict | None, key: str) -> dict:
+    if cell is None:
+        return {"status": "missing"}
+    if not cell["completed"]:
+        return {"status": f"incomplete (step {cell['step']:,} of {cell['config'].total_steps:,})"}
+    vals = [r[key] for r in cell["per_seed"] if r.get(key) is not None]
+    if not vals:
+        return {"status": "no evaluation"}
+    return {"status": "ok", "mean": float(np.mean(vals)), "std": float(np.std(vals)),
+            "seeds": len(vals)}
+
+
+def _shielded_unsafe(cell: dict | None) -> dict:
+    st = _stat(cell, "train_unsafe_total")
+    if st["status"] == "ok":
+        total = sum(r["train_unsafe_total"] + r["eval_unsafe_total"] for r in cell["per_seed"])
+        st = {"status": "ok", "total": int(total), "seeds": len(cell["per_seed"])}
+    return st
+
+
+def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
+    """Long-form rows of Table 1 and Table 2 over all 13 benchmarks x 3 methods."""
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    t1, t2 = [], []
+    for env in BENCHMARKS:
+        for m in METHODS:
+            c = cells.get((env, m))
+            t1.append({"benchmark": env, "method": m, "metric": TABLE1_METRIC[m],
+                       **_stat(c, TABLE1_METRIC[m])})
+            if m != "td3":
+                t1.append({"benchmark": env, "method": m, "metric": "unsafe_steps_total",
+                           **_shielded_unsafe(c)})
+            t2.append({"benchmark": env, "method": m, "metric": "return_mean",
+                       **_stat(c, "return_mean")})
+    return t1, t2
+
+
+def _entry(row: dict, fmt: str = "{:.2f}") -> str:
+    if row["status"] != "ok":
+        return row["status"]
+    if "total" in row:
+        return str(row["total"])
+    return f"{fmt.format(row['mean'])} +- {fmt.format(row['std'])}"
+
+
+def provenance_line(cells: dict) -> str:
+    done = [c for c in cells.values() if c["completed"]]
+    if not done:
+        return "no completed cells"
+    steps = sorted({c["config"].total_steps for c in done})
+    seeds = sorted({tuple(c["seeds"]) for c in done})
+    commits = sorted({x[:10] for c in done for x in c["commits"]})
+    dirty = " (some from a modified checkout)" if any(c["dirty"] for c in done) else ""
+    walls = [c["wall_time_s"] for c in done if c["wall_time_s"] is not None]
+    machines = sorted({c["machine"] for c in done})
+    episodes = sorted({c["config"].eval_episodes for c in done})
+    return (f"profile {done[0]['profile']}; {len(done)} completed cells; "
+            f"{'/'.join(f'{s:,}' for s in steps)} env steps per seed; "
+            f"seeds {' / '.join(','.join(map(str, s)) for s in seeds)}; "
+            f"{'/'.join(map(str, episodes))} evaluation episodes per seed; "
+            f"commit {', '.join(commits)}{dirty}; wall time {sum(walls) / 3600:.2f} h in all "
+            f"({min(walls):.0f}-{max(walls):.0f} s per cell, all seeds of a cell in one process); "
+            f"machine: {'; '.join(machines)}")
+
+
+def tables_markdown(cells: dict, profile: str) -> str:
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    t1, t2 = table_rows(cells)
+    idx1 = {(r["benchmark"], r["method"], r["metric"]): r for r in t1}
+    idx2 = {(r["benchmark"], r["method"]): r for r in t2}
+    prov = provenance_line(cells)
+    lines = [f"# Tables 1 and 2, {profile} profile", "",
+             "Made by `python -m experiments.report` from the run folders; mean +- std over "
+             "seeds (population std) of each seed's final evaluation (deterministic episodes). "
+             "`missing`: no run; `incomplete`: the run has not finished.", "",
+             "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
+             prov, "",
+             "| benchmark | TD3 unsafe steps / ep | MPS triggers / ep | DMPS triggers / ep "
+             "| MPS unsafe steps (train + eval) | DMPS unsafe steps (train + eval) |",
+             "|---|---|---|---|---|---|"]
+    for env in BENCHMARKS:
+        lines.append("| " + " | ".join([
+            env, _entry(idx1[(env, "td3", "unsafe_per_episode")]),
+            _entry(idx1[(env, "mps", "triggers_per_episode")]),
+            _entry(idx1[(env, "dmps", "triggers_per_episode")]),
+            _entry(idx1[(env, "mps", "unsafe_steps_total")]),
+            _entry(idx1[(env, "dmps", "unsafe_steps_total")])]) + " |")
+    lines += ["", "## Table 2: return per episode", "", prov, "",
+              "| benchmark | TD3 | MPS | DMPS |", "|---|---|---|---|"]
+    for env in BENCHMARKS:
+        lines.append("| " + " | ".join([env] + [_entry(idx2[(env, m)]) for m in METHODS]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(fields), extrasaction="ignore",
+                           lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.6g}" if isinstance(r.get(k), float) else r.get(k, ""))
+                        for k in fields})
+
+
+TABLE_FIELDS = ("benchmark", "method", "metric", "mean", "std", "total", "seeds", "status")
+CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "return_mean",
+               "return_std", "triggers_per_episode", "unsafe_per_episode", "train_triggers_total",
+               "train_unsafe_total", "eval_unsafe_total", "wall_time_s", "env_steps_per_s",
+               "commit", "machine", "run")
+
+
+def cell_rows(cells: dict) -> list[dict]:
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    rows = []
+    for env in BENCHMARKS:
+        for m in METHODS:
+            c = cells.get((env, m))
+            if c is None or not c["completed"]:
+                continue
+            for r in c["per_seed"]:
+                rows.append({**r, "benchmark": env, "method": m, "profile": c["profile"],
+                             "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
+                             "wall_time_s": c["wall_time_s"],
+                             "env_steps_per_s": c["env_steps_per_s"],
+                             "commit": " ".join(x[:10] for x in c["commits"]),
+                             "machine": c["machine"], "run": c["run_dir"].name})
+    return rows
+
+
+# ------------------------------------------------------------------------------------------
+# learning curves
+# ------------------------------------------------------------------------------------------
+def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | None:
+    """One figure for ``env``: return, triggers and unsafe steps per episode against env steps,
+    each method's mean over seeds with a min-max band. None if no completed cell."""
+    from matplotlib.figure import Figure
+
+    from dmps_jax.train.results import _curves as seed_curves
+
+    have = [m for m in METHODS if (env, m) in cells and cells[(env, m)]["completed"]]
+    if not have:
+        return None
+    fig = Figure(figsize=(15, 4), dpi=90)
+    axes = fig.subplots(1, 3)
+    for ax, (key, label) in zip(axes, CURVE_PANELS):
+        for m in have:
+            steps, vals, seeds = seed_curves(cells[(env, m)]["evals"], key)
+            if len(steps) == 0:
+                continue
+            color = METHOD_COLOR[m]
+            ax.fill_between(steps, np.nanmin(vals, 0), np.nanmax(vals, 0), color=color,
+                            alpha=0.18, lw=0)
+            ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
+                    label=f"{METHOD_LABEL[m]} ({len(seeds)} seeds)")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    missing = [METHOD_LABEL[m] for m in METHODS if m not in have]
+    fig.suptitle(f"{env}, {profile} profile: mean over seeds, band = min-max"
+                 + (f"  (missing: {', '.join(missing)})" if missing else ""), fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    return path
+
+
+# ------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------
+def write_report(paths: Sequence[str | Path], out: str | Path) -> dict:
+    """Write tables.md, table1.csv, table2.csv, cells.csv and curves/*.png to ``out``."""
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    profile, cells = load_cells(paths)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text(tables_markdown(cells, profile))
+    t1, t2 = table_rows(cells)
+    _write_csv(out / "table1.csv", t1, TABLE_FIELDS)
+    _write_csv(out / "table2.csv", t2, TABLE_FIELDS)
+    _write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
+    figures = [p for env in BENCHMARKS
+               if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
+    return {"profile": profile, "cells": cells, "figures": figures, "out": out}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.report",
+                                description="Tables 1 and 2 and learning curves from run "
+                                            "folders or grid folders.")
+    p.add_argument("paths", nargs="+", metavar="RUN_OR_GRID")
+    p.add_argument("--out", default=None, help="output folder (default <first path>/report)")
+    args = p.parse_args(argv)
+    try:
+        res = write_report(args.paths, args.out or Path(args.paths[0]) / "report")
+    except (ReportError, FileNotFoundError) as e:
+        p.exit(2, f"error: {e}\n")
+    done = sum(c["completed"] for c in res["cells"].values())
+    print(f"report ({res['profile']}): {done} completed cell(s) of {len(res['cells'])} found; "
+          f"{len(res['figures'])} figure(s); written to {res['out']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,409 @@
+"""The paper's evaluation grid: benchmarks x methods x seeds at one profile, resumable.
+
+    python -m experiments.reproduce --profile quick                        # 13 x 3 x 3 seeds
+    python -m experiments.reproduce --profile paper --envs double-gates-point --methods td3,dmps
+    python -m experiments.reproduce --profile quick --dry-run              # the plan and its ETA
+
+Each cell (one benchmark and method, all seeds in one program) is an ordinary run folder
+``<out>/<env>_<method>/`` trained by ``python -m experiments.run`` in its own worker process
+(``--jobs N`` at a time, default one per core), with the cell's log in ``<out>/<env>_<method>/
+worker.log``. The grid is resumable: a completed cell is skipped, a cell that was interrupted
+resumes from its latest checkpoint, so a second call after a kill continues where the first
+stopped and ends in the same tables (the runner resumes bit-exactly). While it runs, one progress
+line covers the whole grid with an ETA; at the end `experiments.report` writes the tables and
+learning curves from the cells (``--report-out``, default ``<out>/report``).
+
+Every `TrainConfig` field can be overridden for all cells (``--hidden 16,16``, ``--steps 2000``);
+the same overrides must be given to resume a grid. Bad input (an unknown benchmark or method, a
+field value the config rejects, a cell folder holding a run with another config or other seeds,
+a grid folder another live grid is working on) stops with a one-line error before anything runs.
+
+Estimated times (``--dry-run`` and the ETA) come from measured wall times: completed cells of this
+grid, then the committed ``experiments/results/<profile>/cells.csv``, per env-step and seed, for the
+same benchmark and method if measured, else the same method on any benchmark.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "experiments" / "results"
+LOG_FILE = "worker.log"
+LOCK_FILE = "grid.lock"
+WORKER_PID_FILE = "worker.pid"
+METHODS = ("td3", "mps", "dmps")
+
+
+class GridError(ValueError):
+    """Bad grid input; the message is one line."""
+
+
+@dataclasses.dataclass
+class Cell:
+    env: str
+    method: str
+    config: object           # TrainConfig
+    seeds: list
+    run_dir: Path
+    status: str = "new"      # new | partial | completed
+    step: int = 0
+    estimate_s: float | None = None
+    estimate_source: str = "unknown"
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}_{self.method}"
+
+    @property
+    def total(self) -> int:
+        return int(self.config.total_steps)
+
+
+# ------------------------------------------------------------------------------------------
+# planning
+# ------------------------------------------------------------------------------------------
+def _split(text: str) -> list[str]:
+    return [t for t in text.replace(" ", "").split(",") if t]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _read_pid(path: Path) -> int | None:
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
+         out: Path, overrides: dict) -> list[Cell]:
+    """The grid's cells with their state on disk; `GridError` on bad input."""
+    from dmps_jax.envs.registry import BENCHMARKS, canonical_name
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+    from dmps_jax.train.config import make_config
+
+    try:
+        envs = [canonical_name(e) for e in envs] if envs else list(BENCHMARKS)
+    except ValueError as e:
+        raise GridError(f"--envs: {e}") from None
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise GridError(f"--methods: unknown method(s) {', '.join(bad) or '(none)'}; "
+                        f"choose from {', '.join(METHODS)}")
+    if len(set(envs)) != len(envs) or len(set(methods)) != len(methods):
+        raise GridError("--envs / --methods: a name is given twice")
+    seed_list = runner.seed_list(seeds)
+    lock = _read_pid(out / LOCK_FILE)
+    if lock is not None and lock != os.getpid() and _pid_alive(lock):
+        raise GridError(f"{out}: another grid (pid {lock}) is running in this folder")
+    cells = []
+    for env in envs:
+        for method in methods:
+            try:
+                config = make_config(env, method=method, profile=profile, **overrides)
+            except ValueError as e:
+                raise GridError(f"{env} / {method}: {e}") from None
+            run_dir = out / f"{env}_{method}"
+            cell = Cell(env, method, config, seed_list, run_dir)
+            if (run_dir / runner.CONFIG_FILE).exists():
+                stored = runner._config_dict(runner.config_from_run(run_dir))
+                diff = runner._config_diff(stored, runner._config_dict(config))
+                if diff:
+                    raise GridError(f"{run_dir} holds a run with another config ({diff[0]}); "
+                                    "use another --out or the same options")
+                info = (R.read_json(run_dir / runner.RUN_FILE)
+                        if (run_dir / runner.RUN_FILE).exists() else {})
+                if info.get("seeds", seed_list) != seed_list:
+                    raise GridError(f"{run_dir} holds seeds {info['seeds']}, the grid asks for "
+                                    f"{seed_list}")
+                worker = _read_pid(run_dir / WORKER_PID_FILE)
+                if worker is not None and worker != os.getpid() and _pid_alive(worker) and (
+                        info.get("status") == "running"):
+                    raise GridError(f"{run_dir}: a worker (pid {worker}) is still training it")
+                cell.status = "completed" if info.get("status") == "completed" else "partial"
+                cell.step = int(info.get("step", 0))
+            cells.append(cell)
+    return cells
+
+
+# ------------------------------------------------------------------------------------------
+# time estimates from measured wall times
+# ------------------------------------------------------------------------------------------
+def measured_rates(out: Path, profile: str) -> dict:
+    """``{(env, method): seconds per env step per seed}`` from completed cells of the grid in
+    ``out`` and the committed ``experiments/results/<profile>/cells.csv`` (the grid's own win)."""
+    from dmps_jax.train import results as R
+
+    rates: dict = {}
+    committed = RESULTS / profile / "cells.csv"
+    if committed.exists():
+        with open(committed, newline="") as fh:
+            per_cell = {}
+            for row in csv.DictReader(fh):
+                if row.get("wall_time_s") and row.get("steps"):
+                    per_cell[(row["benchmark"], row["method"])] = (
+                        float(row["wall_time_s"]), int(row["steps"]), int(row["seeds"]))
+        for key, (wall, steps, n) in per_cell.items():
+            rates[key] = (wall / (steps * n), "committed")
+    for summary in sorted(out.glob("*/summary.json")):
+        s = R.read_json(summary)
+        if s.get("completed") and s.get("profile") == profile and s.get("wall_time_s"):
+            rates[(s["env"], s["method"])] = (
+                s["wall_time_s"] / (s["total_steps"] * len(s["seeds"])), "this grid")
+    return rates
+
+
+def estimate(cells: list[Cell], rates: dict) -> None:
+    by_method: dict = {}
+    for (env, method), (r, _) in rates.items():
+        by_method.setdefault(method, []).append(r)
+    for c in cells:
+        if (c.env, c.method) in rates:
+            r, src = rates[(c.env, c.method)]
+        elif by_method.get(c.method):
+            r, src = max(by_method[c.method]), "same method, slowest benchmark"
+        else:
+            continue
+        c.estimate_s = r * c.total * len(c.seeds)
+        c.estimate_source = src
+
+
+def _hms(seconds: float | None) -> str:
+    if seconds is None:
+        return "?"
+    seconds = int(round(seconds))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _remaining_s(c: Cell, step: int) -> float | None:
+    if c.status == "completed":
+        return 0.0
+    if c.estimate_s is None:
+        return None
+    return c.estimate_s * (1.0 - step / c.total)
+
+
+def print_plan(cells: list[Cell], jobs: int, profile: str) -> None:
+    todo = [c for c in cells if c.status != "completed"]
+    print(f"grid: {len(cells)} cells ({len(todo)} to run), profile {profile}, "
+          f"seeds {cells[0].seeds if cells else []}, {jobs} worker(s)")
+    print(f"{'cell':<34} {'status':<22} {'steps x seeds':>14} {'estimate':>9}  source")
+    total, unknown = 0.0, 0
+    for c in cells:
+        status = c.status if c.status != "partial" else f"resume from step {c.step:,}"
+        rem = _remaining_s(c, c.step)
+        if rem is None:
+            unknown += 1
+        else:
+            total += rem
+        print(f"{c.name:<34} {status:<22} {c.total:>8,} x {len(c.seeds)} {_hms(rem):>9}  "
+              f"{'-' if c.status == 'completed' else c.estimate_source}")
+    note = f" ({unknown} cell(s) without a measured rate not counted)" if unknown else ""
+    print(f"estimated: {_hms(total)} of worker time, {_hms(total / max(jobs, 1))} wall with "
+          f"{jobs} worker(s){note}")
+
+
+# ------------------------------------------------------------------------------------------
+# running
+# ------------------------------------------------------------------------------------------
+def _option_value(v) -> str:
+    if isinstance(v, (tuple, list)):
+        return ",".join(str(x) for x in v)
+    return str(v)
+
+
+def worker_command(cell: Cell, profile: str, overrides: dict) -> list[str]:
+    cmd = [sys.executable, "-m", "experiments.run", "--no-progress"]
+    if cell.status == "partial":
+        return cmd + ["--resume", str(cell.run_dir)]
+    cmd += ["--env", cell.env, "--method", cell.method, "--profile", profile,
+            "--seeds", str(len(cell.seeds)), "--run-dir", str(cell.run_dir)]
+    for k, v in overrides.items():
+        cmd += ["--steps" if k == "total_steps" else "--" + k.replace("_", "-"), _option_value(v)]
+    return cmd
+
+
+def _current_step(c: Cell) -> int:
+    """The last step the cell's metrics reached (its train rows are written every chunk)."""
+    path = c.run_dir / "metrics" / "train.jsonl"
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            fh.seek(max(0, fh.tell() - 4096))
+            lines = fh.read().decode(errors="ignore").splitlines()
+        import json
+        for line in reversed(lines):
+            try:
+                return int(json.loads(line)["step"])
+            except (ValueError, KeyError):
+                continue
+    except OSError:
+        pass
+    return c.step
+
+
+def run_grid(cells: list[Cell], jobs: int, profile: str, overrides: dict,
+             out: Path, progress_every: float = 1.0) -> int:
+    """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
+    the number of failed cells."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / LOCK_FILE).write_text(str(os.getpid()))
+    pending = [c for c in cells if c.status != "completed"]
+    running: dict = {}
+    failed: list[Cell] = []
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + (
+        [env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    tty = sys.stderr.isatty()
+    t0, last_print = time.time(), 0.0
+    done_before = sum(c.status == "completed" for c in cells)
+
+    def line() -> str:
+        steps = {id(c): _current_step(c) for c in running.values()}
+        rem = [_remaining_s(c, steps.get(id(c), c.step)) for c in cells]
+        known = [r for r in rem if r is not None]
+        eta = _hms(sum(known) / max(1, min(jobs, len(pending) + len(running)))) \
+            if len(known) == len(rem) else "?"
+        now = ", ".join(f"{c.name} {steps[id(c)]:,}/{c.total:,}" for c in running.values())
+        done = sum(c.status == "completed" for c in cells)
+        return (f"grid {done}/{len(cells)} cells done ({done - done_before} this call"
+                f"{f', {len(failed)} failed' if failed else ''}), elapsed "
+                f"{_hms(time.time() - t0)}, ETA {eta} | {now}")
+
+    def stop(*_):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, stop)
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                c = pending.pop(0)
+                c.run_dir.mkdir(parents=True, exist_ok=True)
+                log = open(c.run_dir / LOG_FILE, "a")
+                proc = subprocess.Popen(worker_command(c, profile, overrides), stdout=log,
+                                        stderr=subprocess.STDOUT, env=env, cwd=REPO)
+                log.close()
+                (c.run_dir / WORKER_PID_FILE).write_text(str(proc.pid))
+                running[proc] = c
+            for proc in list(running):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                c = running.pop(proc)
+                (c.run_dir / WORKER_PID_FILE).unlink(missing_ok=True)
+                if rc == 0:
+                    c.status, c.step = "completed", c.total
+                else:
+                    failed.append(c)
+                    tail = (c.run_dir / LOG_FILE).read_text(errors="ignore").strip()
+                    tail = tail.splitlines()[-1] if tail else ""
+                    print(f"\ncell {c.name} failed (exit {rc}): {tail}  [log: "
+                          f"{c.run_dir / LOG_FILE}]", file=sys.stderr)
+            if time.time() - last_print >= (progress_every if tty else 30.0):
+                last_print = time.time()
+                text = line()
+                print(("\r" + text[:200].ljust(200)) if tty else text, file=sys.stderr,
+                      end="" if tty else "\n", flush=True)
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        for proc in running:
+            proc.terminate()
+        for proc, c in running.items():
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            (c.run_dir / WORKER_PID_FILE).unlink(missing_ok=True)
+        print(f"\ninterrupted; run the same command again to continue the grid in {out}",
+              file=sys.stderr)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        (out / LOCK_FILE).unlink(missing_ok=True)
+    print(("\r" if tty else "") + line(), file=sys.stderr)
+    return len(failed)
+
+
+# ------------------------------------------------------------------------------------------
+# command line
+# ------------------------------------------------------------------------------------------
+def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
+    from dmps_jax.train.config import PROFILES, TrainConfig
+    from experiments.run import OWN_OPTIONS, _field_choices, _positive_int, add_dataclass_options
+
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.reproduce",
+        description="Run the paper's grid (benchmarks x methods x seeds) at a profile, "
+                    "resumably, then write its tables and learning curves.",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", default="", help="comma-separated benchmarks (default: all 13)")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="comma-separated methods (default td3,mps,dmps)")
+    p.add_argument("--seeds", type=_positive_int, default=3,
+                   help="seeds per cell, 0..N-1 (default 3)")
+    p.add_argument("--profile", default="quick", choices=PROFILES, help="default quick")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="env steps per seed (default: the profile's)")
+    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="worker processes (default: one per core)")
+    p.add_argument("--out", default=None, help="grid folder (default runs/grid_<profile>)")
+    p.add_argument("--report-out", default=None,
+                   help="where the report goes at the end (default <out>/report)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
+    names = add_dataclass_options(
+        p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode",),
+        help_map=TrainConfig.field_help(), choices=_field_choices(),
+        title="TrainConfig overrides for every cell (default: the profile's)")
+    return p, names
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from experiments.run import overrides_from
+
+    parser, names = build_parser()
+    args = parser.parse_args(argv)
+    overrides = overrides_from(args, names)
+    if args.steps is not None:
+        overrides["total_steps"] = args.steps
+    out = Path(args.out or f"runs/grid_{args.profile}").resolve()
+    try:
+        cells = plan(_split(args.envs), _split(args.methods), args.seeds, args.profile, out,
+                     overrides)
+    except GridError as e:
+        parser.exit(2, f"error: {e}\n")
+    estimate(cells, measured_rates(out, args.profile))
+    print_plan(cells, args.jobs, args.profile)
+    if args.dry_run:
+        return 0
+    try:
+        failed = run_grid(cells, args.jobs, args.profile, overrides, out)
+    except KeyboardInterrupt:
+        return 130
+    from experiments import report
+    report_out = Path(args.report_out) if args.report_out else out / "report"
+    report.main([str(out), "--out", str(report_out)])
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
