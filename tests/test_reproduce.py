@@ -1,0 +1,139 @@
+"""experiments.reproduce and experiments.report on a tiny grid: one-line errors before anything
+runs, completed cells skipped, missing cells marked, and a grid killed mid-cell (SIGKILL of the
+whole process group) and restarted gives the same tables as an uninterrupted one."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments import report, reproduce
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--envs", "single-gate-point", "--methods", "mps", "--seeds", "2", "--steps", "4000",
+        "--warmup-steps", "500", "--chunk-steps", "500", "--eval-every", "1000",
+        "--hidden", "16,16", "--buffer-size", "5000", "--eval-episodes", "2",
+        "--batch-size", "32", "--jobs", "1"]
+
+
+def _grid(out, *extra):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, "-m", "experiments.reproduce", "--out", str(out),
+                             *TINY, *extra], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid")
+    proc = _grid(out)
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log
+    return out, log
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_bad_input_one_line_error(tmp_path, capsys):
+    for argv, text in ((["--envs", "nowhere"], "unknown benchmark"),
+                       (["--methods", "td3,ppo"], "unknown method(s) ppo"),
+                       (["--hidden", "0"], "hidden")):
+        with pytest.raises(SystemExit) as e:
+            reproduce.main(["--out", str(tmp_path / "g"), "--dry-run", *argv])
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert text in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "g").exists()
+
+
+def test_grid_tables_and_missing_cells(grid):
+    out, log = grid
+    assert "grid 1/1 cells done" in log
+    md = (out / "report" / "tables.md").read_text()
+    # the one cell that ran has numbers; every other benchmark / method says missing
+    line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
+    cols = [c.strip() for c in line.strip("|").split("|")]
+    assert cols[1] == "missing" and cols[3] == "missing" and "+-" in cols[2] and cols[4] == "0"
+    assert md.count("missing") >= 12 * 3 * 2
+    assert "profile quick; 1 completed cells; 4,000 env steps per seed; seeds 0,1" in md
+    t1 = _rows(out / "report" / "table1.csv")
+    ok = [r for r in t1 if r["status"] == "ok"]
+    assert {(r["benchmark"], r["method"], r["metric"]) for r in ok} == {
+        ("single-gate-point", "mps", "triggers_per_episode"),
+        ("single-gate-point", "mps", "unsafe_steps_total")}
+    assert all(r["mean"] == "" and r["total"] == "" for r in t1 if r["status"] == "missing")
+    assert next(r for r in ok if r["metric"] == "unsafe_steps_total")["total"] == "0"
+    assert (out / "report" / "curves" / "single-gate-point.png").stat().st_size > 10_000
+    cells = _rows(out / "report" / "cells.csv")
+    assert [c["seed"] for c in cells] == ["0", "1"] and float(cells[0]["wall_time_s"]) > 0
+
+
+def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
+    out, _ = grid
+    assert reproduce.main(["--out", str(out), *TINY, "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "1 cells (0 to run)" in text and "completed" in text
+    # a cell of another config in the folder is refused before anything runs
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(out), *TINY, "--hidden", "8,8", "--dry-run"])
+    assert "holds a run with another config (hidden" in capsys.readouterr().err
+    # estimates come from the measured cell: the dmps cell is priced from the same method only
+    cells = reproduce.plan(["single-gate-point"], ["mps", "dmps"], 2, "quick", out,
+                           {"total_steps": 4000, "warmup_steps": 500, "chunk_steps": 500,
+                            "eval_every": 1000, "hidden": (16, 16), "buffer_size": 5000,
+                            "eval_episodes": 2, "batch_size": 32})
+    reproduce.estimate(cells, reproduce.measured_rates(out, "quick"))
+    assert cells[0].status == "completed" and cells[0].estimate_source == "this grid"
+    assert cells[1].status == "new" and cells[1].estimate_s is None
+
+
+def test_report_refuses_mixed_profiles(grid, tmp_path):
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    other = tmp_path / "paper_run"
+    other.mkdir()
+    cfg = json.loads((run / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "profile": "paper",
+                                                   "env": "road"}))
+    with pytest.raises(report.ReportError, match="mix profiles"):
+        report.load_cells([out, other])
+
+
+@pytest.mark.slow
+def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
+    out, _ = grid
+    killed = tmp_path / "killed"
+    proc = _grid(killed)
+    run_json = killed / "single-gate-point_mps" / "run.json"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        try:
+            info = json.loads(run_json.read_text())
+        except (OSError, ValueError):
+            info = {}
+        if info.get("status") == "running" and 1000 <= info.get("step", 0) < 4000:
+            break
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    info = json.loads(run_json.read_text())
+    assert info["status"] == "running" and info["step"] < 4000, info
+    again = _grid(killed)
+    log, _ = again.communicate(timeout=600)
+    assert again.returncode == 0, log
+    assert "resume from step" in log
+    for name in ("table1.csv", "table2.csv"):
+        assert (killed / "report" / name).read_text() == (out / "report" / name).read_text()
+    keep = ("return_mean", "return_std", "triggers_per_episode", "unsafe_per_episode",
+            "train_triggers_total", "train_unsafe_total", "eval_unsafe_total")
+    a = [{k: r[k] for k in keep} for r in _rows(out / "report" / "cells.csv")]
+    b = [{k: r[k] for k in keep} for r in _rows(killed / "report" / "cells.csv")]
+    assert a == b
