@@ -72,6 +72,9 @@ def test_grid_tables_and_missing_cells(grid):
     assert all(r["mean"] == "" and r["total"] == "" for r in t1 if r["status"] == "missing")
     assert next(r for r in ok if r["metric"] == "unsafe_steps_total")["total"] == "0"
     assert (out / "report" / "curves" / "single-gate-point.png").stat().st_size > 10_000
+    plots = out / "single-gate-point_mps" / "plots"
+    for name in ("episode.png", "learning_curves.png"):   # every run folder gets its pictures
+        assert (plots / name).read_bytes()[:4] == b"\x89PNG"
     cells = _rows(out / "report" / "cells.csv")
     assert [c["seed"] for c in cells] == ["0", "1"] and float(cells[0]["wall_time_s"]) > 0
 

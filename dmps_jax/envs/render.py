@@ -1,20 +1,28 @@
 """Matplotlib pictures of env states and episodes (host-side, not jittable).
 
 ``render_state(env, state, params)`` draws one state: the agent, the hazards (obstacles, gate
-walls, unsafe box), the goal. ``render_episode(env, states, params)`` draws the last state and the
-agent's path through a stacked pytree of states (leading time axis, e.g. a scan's output).
-Both return the matplotlib ``Figure``; pass ``ax`` to draw into an existing axes.
+walls, unsafe box), the goal. ``render_episode(env, states, params)`` draws an episode from a
+stacked pytree of states (leading time axis, e.g. a scan's output): the agent's path over the
+last state, and for benchmarks whose hazards move (dynamic-obstacles) a time-lapse: the obstacles
+and the agent at the same instants (the closest approaches) in the same colour, so a path never
+seems to cross an obstacle it did not meet. ``save_episode_gif(env, states, params, path)`` writes the episode as an
+animated GIF, one frame per sampled step.
+
+``render_state`` and ``render_episode`` return the matplotlib ``Figure`` (pass ``ax`` to draw
+into an existing axes). A new figure is made with ``pyplot``, so it shows in a notebook or a
+window as any matplotlib figure does; this module never changes matplotlib's backend.
 """
 from __future__ import annotations
 
 import jax
 import numpy as np
 
+#: how many instants a time-lapse of moving hazards shows
+TIMELAPSE_FRAMES = 6
+
 
 def _axes(ax):
-    import matplotlib
     if ax is None:
-        matplotlib.use("Agg", force=False)
         import matplotlib.pyplot as plt
         fig, ax = plt.subplots(figsize=(5, 5))
         return fig, ax
@@ -23,6 +31,10 @@ def _axes(ax):
 
 def _host(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _at(states, t):
+    return jax.tree_util.tree_map(lambda x: x[t], states)
 
 
 def render_state(env, state, params, ax=None, title: str | None = None):
@@ -42,11 +54,78 @@ def agent_xy(state) -> np.ndarray:
     raise TypeError(f"cannot find an agent position in {type(state).__name__}")
 
 
+def moving_hazards(env, states, params) -> np.ndarray | None:
+    """``(T, n, 2)`` hazard centres along a stacked state pytree for envs whose hazards move
+    (those with an ``obstacles(state, params)`` method), else ``None``."""
+    if not hasattr(env, "obstacles"):
+        return None
+    return np.asarray(jax.vmap(lambda s: env.obstacles(s, params))(states))
+
+
+def _timelapse(env, states, params, ax, path) -> None:
+    """Obstacles and agent together at ``TIMELAPSE_FRAMES`` instants, each instant one colour:
+    the episode is cut into that many equal segments and each shows its closest approach (the
+    step where the agent is nearest to an obstacle), the moments where a path could seem to cross
+    an obstacle it did not meet."""
+    import matplotlib.cm as cm
+    from matplotlib.patches import Circle
+
+    centres = moving_hazards(env, states, params)
+    dist = np.min(np.linalg.norm(centres - path[:, None, :], axis=-1), axis=-1)
+    segments = np.array_split(np.arange(len(path)), min(TIMELAPSE_FRAMES, len(path)))
+    times = [int(seg[np.argmin(dist[seg])]) for seg in segments]
+    colors = cm.viridis(np.linspace(0.0, 0.9, len(times)))
+    radius = float(np.asarray(params.obstacle_radius))
+    for t, color in zip(times, colors):
+        for c in centres[t]:
+            ax.add_patch(Circle((float(c[0]), float(c[1])), radius, facecolor=color, alpha=0.5,
+                                zorder=6, edgecolor="k", lw=0.5))
+        ax.plot([path[t, 0]], [path[t, 1]], "o", ms=7, color=color, mec="k", zorder=8,
+                label=f"step {int(np.asarray(_at(states, t).steps))}: gap "
+                      f"{dist[t] - radius:.2f}")
+    ax.legend(loc="lower left", fontsize=7, title="closest approaches: obstacles & agent",
+              title_fontsize=7)
+
+
 def render_episode(env, states, params, ax=None, title: str | None = None):
-    """Draw the final state of a stacked state pytree and the agent's path; returns the figure."""
-    states = _host(states)
-    last = jax.tree_util.tree_map(lambda x: x[-1], states)
+    """Draw an episode from a stacked state pytree: the last state, the agent's path and, for
+    moving hazards, the time-lapse described in the module docstring; returns the figure."""
+    states, params = _host(states), _host(params)
+    last = _at(states, -1)
     fig = render_state(env, last, params, ax=ax, title=title)
+    ax = fig.axes[0] if ax is None else ax
     path = agent_xy(states)
-    fig.axes[0].plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1, alpha=0.8)
+    ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1, alpha=0.8, zorder=7)
+    if moving_hazards(env, states, params) is not None:
+        _timelapse(env, states, params, ax, path)
     return fig
+
+
+def save_episode_gif(env, states, params, path, max_frames: int = 30, fps: int = 6,
+                     title: str | None = None):
+    """Write the episode as an animated GIF (at most ``max_frames`` evenly spaced steps; each
+    frame shows the state at that step and the path so far). Returns the path."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    states, params = _host(states), _host(params)
+    xy = agent_xy(states)
+    n = len(xy)
+    frames = []
+    fig = Figure(figsize=(4, 4), dpi=64)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for t in np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)):
+        ax.clear()
+        env.draw(ax, _at(states, t), params)
+        ax.plot(xy[:t + 1, 0], xy[:t + 1, 1], "-", color="tab:blue", lw=1, alpha=0.8)
+        ax.set_xticks([])     # tick layout is most of a frame's drawing time
+        ax.set_yticks([])
+        ax.set_title(f"{title or env.name}  step {int(np.asarray(_at(states, t).steps))}",
+                     fontsize=9)
+        canvas.draw()
+        frames.append(Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3].copy()))
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps),
+                   loop=0)
+    return path

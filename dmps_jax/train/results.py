@@ -334,19 +334,19 @@ def _curves(evals: Sequence[Mapping], key: str):
 
 def plot_learning_curves(evals: Sequence[Mapping], out_dir: str | os.PathLike,
                          title: str = "") -> list[Path]:
-    """Write ``eval_return.png``, ``eval_triggers.png`` and ``learning_curves.png`` (both
-    panels) under ``out_dir``: mean over seeds, a min-max band and the per-seed curves.
+    """Write ``eval_return.png``, ``eval_triggers.png`` and ``learning_curves.png`` (those two
+    panels and the unsafe steps per episode beside them) under ``out_dir``: mean over seeds, a
+    min-max band and the per-seed curves.
     Returns the paths written (none if there are no evaluation rows)."""
     if not evals:
         return []
-    import matplotlib
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure   # no pyplot: never touches the global backend
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     panels = (("return_mean", "evaluation return", "eval_return.png"),
               ("triggers_per_episode", "shield triggers per episode", "eval_triggers.png"))
+    unsafe_panel = ("unsafe_per_episode", "unsafe steps per episode", None)
 
     def draw(ax, key, label):
         steps, vals, seeds = _curves(evals, key)
@@ -368,22 +368,22 @@ def plot_learning_curves(evals: Sequence[Mapping], out_dir: str | os.PathLike,
 
     written = []
     for key, label, name in panels:
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        fig = Figure(figsize=(6, 4), dpi=100)
+        ax = fig.add_subplot()
         draw(ax, key, label)
         if title:
             ax.set_title(title, fontsize=10)
         fig.tight_layout()
         fig.savefig(out_dir / name)
-        plt.close(fig)
         written.append(out_dir / name)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
-    for ax, (key, label, _) in zip(axes, panels):
+    fig = Figure(figsize=(16, 4), dpi=100)
+    axes = fig.subplots(1, 3)
+    for ax, (key, label, _) in zip(axes, panels + (unsafe_panel,)):
         draw(ax, key, label)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(out_dir / "learning_curves.png")
-    plt.close(fig)
     written.append(out_dir / "learning_curves.png")
     return written
 

@@ -406,6 +406,8 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
         "run_dir": str(run_dir),
     }
     summary = write_results(run_dir, config, seeds, info)
+    from dmps_jax.train.plots import write_run_pictures
+    write_run_pictures(run_dir, trainer, state, seeds)   # plots/episode.png
     run_info.update(status="completed" if completed else "stopped", step=step)
     R.write_json(run_dir / RUN_FILE, run_info)
     R.write_json(run_dir / PROVENANCE_FILE, {

@@ -1,0 +1,86 @@
+"""Pictures of a trained agent: one recorded episode through its shield.
+
+``episode_states(env, params, pi_fn, q_fn, key, shield, planner)`` records one deterministic
+episode (jitted ``lax.scan`` over ``params.max_steps`` decisions, frozen after the episode ends):
+the stacked states from the reset state to the last state entered, and per decision whether the
+shield triggered and whether the entered state is unsafe. ``write_run_pictures`` draws the final
+agent of a run's first seed this way into ``<run>/plots/episode.png`` (the path, and the
+time-lapse of moving hazards, from `dmps_jax.envs.render`); the runner calls it at the end of
+every run. `dmps_jax.envs.render.save_episode_gif` animates a recorded episode.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@functools.partial(jax.jit, static_argnames=("env", "shield", "planner", "steps"))
+def _record(env, params, pi_fn, q_fn, key, shield, planner, steps):
+    from dmps_jax.train.evaluate import shielded_action
+
+    k_reset, key = jax.random.split(key)
+    _, state = env.reset(k_reset, params)
+
+    def step(c, key):
+        state, done = c
+        k_shield, k_env = jax.random.split(key)
+        obs = env.observation(state, params)
+        proposed = jnp.clip(jnp.asarray(pi_fn(obs), jnp.float32), -1.0, 1.0)
+        action, triggered = shielded_action(shield, env, params, state, proposed, q_fn, pi_fn,
+                                            k_shield, planner)
+        _, _, reward, terminated, truncated, info = env.step(k_env, state, action, params)
+        entered = info["final_state"]
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, entered)
+        live = ~done
+        return (new, done | terminated | truncated), (
+            new, live, live & triggered, live & info["unsafe"], jnp.where(live, reward, 0.0))
+
+    _, (states, live, trig, unsafe, rewards) = jax.lax.scan(
+        step, (state, jnp.zeros((), bool)), jax.random.split(key, steps))
+    states = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[None], s]), state, states)
+    return states, live, trig, unsafe, rewards
+
+
+def episode_states(env, params, pi_fn, q_fn, key, shield: str = "dmps", planner=None) -> dict:
+    """One recorded episode (see the module docstring): ``states`` (host pytree, length + 1
+    states), ``length``, ``return``, ``triggered`` and ``unsafe`` (per decision, bool arrays)."""
+    if planner is None:
+        from dmps_jax.shield.planners.shooting import ShootingPlanner
+        planner = ShootingPlanner()
+    states, live, trig, unsafe, rewards = jax.device_get(
+        _record(env, params, pi_fn, q_fn, key, shield, planner, int(params.max_steps)))
+    n = int(np.sum(live))
+    return {"states": jax.tree_util.tree_map(lambda x: x[:n + 1], states), "length": n,
+            "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n]}
+
+
+def write_run_pictures(run_dir, trainer, state, seeds) -> Path:
+    """``plots/episode.png``: one episode of the first seed's final agent through the run's own
+    shield (td3: none) and planner. Returns its path."""
+    from matplotlib.figure import Figure
+
+    from dmps_jax.envs.render import render_episode
+    from dmps_jax.train.evaluate import shield_for
+    from dmps_jax.train.loop import make_planner
+
+    config = trainer.config
+    env, params = trainer.env, trainer.env_params
+    pi_fn, q_fn = trainer.agent_fns(state, 0)
+    shield = shield_for(config.method)
+    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
+                        make_planner(config))
+    title = (f"{config.env} / {config.method}, seed {seeds[0]}, final agent: return "
+             f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
+             f"{int(ep['unsafe'].sum())} unsafe steps")
+    out = Path(run_dir) / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(6, 6), dpi=90)
+    render_episode(env, ep["states"], params, ax=fig.add_subplot(), title=title)
+    fig.axes[0].title.set_fontsize(8)
+    fig.tight_layout()
+    fig.savefig(out / "episode.png")
+    return out / "episode.png"

@@ -1,0 +1,35 @@
+"""Pictures: no backend switch, moving hazards drawn over time, GIF frames, run-folder episode."""
+import jax
+import jax.numpy as jnp
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from PIL import Image
+
+from dmps_jax.envs import make
+from dmps_jax.envs.render import TIMELAPSE_FRAMES, render_episode, save_episode_gif
+from dmps_jax.train.plots import episode_states
+
+
+def test_timelapse_of_moving_obstacles_and_gif(tmp_path):
+    backend = matplotlib.get_backend()
+    env, params = make("dynamic-obstacles-point")
+    pi = jax.tree_util.Partial(lambda o: -jnp.sign(o[:2]))
+    ep = episode_states(env, params, pi, None, jax.random.PRNGKey(3), "mps")
+    assert ep["length"] >= 2 * TIMELAPSE_FRAMES and not ep["unsafe"].any()
+    assert len(ep["triggered"]) == ep["length"]
+    fig = Figure()
+    render_episode(env, ep["states"], params, ax=fig.add_subplot())
+    ax = fig.axes[0]
+    # the obstacles at each closest approach, each instant its own colour, beside the final ones
+    n_obs = np.asarray(env.obstacles(jax.tree_util.tree_map(lambda x: x[0], ep["states"]),
+                                     params)).shape[0]
+    faces = {tuple(np.round(p.get_facecolor(), 3)) for p in ax.patches
+             if getattr(p, "get_radius", None) and p.get_zorder() == 6}
+    assert len(faces) == TIMELAPSE_FRAMES
+    assert sum(p.get_zorder() == 6 for p in ax.patches) == TIMELAPSE_FRAMES * n_obs
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert sum(t.startswith("step ") for t in labels) == TIMELAPSE_FRAMES
+    gif = save_episode_gif(env, ep["states"], params, tmp_path / "ep.gif", max_frames=5)
+    assert Image.open(gif).n_frames == 5
+    assert matplotlib.get_backend() == backend      # the library never switches it
