@@ -54,6 +54,7 @@ class Cell:
     config: object           # TrainConfig
     seeds: list
     run_dir: Path
+    overrides: dict = dataclasses.field(default_factory=dict)   # TrainConfig fields given
     status: str = "new"      # new | partial | completed
     step: int = 0
     estimate_s: float | None = None
@@ -61,7 +62,7 @@ class Cell:
 
     @property
     def name(self) -> str:
-        return f"{self.env}_{self.method}"
+        return self.run_dir.name
 
     @property
     def total(self) -> int:
@@ -93,10 +94,10 @@ def _read_pid(path: Path) -> int | None:
 
 
 def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
-         out: Path, overrides: dict) -> list[Cell]:
-    """The grid's cells with their state on disk; `GridError` on bad input."""
+         out: Path, overrides: dict, live_ok: bool = False) -> list[Cell]:
+    """The grid's cells with their state on disk; `GridError` on bad input (``live_ok``: a
+    cell a live worker is training is no error, for a dry run)."""
     from dmps_jax.envs.registry import BENCHMARKS, canonical_name
-    from dmps_jax.train import results as R
     from dmps_jax.train import runner
     from dmps_jax.train.config import make_config
 
@@ -111,9 +112,6 @@ def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
     if len(set(envs)) != len(envs) or len(set(methods)) != len(methods):
         raise GridError("--envs / --methods: a name is given twice")
     seed_list = runner.seed_list(seeds)
-    lock = _read_pid(out / LOCK_FILE)
-    if lock is not None and lock != os.getpid() and _pid_alive(lock):
-        raise GridError(f"{out}: another grid (pid {lock}) is running in this folder")
     cells = []
     for env in envs:
         for method in methods:
@@ -122,26 +120,42 @@ def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
             except ValueError as e:
                 raise GridError(f"{env} / {method}: {e}") from None
             run_dir = out / f"{env}_{method}"
-            cell = Cell(env, method, config, seed_list, run_dir)
-            if (run_dir / runner.CONFIG_FILE).exists():
-                stored = runner._config_dict(runner.config_from_run(run_dir))
-                diff = runner._config_diff(stored, runner._config_dict(config))
-                if diff:
-                    raise GridError(f"{run_dir} holds a run with another config ({diff[0]}); "
-                                    "use another --out or the same options")
-                info = (R.read_json(run_dir / runner.RUN_FILE)
-                        if (run_dir / runner.RUN_FILE).exists() else {})
-                if info.get("seeds", seed_list) != seed_list:
-                    raise GridError(f"{run_dir} holds seeds {info['seeds']}, the grid asks for "
-                                    f"{seed_list}")
-                worker = _read_pid(run_dir / WORKER_PID_FILE)
-                if worker is not None and worker != os.getpid() and _pid_alive(worker) and (
-                        info.get("status") == "running"):
-                    raise GridError(f"{run_dir}: a worker (pid {worker}) is still training it")
-                cell.status = "completed" if info.get("status") == "completed" else "partial"
-                cell.step = int(info.get("step", 0))
-            cells.append(cell)
+            cells.append(load_state(Cell(env, method, config, seed_list, run_dir,
+                                         dict(overrides)), live_ok))
     return cells
+
+
+def check_lock(out: Path) -> None:
+    """`GridError` when another live grid works in ``out``."""
+    lock = _read_pid(out / LOCK_FILE)
+    if lock is not None and lock != os.getpid() and _pid_alive(lock):
+        raise GridError(f"{out}: another grid (pid {lock}) is running in this folder")
+
+
+def load_state(cell: Cell, live_ok: bool = False) -> Cell:
+    """Set ``cell.status`` / ``cell.step`` from its folder; `GridError` when the folder holds a
+    run of another config or other seeds, or a live worker is training it."""
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+
+    run_dir = cell.run_dir
+    if not (run_dir / runner.CONFIG_FILE).exists():
+        return cell
+    stored = runner._config_dict(runner.config_from_run(run_dir))
+    diff = runner._config_diff(stored, runner._config_dict(cell.config))
+    if diff:
+        raise GridError(f"{run_dir} holds a run with another config ({diff[0]}); "
+                        "use another --out or the same options")
+    info = R.read_json(run_dir / runner.RUN_FILE) if (run_dir / runner.RUN_FILE).exists() else {}
+    if info.get("seeds", cell.seeds) != cell.seeds:
+        raise GridError(f"{run_dir} holds seeds {info['seeds']}, the grid asks for {cell.seeds}")
+    worker = _read_pid(run_dir / WORKER_PID_FILE)
+    if not live_ok and worker is not None and _pid_alive(worker) and (
+            info.get("status") == "running"):
+        raise GridError(f"{run_dir}: a worker (pid {worker}) is still training it")
+    cell.status = "completed" if info.get("status") == "completed" else "partial"
+    cell.step = int(info.get("step", 0))
+    return cell
 
 
 # ------------------------------------------------------------------------------------------
@@ -232,13 +246,13 @@ def _option_value(v) -> str:
     return str(v)
 
 
-def worker_command(cell: Cell, profile: str, overrides: dict) -> list[str]:
+def worker_command(cell: Cell) -> list[str]:
     cmd = [sys.executable, "-m", "experiments.run", "--no-progress"]
     if cell.status == "partial":
         return cmd + ["--resume", str(cell.run_dir)]
-    cmd += ["--env", cell.env, "--method", cell.method, "--profile", profile,
+    cmd += ["--env", cell.env, "--method", cell.method, "--profile", cell.config.profile,
             "--seeds", str(len(cell.seeds)), "--run-dir", str(cell.run_dir)]
-    for k, v in overrides.items():
+    for k, v in cell.overrides.items():
         cmd += ["--steps" if k == "total_steps" else "--" + k.replace("_", "-"), _option_value(v)]
     return cmd
 
@@ -262,8 +276,7 @@ def _current_step(c: Cell) -> int:
     return c.step
 
 
-def run_grid(cells: list[Cell], jobs: int, profile: str, overrides: dict,
-             out: Path, progress_every: float = 1.0) -> int:
+def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0) -> int:
     """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
     the number of failed cells."""
     out.mkdir(parents=True, exist_ok=True)
@@ -300,7 +313,7 @@ def run_grid(cells: list[Cell], jobs: int, profile: str, overrides: dict,
                 c = pending.pop(0)
                 c.run_dir.mkdir(parents=True, exist_ok=True)
                 log = open(c.run_dir / LOG_FILE, "a")
-                proc = subprocess.Popen(worker_command(c, profile, overrides), stdout=log,
+                proc = subprocess.Popen(worker_command(c), stdout=log,
                                         stderr=subprocess.STDOUT, env=env, cwd=REPO)
                 log.close()
                 (c.run_dir / WORKER_PID_FILE).write_text(str(proc.pid))
@@ -387,8 +400,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides["total_steps"] = args.steps
     out = Path(args.out or f"runs/grid_{args.profile}").resolve()
     try:
+        if not args.dry_run:
+            check_lock(out)
         cells = plan(_split(args.envs), _split(args.methods), args.seeds, args.profile, out,
-                     overrides)
+                     overrides, live_ok=args.dry_run)
     except GridError as e:
         parser.exit(2, f"error: {e}\n")
     estimate(cells, measured_rates(out, args.profile))
@@ -396,7 +411,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dry_run:
         return 0
     try:
-        failed = run_grid(cells, args.jobs, args.profile, overrides, out)
+        failed = run_grid(cells, args.jobs, out)
     except KeyboardInterrupt:
         return 130
     from experiments import report

@@ -140,3 +140,47 @@ def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
     a = [{k: r[k] for k in keep} for r in _rows(out / "report" / "cells.csv")]
     b = [{k: r[k] for k in keep} for r in _rows(killed / "report" / "cells.csv")]
     assert a == b
+
+
+def test_evaluate_under_another_shield_and_horizon(grid, tmp_path):
+    from experiments import evaluate
+
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    assert evaluate.main([str(run), "--shield", "dmps", "--planner-horizon", "2",
+                          "--planner-candidates", "8", "--episodes", "2", "--seeds", "1",
+                          "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "evaluation.md").read_text()
+    assert "shield dmps, planner ShootingPlanner(horizon=2, num_candidates=8" in md
+    rows = _rows(tmp_path / "evaluation.csv")
+    assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["unsafe"]) == 0.0
+    with pytest.raises(SystemExit):
+        evaluate.main([str(run), "--seeds", "7"])
+
+
+@pytest.mark.slow
+def test_horizon_ablation_tiny(tmp_path):
+    from experiments import evaluate
+
+    tiny = ["--steps", "1000", "--warmup-steps", "500", "--chunk-steps", "500",
+            "--eval-every", "500", "--hidden", "16,16", "--buffer-size", "2000",
+            "--eval-episodes", "2", "--batch-size", "32", "--seeds", "2", "--profile", "quick"]
+    assert evaluate.main(["--ablation", "--out", str(tmp_path / "abl"), *tiny]) == 0
+    rows = _rows(tmp_path / "abl" / "report" / "ablation.csv")
+    assert [(r["train_horizon"], r["eval_horizon"]) for r in rows] == [
+        ("1", "1"), ("5", "1"), ("5", "2"), ("5", "5"), ("9", "9")]
+    assert all(float(r["unsafe_mean"]) == 0.0 for r in rows)
+    assert (tmp_path / "abl" / "report" / "ablation.png").stat().st_size > 10_000
+    assert "| 5 | 2 |" in (tmp_path / "abl" / "report" / "ablation.md").read_text()
+
+
+def test_readme_shield_snippet_runs(grid):
+    """The README's shield snippet, as written, with the grid's run folder."""
+    out, _ = grid
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("### Using a shield from your own code"):]
+    code = section[section.index("```python") + len("```python"):section.index("```\n\n")]
+    code = code.replace("runs/<run-folder>", str(out / "single-gate-point_mps"))
+    namespace = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    assert namespace["result"]["unsafe"] == 0.0 and bool(namespace["info"].triggered) in (0, 1)
