@@ -18,8 +18,8 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
   seeds, status).
 - ``cells.csv``: one row per cell and seed (final values, totals, wall time, rate, commit,
   machine); `experiments.reproduce` estimates times from it.
-- ``curves/<benchmark>.png``: evaluation return, shield triggers and unsafe steps per episode
-  against env steps, all methods on one figure (mean over seeds, min-max band).
+- ``curves/<benchmark>.png``: evaluation return, shield triggers (mps, dmps) and unsafe steps per
+  episode against env steps, all methods on one figure (mean over seeds, min-max band).
 """
 from __future__ import annotations
 
@@ -269,6 +269,8 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
     axes = fig.subplots(1, 3)
     for ax, (key, label) in zip(axes, CURVE_PANELS):
         for m in have:
+            if key == "triggers_per_episode" and m == "td3":
+                continue                      # no shield, nothing to trigger
             steps, vals, seeds = seed_curves(cells[(env, m)]["evals"], key)
             if len(steps) == 0:
                 continue
