@@ -13,9 +13,14 @@ from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 #: notebook -> the fewest image outputs it must produce
-MIN_IMAGES = {"quickstart.ipynb": 3}
+MIN_IMAGES = {"quickstart.ipynb": 3, "shield_anatomy.ipynb": 1, "reproduce_paper.ipynb": 2}
 #: notebook -> parameter overrides for the test
-SMALL: dict = {}
+SMALL: dict = {
+    "shield_anatomy.ipynb": {"CANDIDATES": 16},
+    "reproduce_paper.ipynb": {"OVERRIDES": dict(
+        total_steps=1000, warmup_steps=500, chunk_steps=500, eval_every=500, hidden=(16, 16),
+        buffer_size=2000, eval_episodes=2, batch_size=32, planner_candidates=8)},
+}
 
 
 def execute(path, overrides=None):
@@ -41,9 +46,17 @@ def image_outputs(nb) -> int:
                for c in nb.cells if c.cell_type == "code" for out in c.get("outputs", []))
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs_and_shows_pictures(path):
+#: notebooks that train a run first (a minute or more of CPU even with tiny settings)
+SLOW = {"reproduce_paper.ipynb"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW
+                                  else p for p in NOTEBOOKS], ids=[p.name for p in NOTEBOOKS])
+def test_notebook_runs_and_shows_pictures(path, tmp_path):
     assert path.name in MIN_IMAGES, f"say how many pictures {path.name} must show"
-    nb = execute(path, SMALL.get(path.name))
+    overrides = dict(SMALL.get(path.name, {}))
+    if path.name == "reproduce_paper.ipynb":
+        overrides["OUT"] = str(tmp_path)
+    nb = execute(path, overrides)
     assert image_outputs(nb) >= MIN_IMAGES[path.name], (
         f"{path.name}: {image_outputs(nb)} image outputs, expected >= {MIN_IMAGES[path.name]}")
