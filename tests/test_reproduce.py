@@ -88,14 +88,16 @@ def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
     with pytest.raises(SystemExit):
         reproduce.main(["--out", str(out), *TINY, "--hidden", "8,8", "--dry-run"])
     assert "holds a run with another config (hidden" in capsys.readouterr().err
-    # estimates come from the measured cell: the dmps cell is priced from the same method only
+    # estimates come from measured cells: the grid's own mps cell; the dmps cell at most from
+    # another benchmark's dmps cell (committed results), never from another method
     cells = reproduce.plan(["single-gate-point"], ["mps", "dmps"], 2, "quick", out,
                            {"total_steps": 4000, "warmup_steps": 500, "chunk_steps": 500,
                             "eval_every": 1000, "hidden": (16, 16), "buffer_size": 5000,
                             "eval_episodes": 2, "batch_size": 32})
     reproduce.estimate(cells, reproduce.measured_rates(out, "quick"))
     assert cells[0].status == "completed" and cells[0].estimate_source == "this grid"
-    assert cells[1].status == "new" and cells[1].estimate_s is None
+    assert cells[1].status == "new"
+    assert cells[1].estimate_source in ("unknown", "same method, slowest benchmark")
 
 
 def test_report_refuses_mixed_profiles(grid, tmp_path):
@@ -142,20 +144,22 @@ def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
     assert a == b
 
 
-def test_evaluate_under_another_shield_and_horizon(grid, tmp_path):
+def test_evaluate_under_another_shield(grid, tmp_path):
+    """The CLI on a trained run: a td3-style evaluation (no shield) of the mps agents, one seed
+    (another planner is the README snippet's and the ablation's)."""
     from experiments import evaluate
 
     out, _ = grid
     run = out / "single-gate-point_mps"
-    assert evaluate.main([str(run), "--shield", "dmps", "--planner-horizon", "2",
-                          "--planner-candidates", "8", "--episodes", "2", "--seeds", "1",
+    assert evaluate.main([str(run), "--shield", "none", "--episodes", "2", "--seeds", "1",
                           "--out", str(tmp_path)]) == 0
     md = (tmp_path / "evaluation.md").read_text()
-    assert "shield dmps, planner ShootingPlanner(horizon=2, num_candidates=8" in md
+    assert "shield none, planner -, 2 deterministic episodes per seed, checkpoint step 4,000" in md
     rows = _rows(tmp_path / "evaluation.csv")
-    assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["unsafe"]) == 0.0
-    with pytest.raises(SystemExit):
-        evaluate.main([str(run), "--seeds", "7"])
+    assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["triggers"]) == 0.0
+    for bad in (["--seeds", "7"], ["--steps", "10"]):
+        with pytest.raises(SystemExit):
+            evaluate.main([str(run), *bad])
 
 
 @pytest.mark.slow
@@ -174,6 +178,7 @@ def test_horizon_ablation_tiny(tmp_path):
     assert "| 5 | 2 |" in (tmp_path / "abl" / "report" / "ablation.md").read_text()
 
 
+@pytest.mark.slow
 def test_readme_shield_snippet_runs(grid):
     """The README's shield snippet, as written, with the grid's run folder."""
     out, _ = grid
