@@ -20,11 +20,14 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
   machine); `experiments.reproduce` estimates times from it.
 - ``curves/<benchmark>.png``: evaluation return, shield triggers (mps, dmps) and unsafe steps per
   episode against env steps, all methods on one figure (mean over seeds, min-max band).
+- ``episodes/<benchmark>_<method>.png``: the run folder's picture of one episode of its final agent
+  (first seed) through its shield, where the run has one (``plots/episode.png``).
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import shutil
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -296,7 +299,8 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 # main
 # ------------------------------------------------------------------------------------------
 def write_report(paths: Sequence[str | Path], out: str | Path) -> dict:
-    """Write tables.md, table1.csv, table2.csv, cells.csv and curves/*.png to ``out``."""
+    """Write tables.md, table1.csv, table2.csv, cells.csv, curves/*.png and episodes/*.png to
+    ``out``."""
     from dmps_jax.envs.registry import BENCHMARKS
 
     profile, cells = load_cells(paths)
@@ -309,6 +313,11 @@ def write_report(paths: Sequence[str | Path], out: str | Path) -> dict:
     _write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
     figures = [p for env in BENCHMARKS
                if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
+    for (env, method), c in sorted(cells.items()):
+        episode = c["run_dir"] / "plots" / "episode.png"
+        if c["completed"] and episode.exists():
+            (out / "episodes").mkdir(exist_ok=True)
+            shutil.copyfile(episode, out / "episodes" / f"{env}_{method}.png")
     return {"profile": profile, "cells": cells, "figures": figures, "out": out}
 
 
