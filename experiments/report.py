@@ -8,8 +8,8 @@ Each argument is a run folder (``config.json``) or a folder holding run folders 
 from one run. From the completed cells it writes to ``--out`` (default ``<first path>/report``):
 
 - ``tables.md``: Table 1 (shield triggers per evaluation episode for mps and dmps; unsafe steps
-  per evaluation episode for the unshielded td3), with the shielded cells' unsafe steps summed over
-  all training and evaluation steps beside it, and Table 2 (return per evaluation episode); each
+  per evaluation episode for the unshielded td3), with each cell's unsafe steps summed over all
+  seeds' training and evaluation steps beside it, and Table 2 (return per evaluation episode); each
   entry is the mean +- std (population, over seeds) of the final evaluation, each table headed by
   the profile, steps, seeds, commits, wall time and machine of its cells. All 13 benchmarks and
   the three methods are listed; a cell without a completed run says ``missing`` (``incomplete`` with
@@ -134,7 +134,7 @@ def _stat(cell: dict | None, key: str) -> dict:
             "seeds": len(vals)}
 
 
-def _shielded_unsafe(cell: dict | None) -> dict:
+def _unsafe_total(cell: dict | None) -> dict:
     st = _stat(cell, "train_unsafe_total")
     if st["status"] == "ok":
         total = sum(r["train_unsafe_total"] + r["eval_unsafe_total"] for r in cell["per_seed"])
@@ -152,9 +152,8 @@ def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
             c = cells.get((env, m))
             t1.append({"benchmark": env, "method": m, "metric": TABLE1_METRIC[m],
                        **_stat(c, TABLE1_METRIC[m])})
-            if m != "td3":
-                t1.append({"benchmark": env, "method": m, "metric": "unsafe_steps_total",
-                           **_shielded_unsafe(c)})
+            t1.append({"benchmark": env, "method": m, "metric": "unsafe_steps_total",
+                       **_unsafe_total(c)})
             t2.append({"benchmark": env, "method": m, "metric": "return_mean",
                        **_stat(c, "return_mean")})
     return t1, t2
@@ -202,13 +201,15 @@ def tables_markdown(cells: dict, profile: str) -> str:
              "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
              prov, "",
              "| benchmark | TD3 unsafe steps / ep | MPS triggers / ep | DMPS triggers / ep "
-             "| MPS unsafe steps (train + eval) | DMPS unsafe steps (train + eval) |",
-             "|---|---|---|---|---|---|"]
+             "| TD3 unsafe steps (train + eval) | MPS unsafe steps (train + eval) "
+             "| DMPS unsafe steps (train + eval) |",
+             "|---|---|---|---|---|---|---|"]
     for env in BENCHMARKS:
         lines.append("| " + " | ".join([
             env, _entry(idx1[(env, "td3", "unsafe_per_episode")]),
             _entry(idx1[(env, "mps", "triggers_per_episode")]),
             _entry(idx1[(env, "dmps", "triggers_per_episode")]),
+            _entry(idx1[(env, "td3", "unsafe_steps_total")]),
             _entry(idx1[(env, "mps", "unsafe_steps_total")]),
             _entry(idx1[(env, "dmps", "unsafe_steps_total")])]) + " |")
     lines += ["", "## Table 2: return per episode", "", prov, "",

@@ -61,8 +61,9 @@ def test_grid_tables_and_missing_cells(grid):
     # the one cell that ran has numbers; every other benchmark / method says missing
     line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
     cols = [c.strip() for c in line.strip("|").split("|")]
-    assert cols[1] == "missing" and cols[3] == "missing" and "+-" in cols[2] and cols[4] == "0"
-    assert md.count("missing") >= 12 * 3 * 2
+    assert cols[1] == "missing" and cols[3] == "missing" and "+-" in cols[2]
+    assert cols[4] == "missing" and cols[5] == "0" and cols[6] == "missing"
+    assert md.count("missing") >= 12 * 3 * 3
     assert "profile quick; 1 completed cells; 4,000 env steps per seed; seeds 0,1" in md
     t1 = _rows(out / "report" / "table1.csv")
     ok = [r for r in t1 if r["status"] == "ok"]
