@@ -58,9 +58,10 @@ def episode_states(env, params, pi_fn, q_fn, key, shield: str = "dmps", planner=
             "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n]}
 
 
-def write_run_pictures(run_dir, trainer, state, seeds) -> Path:
+def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     """``plots/episode.png``: one episode of the first seed's final agent through the run's own
-    shield (td3: none) and planner. Returns its path."""
+    shield (td3: none) and planner. Returns its path; ``None`` (nothing drawn) for an env
+    without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
     from matplotlib.figure import Figure
 
     from dmps_jax.envs.render import render_episode
@@ -69,6 +70,8 @@ def write_run_pictures(run_dir, trainer, state, seeds) -> Path:
 
     config = trainer.config
     env, params = trainer.env, trainer.env_params
+    if not callable(getattr(env, "draw", None)):
+        return None
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     shield = shield_for(config.method)
     ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
