@@ -761,6 +761,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     }
     with _writing(f"the results of {run_dir}"):
         summary = write_results(run_dir, config, seeds, info)
+        from dmps_jax.train.plots import write_run_pictures
+        write_run_pictures(run_dir, trainer, state, seeds)   # plots/episode.png
         run_info.update(status=status, step=step)
         R.write_json(run_dir / RUN_FILE, run_info)
         R.write_json(run_dir / PROVENANCE_FILE, {

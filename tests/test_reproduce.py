@@ -1,0 +1,192 @@
+"""experiments.reproduce and experiments.report on a tiny grid: one-line errors before anything
+runs, completed cells skipped, missing cells marked, and a grid killed mid-cell (SIGKILL of the
+whole process group) and restarted gives the same tables as an uninterrupted one."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from experiments import report, reproduce
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--envs", "single-gate-point", "--methods", "mps", "--seeds", "2", "--steps", "4000",
+        "--warmup-steps", "500", "--chunk-steps", "500", "--eval-every", "1000",
+        "--hidden", "16,16", "--buffer-size", "5000", "--eval-episodes", "2",
+        "--batch-size", "32", "--jobs", "1"]
+
+
+def _grid(out, *extra):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen([sys.executable, "-m", "experiments.reproduce", "--out", str(out),
+                             *TINY, *extra], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid")
+    proc = _grid(out)
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log
+    return out, log
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_bad_input_one_line_error(tmp_path, capsys):
+    for argv, text in ((["--envs", "nowhere"], "unknown benchmark"),
+                       (["--methods", "td3,ppo"], "unknown method(s) ppo"),
+                       (["--hidden", "0"], "hidden")):
+        with pytest.raises(SystemExit) as e:
+            reproduce.main(["--out", str(tmp_path / "g"), "--dry-run", *argv])
+        assert e.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert text in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "g").exists()
+
+
+def test_grid_tables_and_missing_cells(grid):
+    out, log = grid
+    assert "grid 1/1 cells done" in log
+    md = (out / "report" / "tables.md").read_text()
+    # the one cell that ran has numbers; every other benchmark / method says missing
+    line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
+    cols = [c.strip() for c in line.strip("|").split("|")]
+    assert cols[1] == "missing" and cols[3] == "missing" and "+-" in cols[2]
+    assert cols[4] == "missing" and cols[5] == "0" and cols[6] == "missing"
+    assert md.count("missing") >= 12 * 3 * 3
+    assert "profile quick; 1 completed cells; 4,000 env steps per seed; seeds 0,1" in md
+    t1 = _rows(out / "report" / "table1.csv")
+    ok = [r for r in t1 if r["status"] == "ok"]
+    assert {(r["benchmark"], r["method"], r["metric"]) for r in ok} == {
+        ("single-gate-point", "mps", "triggers_per_episode"),
+        ("single-gate-point", "mps", "unsafe_steps_total")}
+    assert all(r["mean"] == "" and r["total"] == "" for r in t1 if r["status"] == "missing")
+    assert next(r for r in ok if r["metric"] == "unsafe_steps_total")["total"] == "0"
+    assert (out / "report" / "curves" / "single-gate-point.png").stat().st_size > 10_000
+    plots = out / "single-gate-point_mps" / "plots"
+    for name in ("episode.png", "learning_curves.png"):   # every run folder gets its pictures
+        assert (plots / name).read_bytes()[:4] == b"\x89PNG"
+    cells = _rows(out / "report" / "cells.csv")
+    assert [c["seed"] for c in cells] == ["0", "1"] and float(cells[0]["wall_time_s"]) > 0
+
+
+def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
+    out, _ = grid
+    assert reproduce.main(["--out", str(out), *TINY, "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "1 cells (0 to run)" in text and "completed" in text
+    # a cell of another config in the folder is refused before anything runs
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(out), *TINY, "--hidden", "8,8", "--dry-run"])
+    assert "holds a run with another config (hidden" in capsys.readouterr().err
+    # estimates come from measured cells: the grid's own mps cell; the dmps cell at most from
+    # another benchmark's dmps cell (committed results), never from another method
+    cells = reproduce.plan(["single-gate-point"], ["mps", "dmps"], 2, "quick", out,
+                           {"total_steps": 4000, "warmup_steps": 500, "chunk_steps": 500,
+                            "eval_every": 1000, "hidden": (16, 16), "buffer_size": 5000,
+                            "eval_episodes": 2, "batch_size": 32})
+    reproduce.estimate(cells, reproduce.measured_rates(out, "quick"))
+    assert cells[0].status == "completed" and cells[0].estimate_source == "this grid"
+    assert cells[1].status == "new"
+    assert cells[1].estimate_source in ("unknown", "same method, slowest benchmark")
+
+
+def test_report_refuses_mixed_profiles(grid, tmp_path):
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    other = tmp_path / "paper_run"
+    other.mkdir()
+    cfg = json.loads((run / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "profile": "paper",
+                                                   "env": "road"}))
+    with pytest.raises(report.ReportError, match="mix profiles"):
+        report.load_cells([out, other])
+
+
+@pytest.mark.slow
+def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
+    out, _ = grid
+    killed = tmp_path / "killed"
+    proc = _grid(killed)
+    run_json = killed / "single-gate-point_mps" / "run.json"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        try:
+            info = json.loads(run_json.read_text())
+        except (OSError, ValueError):
+            info = {}
+        if info.get("status") == "running" and 1000 <= info.get("step", 0) < 4000:
+            break
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    info = json.loads(run_json.read_text())
+    assert info["status"] == "running" and info["step"] < 4000, info
+    again = _grid(killed)
+    log, _ = again.communicate(timeout=600)
+    assert again.returncode == 0, log
+    assert "resume from step" in log
+    for name in ("table1.csv", "table2.csv"):
+        assert (killed / "report" / name).read_text() == (out / "report" / name).read_text()
+    keep = ("return_mean", "return_std", "triggers_per_episode", "unsafe_per_episode",
+            "train_triggers_total", "train_unsafe_total", "eval_unsafe_total")
+    a = [{k: r[k] for k in keep} for r in _rows(out / "report" / "cells.csv")]
+    b = [{k: r[k] for k in keep} for r in _rows(killed / "report" / "cells.csv")]
+    assert a == b
+
+
+def test_evaluate_under_another_shield(grid, tmp_path):
+    """The CLI on a trained run: a td3-style evaluation (no shield) of the mps agents, one seed
+    (another planner is the README snippet's and the ablation's)."""
+    from experiments import evaluate
+
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    assert evaluate.main([str(run), "--shield", "none", "--episodes", "2", "--seeds", "1",
+                          "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "evaluation.md").read_text()
+    assert "shield none, planner -, 2 deterministic episodes per seed, checkpoint step 4,000" in md
+    rows = _rows(tmp_path / "evaluation.csv")
+    assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["triggers"]) == 0.0
+    for bad in (["--seeds", "7"], ["--steps", "10"]):
+        with pytest.raises(SystemExit):
+            evaluate.main([str(run), *bad])
+
+
+@pytest.mark.slow
+def test_horizon_ablation_tiny(tmp_path):
+    from experiments import evaluate
+
+    tiny = ["--steps", "1000", "--warmup-steps", "500", "--chunk-steps", "500",
+            "--eval-every", "500", "--hidden", "16,16", "--buffer-size", "2000",
+            "--eval-episodes", "2", "--batch-size", "32", "--seeds", "2", "--profile", "quick"]
+    assert evaluate.main(["--ablation", "--out", str(tmp_path / "abl"), *tiny]) == 0
+    rows = _rows(tmp_path / "abl" / "report" / "ablation.csv")
+    assert [(r["train_horizon"], r["eval_horizon"]) for r in rows] == [
+        ("1", "1"), ("5", "1"), ("5", "2"), ("5", "5"), ("9", "9")]
+    assert all(float(r["unsafe_mean"]) == 0.0 for r in rows)
+    assert (tmp_path / "abl" / "report" / "ablation.png").stat().st_size > 10_000
+    assert "| 5 | 2 |" in (tmp_path / "abl" / "report" / "ablation.md").read_text()
+
+
+@pytest.mark.slow
+def test_readme_shield_snippet_runs(grid):
+    """The README's shield snippet, as written, with the grid's run folder."""
+    out, _ = grid
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("### Using a shield from your own code"):]
+    code = section[section.index("```python") + len("```python"):section.index("```\n\n")]
+    code = code.replace("runs/<run-folder>", str(out / "single-gate-point_mps"))
+    namespace = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    assert namespace["result"]["unsafe"] == 0.0 and bool(namespace["info"].triggered) in (0, 1)
