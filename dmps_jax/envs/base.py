@@ -25,6 +25,8 @@ Provided here:
 
 - ``is_stable``: the stable set the shields use, ``reference_stable`` tightened so that it is
   closed under the backup (see `is_stable`).
+- ``is_safe_between(state, next_state, params)``: continuous-time safety of one step (the whole
+  motion between the two samples; the shields' ``continuous=True`` option).
 - ``validate_params(params)``: host-side check that ``params`` lie in the range where the
   safety guarantee is tested; ``ValueError`` naming the field and its range otherwise.
 - ``reset(key, params) -> (obs, state)``
@@ -136,7 +138,18 @@ class SafeEnv:
         road2d override this); the reference predicate itself elsewhere."""
         return self.reference_stable(state, params)
 
-    def is_stable(self, state: Any, params: EnvParams) -> Array:
+    def is_safe_between(self, state: Any, next_state: Any, params: EnvParams) -> Array:
+        """Continuous-time safety of one model step: True only if the whole motion from
+        ``state`` to ``next_state = dynamics(state, a, params)`` (both samples included) is
+        provably safe, with the agent moving as the Euler model moves it and the hazards at
+        their known rates (`dmps_jax.envs.continuous`). Conservative: an inconclusive bound is
+        False. This default, both end points `is_safe`, is exact where the safe set is convex in
+        the state and the motion interpolates the state linearly (road, road2d, mount-car, and
+        a user `System`, whose motion between samples the package does not know); the gate,
+        obstacle and box envs override it."""
+        return self.is_safe(state, params) & self.is_safe(next_state, params)
+
+    def is_stable(self, state: Any, params: EnvParams, continuous: bool = False) -> Array:
         """The shields' stable set: ``stable_core(s)`` and ``is_safe(s)``, and the same two
         hold one backup step later.
 
@@ -148,10 +161,28 @@ class SafeEnv:
         at hazard radii (>= 0.65) by far less than half a float32 ulp, so it does not move; the
         static point tasks snap speeds below ``StaticParams.rest_snap`` to zero.) Mount-car is the
         exception: its stable set (v >= 0) is not invariant, but the backup keeps the car safe and
-        brings it back into the stable set within the backup horizon (tested)."""
+        brings it back into the stable set within the backup horizon (tested).
+
+        ``continuous`` (static): the look-ahead step must also be safe between the samples
+        (`is_safe_between`), so that the stable set is closed under the backup in continuous
+        time as well (a resting agent does not move, but the hazards do)."""
         nxt = self.dynamics(state, self.backup_action(state, params), params)
-        return (self.stable_core(state, params) & self.is_safe(state, params)
-                & self.stable_core(nxt, params) & self.is_safe(nxt, params))
+        core = (self.stable_core(state, params) & self.is_safe(state, params)
+                & self.stable_core(nxt, params))
+        if not continuous:
+            return core & self.is_safe(nxt, params)
+        return (core & self.rests_clear(state, params) & self.rests_clear(nxt, params)
+                & self.is_safe_between(state, nxt, params))
+
+    def rests_clear(self, state: Any, params: EnvParams) -> Array:
+        """Continuous-time stable sets: True only if an agent resting at ``state``'s position
+        passes `is_safe_between` whatever the hazards do (it lies outside every region a moving
+        hazard can reach, with twice the tolerance `is_safe_between` uses). With it, a stable
+        state's backup successor (at rest, same position) is stable again in continuous time.
+        True here, where nothing but the agent moves (the static tasks, a user `System`); the
+        dynamic envs override it."""
+        del state, params
+        return jnp.array(True)
 
     def param_ranges(self) -> dict[str, tuple[float, float]]:
         """The tested range ``(low, high)`` (inclusive, every element of an array field) of each

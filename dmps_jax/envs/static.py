@@ -26,8 +26,10 @@ Conventions shared by the five (see ``docs/benchmarks.md``):
   per step: 0.02 v in obstacle (0.3 at the speed ~15 random actions reach in an episode, 0.5 at
   the speed 25 its backup horizon certifies), 0.01 v in obstacle2 (0.1 at its certified 10), so
   a step can cut a corner of the 1x1 box between two samples unseen, though it cannot jump
-  across it. road/road2d have no position hazard and mount-car's is a half-line, so sampling
-  misses nothing there.
+  across it (`is_safe_between` tests the segment exactly; the shields' ``continuous`` option).
+  road/road2d have no position hazard and mount-car's is a half-line: their safe sets are convex
+  in the state, so a linearly interpolated step with safe end points is safe throughout and
+  sampling misses nothing there.
 - Reward and success use the new state; the success step's reward is the bonus alone.
 - Borders are compared in float32 as the benchmark defines them (strict vs inclusive); the box
   corners (small integers), road's ``|v| < 10`` and mount-car's ``p > -pi/3`` are exact in
@@ -47,6 +49,7 @@ from flax import struct
 
 from dmps_jax.envs.base import Array, EnvParams, SafeEnv, all_finite, next_step_count
 from dmps_jax.envs.borders import REL_MARGIN
+from dmps_jax.envs.continuous import segment_clear_of_box
 
 __all__ = [
     "StaticState", "StaticParams", "StaticEnv",
@@ -289,6 +292,16 @@ class _BoxEnv(StaticEnv):
 
     def _reference_stable_x(self, x):
         return (jnp.abs(x[2]) < self.stable_speed) & (jnp.abs(x[3]) < self.stable_speed)
+
+    def is_safe_between(self, state, next_state, params):
+        """Both samples safe and the straight segment between the two positions (the Euler
+        motion ``p + s pos_gain v dt``, s in [0, 1]) provably misses the closed box: an exact
+        separating-axis test (`dmps_jax.envs.continuous.segment_clear_of_box`) with a float32
+        margin on the oblique axis. The velocity is not part of the hazard."""
+        pa, pb = state.x[:2], next_state.x[:2]
+        scale = jnp.maximum(jnp.max(jnp.abs(pa)), jnp.max(jnp.abs(pb)))
+        return (self.is_safe(state, params) & self.is_safe(next_state, params)
+                & segment_clear_of_box(pa, pb, self.box, scale))
 
     def _draw_goal(self, ax, xlim, ylim):
         raise NotImplementedError

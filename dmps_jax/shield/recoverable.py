@@ -22,6 +22,12 @@ action)``: this is the shields' test of a proposed action. Both are pure, jittab
 states and actions (``jax.vmap(check_recoverable, in_axes=(None, None, 0, 0))``); under ``vmap``
 the loop runs until the slowest element is done, never more than ``horizon`` iterations.
 
+``continuous=True`` (both functions; a static Python bool, default False) certifies in
+continuous time: every transition, the proposal's and each backup step, must pass
+`SafeEnv.is_safe_between` (the whole motion between its two samples provably safe), and the
+stable set's one-step look-ahead is judged the same way, so the stable set stays closed under the
+backup between samples too (``docs/continuous_time.md``).
+
 Why this is sound: a state is certified only if the backup from it reaches a stable state with
 every visited state safe; the stable set is closed under the backup (`SafeEnv.is_stable`), so the
 backup successor of a certified state is certified again, and a certified fallback always exists.
@@ -55,26 +61,37 @@ class Recoverability:
 
 
 def certify_state(env: SafeEnv, params: EnvParams, state: Any,
-                  horizon: int | None = None) -> Recoverability:
+                  horizon: int | None = None, continuous: bool = False) -> Recoverability:
     """Certify ``state``: safe now, and the backup policy reaches ``env.is_stable`` within
-    ``horizon`` steps (default ``env.backup_horizon``) without visiting an unsafe state."""
+    ``horizon`` steps (default ``env.backup_horizon``) without visiting an unsafe state.
+
+    ``continuous`` (a static Python bool): every backup step must also be safe between its two
+    samples (`SafeEnv.is_safe_between`, reason ``UNSAFE_BACKUP`` otherwise) and the stable set's
+    look-ahead is judged the same way (``is_stable(..., continuous=True)``). False (the default)
+    is the paper's sample-time check, unchanged."""
     horizon = env.backup_horizon if horizon is None else int(horizon)
     if horizon < 0:
         raise ValueError(f"horizon must be >= 0, got {horizon}")
+    continuous = bool(continuous)
+
+    def stable(s):
+        return env.is_stable(s, params, continuous=True) if continuous else env.is_stable(s, params)
+
     status = jnp.where(
         ~env.is_safe(state, params), UNSAFE_NEXT,
-        jnp.where(env.is_stable(state, params), CERTIFIED, _RUNNING)).astype(jnp.int32)
+        jnp.where(stable(state), CERTIFIED, _RUNNING)).astype(jnp.int32)
 
     def cond(carry):
         i, _, status = carry
         return (status == _RUNNING) & (i < horizon)
 
     def body(carry):
-        i, s, _ = carry
-        s = env.dynamics(s, env.backup_action(s, params), params)
+        i, s_old, _ = carry
+        s = env.dynamics(s_old, env.backup_action(s_old, params), params)
+        safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
         status = jnp.where(
-            ~env.is_safe(s, params), UNSAFE_BACKUP,
-            jnp.where(env.is_stable(s, params), CERTIFIED, _RUNNING)).astype(jnp.int32)
+            ~safe, UNSAFE_BACKUP,
+            jnp.where(stable(s), CERTIFIED, _RUNNING)).astype(jnp.int32)
         return i + 1, s, status
 
     steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
@@ -83,16 +100,28 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
 
 
 def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
-                      horizon: int | None = None) -> Recoverability:
+                      horizon: int | None = None, continuous: bool = False) -> Recoverability:
     """Certify the successor of ``state`` under ``action`` (an in-range, finite action; the
-    shields validate and clip proposals before calling this)."""
-    return certify_state(env, params, env.dynamics(state, action, params), horizon)
+    shields validate and clip proposals before calling this). ``continuous`` (static): the
+    step from ``state`` to the successor must be safe between the samples too (reason
+    ``UNSAFE_NEXT`` otherwise, ``backup_steps`` 0), and the successor is certified in
+    continuous time (`certify_state`)."""
+    nxt = env.dynamics(state, action, params)
+    rec = certify_state(env, params, nxt, horizon, continuous)
+    if not continuous:
+        return rec
+    step_ok = env.is_safe_between(state, nxt, params)
+    reason = jnp.where(step_ok, rec.reason, UNSAFE_NEXT).astype(jnp.int32)
+    return Recoverability(certified=step_ok & rec.certified, reason=reason,
+                          backup_steps=jnp.where(step_ok, rec.backup_steps, 0).astype(jnp.int32))
 
 
 def check_fallback(env: SafeEnv, params: EnvParams, state: Any,
-                   horizon: int | None = None) -> Recoverability:
-    """Certify the successor of ``state`` under the backup action: the shields' own fallback."""
-    return check_recoverable(env, params, state, env.backup_action(state, params), horizon)
+                   horizon: int | None = None, continuous: bool = False) -> Recoverability:
+    """Certify the successor of ``state`` under the backup action: the shields' own fallback
+    (``continuous`` as in `check_recoverable`)."""
+    return check_recoverable(env, params, state, env.backup_action(state, params), horizon,
+                             continuous)
 
 
 def validate_concrete_params(env: SafeEnv, params: Any) -> None:
