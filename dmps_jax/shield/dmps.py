@@ -70,13 +70,22 @@ def _placeholder_info(shapes: PlanInfo, action: jax.Array) -> PlanInfo:
 
 def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn, pi_fn,
                 key: jax.Array, planner=ShootingPlanner(),
-                axis_name: str | None = None) -> tuple[jax.Array, ShieldInfo]:
+                axis_name: str | None = None,
+                continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
     """One DMPS-shielded decision (see the module docstring). ``axis_name``: the name of an
-    enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered"."""
+    enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered".
+    ``continuous`` (a static Python bool): certify in continuous time (`check_recoverable`);
+    the planner's candidate checks are switched to continuous time too (its ``continuous``
+    field; ``TypeError`` for a planner without one)."""
     validate_concrete_params(env, params)
     horizon = getattr(planner, "check_horizon", None)
+    continuous = bool(continuous)
+    if continuous:
+        if not hasattr(planner, "continuous"):
+            raise TypeError(f"{type(planner).__name__} has no `continuous` option")
+        planner = dataclasses.replace(planner, continuous=True)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon)
+    check = check_recoverable(env, params, state, action, horizon, continuous)
     accept = valid & check.certified
     triggered = ~accept
 
@@ -104,19 +113,20 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         triggered=triggered,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon).certified,
+        fallback_certified=check_fallback(env, params, state, horizon, continuous).certified,
         plan=plan_info,
     )
     return executed, info
 
 
 def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array, q_fn,
-                      pi_fn, keys: jax.Array,
-                      planner=ShootingPlanner()) -> tuple[jax.Array, ShieldInfo]:
+                      pi_fn, keys: jax.Array, planner=ShootingPlanner(),
+                      continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
     """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (``params``,
     ``q_fn`` and ``pi_fn`` shared). The planner runs (for the whole batch) only if some element
     triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real ``cond``."""
     def one(s, a, k):
-        return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS)
+        return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS,
+                           continuous=continuous)
 
     return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys)

@@ -25,18 +25,21 @@ from dmps_jax.shield.types import ShieldInfo
 
 
 def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
-               horizon: int | None = None) -> tuple[jax.Array, ShieldInfo]:
+               horizon: int | None = None,
+               continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
     """One MPS-shielded decision (see the module docstring); ``horizon`` overrides
-    ``env.backup_horizon`` for the recoverability check."""
+    ``env.backup_horizon`` for the recoverability check. ``continuous`` (a static Python bool):
+    certify in continuous time (`check_recoverable`): the proposal's step, every backup step
+    and the fallback's are safe along the whole motion between samples, not only at them."""
     validate_concrete_params(env, params)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon)
+    check = check_recoverable(env, params, state, action, horizon, continuous)
     accept = valid & check.certified
     executed = jnp.where(accept, action, env.backup_action(state, params))
     info = ShieldInfo(
         triggered=~accept,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon).certified,
+        fallback_certified=check_fallback(env, params, state, horizon, continuous).certified,
     )
     return executed, info

@@ -158,6 +158,8 @@ class MCTSPlanner:
     #: backup horizon of the recoverability checks (None: ``env.backup_horizon``); the DMPS
     #: shield checks proposals with the same horizon
     check_horizon: int | None = None
+    #: certify the children in continuous time (``check_recoverable(..., continuous=True)``)
+    continuous: bool = False
 
     def __post_init__(self):
         if int(self.branch_factor) < 0:
@@ -188,7 +190,7 @@ class MCTSPlanner:
         backup = jnp.asarray(env.backup_action(state, params), jnp.float32).reshape(1, d)
         actions = jnp.concatenate([sampled, backup], axis=0)
         certified = jax.vmap(lambda a: check_recoverable(
-            env, params, state, a, self.check_horizon).certified)(actions)
+            env, params, state, a, self.check_horizon, self.continuous).certified)(actions)
         obs = env.observation(state, params)
         q = jax.vmap(lambda a: jnp.reshape(q_fn(obs, a), ()))(actions).astype(jnp.float32)
         is_backup = jnp.arange(bf + 1) == bf

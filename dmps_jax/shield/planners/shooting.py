@@ -147,6 +147,9 @@ class ShootingPlanner:
     gamma: discount of the objective.
     min_std: floor of the CEM std.
     check_horizon: backup horizon of the recoverability checks (None: ``env.backup_horizon``).
+    continuous: certify in continuous time: every look-ahead step (from its predecessor on the
+        candidate's trajectory) must pass `SafeEnv.is_safe_between`, and each look-ahead state is
+        certified with ``certify_state(..., continuous=True)``.
     """
 
     horizon: int = 5
@@ -158,6 +161,7 @@ class ShootingPlanner:
     gamma: float = 0.99
     min_std: float = 0.05
     check_horizon: int | None = None
+    continuous: bool = False
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -212,8 +216,13 @@ class ShootingPlanner:
         rew = jnp.asarray(rew, jnp.float32)
         term = jnp.asarray(term, bool)
         flat = jax.tree_util.tree_map(lambda x: x.reshape((n * H,) + x.shape[2:]), nxt)
-        rec = jax.vmap(lambda s: certify_state(env, params, s, self.check_horizon))(flat)
+        rec = jax.vmap(lambda s: certify_state(env, params, s, self.check_horizon,
+                                               self.continuous))(flat)
         cert = rec.certified.reshape(n, H)
+        if self.continuous:
+            flat_prev = jax.tree_util.tree_map(lambda x: x.reshape((n * H,) + x.shape[2:]), prev)
+            between = jax.vmap(lambda s, s2: env.is_safe_between(s, s2, params))(flat_prev, flat)
+            cert = cert & between.reshape(n, H)
         backup_steps = jnp.sum(rec.backup_steps)
         # alive[:, i]: no step before i terminated (i = 0..H)
         alive = jnp.concatenate(
