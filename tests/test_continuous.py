@@ -30,7 +30,14 @@ from dmps_jax.shield.recoverable import certify_state, check_fallback, check_rec
 from shield_harness import boundary_adversary, steer_into_hazard
 
 JUDGED = ("obstacle", "obstacle2") + DYNAMIC_BENCHMARKS
+#: judged in the default suite (compiling the checks costs ~4-8 s of CPU per env); the others
+#: with ``-m slow``
+QUICK = ("obstacle", "dynamic-obstacles-point")
 N_STATES = 512
+
+
+def by_speed(names):
+    return [n if n in QUICK else pytest.param(n, marks=pytest.mark.slow) for n in names]
 
 
 def sample_states(env, params, n, seed=0):
@@ -75,22 +82,36 @@ def transition_checks(name):
     continuous stable test of the state and of its backup successor."""
     env, params = make(name)
 
-    def one(s, a):
+    def step(s, a):
         steer = steer_into_hazard(env, params, s)
-        n_rand = env.dynamics(s, a, params)
-        n_steer = env.dynamics(s, steer, params)
-        b = env.dynamics(s, env.backup_action(s, params), params)
-        return dict(n_rand=n_rand, n_steer=n_steer,
-                    ok_rand=env.is_safe_between(s, n_rand, params),
-                    ok_steer=env.is_safe_between(s, n_steer, params),
-                    stable=env.is_stable(s, params, continuous=True),
-                    stable_next=env.is_stable(b, params, continuous=True),
-                    ends_rand=env.is_safe(s, params) & env.is_safe(n_rand, params))
+        return (env.dynamics(s, a, params), env.dynamics(s, steer, params),
+                env.dynamics(s, env.backup_action(s, params), params))
 
-    return env, params, jax.jit(jax.vmap(one))
+    def between(s, s2):
+        return env.is_safe_between(s, s2, params)
+
+    def stable(s):
+        return env.is_stable(s, params, continuous=True)
+
+    def cat(a, b):
+        return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+    @jax.jit
+    def run(states, acts):
+        # one vmapped call of each predicate over stacked batches (one compilation each)
+        n_rand, n_steer, backup = jax.vmap(step)(states, acts)
+        n = acts.shape[0]
+        ok = jax.vmap(between)(cat(states, states), cat(n_rand, n_steer))
+        st = jax.vmap(stable)(cat(states, backup))
+        ends = (jax.vmap(lambda s: env.is_safe(s, params))(states)
+                & jax.vmap(lambda s: env.is_safe(s, params))(n_rand))
+        return dict(n_rand=n_rand, n_steer=n_steer, ok_rand=ok[:n], ok_steer=ok[n:],
+                    stable=st[:n], stable_next=st[n:], ends_rand=ends)
+
+    return env, params, run
 
 
-@pytest.mark.parametrize("name", JUDGED)
+@pytest.mark.parametrize("name", by_speed(JUDGED))
 def test_is_safe_between_is_sound_and_not_trivial(name):
     env, params, fn = transition_checks(name)
     states = sample_states(env, params, N_STATES)
@@ -156,9 +177,10 @@ def test_box_segment_test_catches_a_cut_corner():
                           jax.tree_util.tree_map(lambda x: x[None], c))[0]
 
 
-def shielded_rollout(env, params, continuous, steps, batch, planner=None):
+def shielded_rollout(env, params, continuous, steps, batch, planner=None, hug=True):
     """Jitted MPS (or, with ``planner``, DMPS with a zero critic) rollouts: rollouts of even
-    index steer into the nearest hazard, odd ones use the boundary-hugging adversary. Returns
+    index steer into the nearest hazard, odd ones use the boundary-hugging adversary (all steer
+    when not ``hug``: the hugging adversary runs 17 checks per step). Returns
     the states before and after each step and, per step, whether the entered state is unsafe,
     certified (in the shield's own sense) and the fallback certified."""
     zero_q = jax.tree_util.Partial(lambda o, a: jnp.zeros(()))
@@ -171,8 +193,10 @@ def shielded_rollout(env, params, continuous, steps, batch, planner=None):
         def step(carry, _):
             s, key = carry
             key, k_adv, k_env, k_plan = jax.random.split(key, 4)
-            prop = jnp.where(mode == 0, steer_into_hazard(env, params, s),
-                             boundary_adversary(env, params, s, k_adv, jnp.zeros(env.action_dim)))
+            prop = steer_into_hazard(env, params, s)
+            if hug:
+                prop = jnp.where(mode == 0, prop, boundary_adversary(
+                    env, params, s, k_adv, jnp.zeros(env.action_dim)))
             if planner is None:
                 a, info = mps_shield(env, params, s, prop, continuous=continuous)
             else:
@@ -197,10 +221,10 @@ def crossings(name, out):
     return int(unsafe_between(name, flat["before"], flat["after"]).sum())
 
 
-def _shield_case(name, steps, batch):
+def _shield_case(name, steps, batch, hug=True):
     env, params = make(name)
-    sample = shielded_rollout(env, params, False, steps, batch)
-    cont = shielded_rollout(env, params, True, steps, batch)
+    sample = shielded_rollout(env, params, False, steps, batch, hug=hug)
+    cont = shielded_rollout(env, params, True, steps, batch, hug=hug)
     for out in (sample, cont):
         assert not np.any(np.asarray(out["unsafe"]))
         assert np.all(np.asarray(out["certified"])) and np.all(np.asarray(out["fallback"]))
@@ -212,9 +236,7 @@ def _shield_case(name, steps, batch):
 def test_mps_continuous_shield_never_crosses_between_samples():
     """Sample-time MPS crosses obstacles / walls between samples under adversarial proposals;
     continuous-time MPS never does (float64 judge, 1,000 sub-steps)."""
-    found = {name: _shield_case(name, 100, 4)
-             for name in ("dynamic-obstacles-point", "double-gates+-point")}
-    assert sum(found.values()) > 0, found
+    assert _shield_case("dynamic-obstacles-point", 80, 2, hug=False) > 0
 
 
 @pytest.mark.slow
@@ -223,6 +245,7 @@ def test_mps_continuous_shield_every_env(name):
     _shield_case(name, 300, 8)
 
 
+@pytest.mark.slow
 def test_dmps_continuous_shield_never_crosses_between_samples():
     env, params = make("dynamic-obstacles-point")
     planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
