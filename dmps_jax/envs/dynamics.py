@@ -195,7 +195,8 @@ class DynamicEnv(SafeEnv):
     ``sqrt(2) * 0.1 = 0.141`` per step and a car 0.1, while a gate wall is 0.1 (double-gates+: 0.2)
     thick, and ObstaclesPoint obstacles move ``0.85 * 2 pi * 0.1 = 0.534`` (chord 0.525) per step,
     ObstaclesCar 1.0 (chord; rate doubled), against a 0.4 diameter: a trajectory can pass through
-    a wall or an obstacle between two samples without any state being unsafe."""
+    a wall or an obstacle between two samples without any state being unsafe. The shields'
+    ``continuous=True`` option certifies the motion between samples (`is_safe_between`)."""
 
     car: ClassVar[bool]
     n_hazards: ClassVar[int]

@@ -30,7 +30,10 @@ Predicates (all as the reference, GitHub ``arkobnrjee/dmps`` ``envs/*gate*.py``)
 
 Known limit (as in the paper): safety is checked at the sample times only. A point moves up to
 0.141 per step (a car 0.1) and a wall is 0.1 thick (double-gates+: 0.2), so a trajectory can jump
-over a closed wall between two samples without any sampled state being unsafe.
+over a closed wall between two samples without any sampled state being unsafe. `is_safe_between`
+(the shields' ``continuous=True`` option) bounds the whole step instead: per piece of the step,
+the exact radius range of the agent's segment piece against each ring, or the range of the angle
+between agent and opening centre against the opening (`_GateEnv._pieces_clear`).
 
 Backup horizons (``backup_horizon``, the recoverability check's step cap; it rejects a state whose
 backup is not stable by then, which is conservative). From the dynamics: braking from the top

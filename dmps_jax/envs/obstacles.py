@@ -34,7 +34,10 @@ Predicates (as the reference, ``envs/obstacles_{point,car}.py``):
 Known limit (as in the paper): safety is checked at the sample times only. ObstaclesPoint
 obstacles move 0.525 per step (chord of 0.2 pi on radius 0.85), ObstaclesCar obstacles 1.0 (0.4
 pi), against a 0.4 diameter, and a point agent moves up to 0.141: an obstacle can pass through
-the agent between two samples without any sampled state being unsafe.
+the agent between two samples without any sampled state being unsafe. `is_safe_between` (the
+shields' ``continuous=True`` option) bounds the whole step instead: per piece of the step, a
+Lipschitz bound of each agent-obstacle distance, or the piece's distance range to the orbit centre
+against the annulus (`_ObstaclesEnv._pieces_clear`).
 
 Backup horizons (``backup_horizon``, the recoverability check's step cap; it rejects a state whose
 backup is not stable by then, which is conservative). From the dynamics: braking takes at most 10
