@@ -336,8 +336,7 @@ class DynamicEnv(SafeEnv):
         (unwrapped; ``next_state.hazard`` is the same angle up to the wrap and rounding). Bounds
         per piece of the step, refined with static shapes (`dmps_jax.envs.continuous.refine`);
         inconclusive means False. ``next_state`` must be ``dynamics(state, a, params)``."""
-        ends_ok = (self.is_safe(state, params) & self.is_safe(next_state, params)
-                   & self._finite(next_state))
+        ends_ok = self.is_safe(state, params) & self.is_safe(next_state, params)
         motion_ok = refine(lambda ta, tb: self._pieces_clear(state, next_state, params, ta, tb))
         return ends_ok & motion_ok
 
