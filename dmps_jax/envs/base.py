@@ -164,8 +164,9 @@ class SafeEnv:
         brings it back into the stable set within the backup horizon (tested).
 
         ``continuous`` (static): the look-ahead step must also be safe between the samples
-        (`is_safe_between`), so that the stable set is closed under the backup in continuous
-        time as well (a resting agent does not move, but the hazards do)."""
+        (`is_safe_between`) and both states must rest clear of every hazard region
+        (`rests_clear`), so that the stable set is closed under the backup in continuous time
+        as well (a resting agent does not move, but the hazards do)."""
         nxt = self.dynamics(state, self.backup_action(state, params), params)
         core = (self.stable_core(state, params) & self.is_safe(state, params)
                 & self.stable_core(nxt, params))
