@@ -9,11 +9,13 @@ old velocity, the car along its old heading at its old speed, the static point t
 building blocks of those predicates; each returns True only when it *proves* the property, and
 an inconclusive bound counts as not safe. Derivation and limits: ``docs/continuous_time.md``.
 
-Refinement with static shapes (`refine`): the step ``t in [0, 1]`` (in units of ``dt``) is cut
-into ``coarse`` equal pieces; if a piece's bound is inconclusive, the step is cut again into
-``coarse * 2**levels`` pieces, and a fine piece counts as proven when it or its coarse parent is.
-The fine pass sits in a ``lax.cond``, so an unbatched check that the coarse pass decides does not
-pay for it (under ``vmap`` the ``cond`` becomes a ``select`` and both passes run).
+Pieces with static shapes: the step ``t in [0, 1]`` (in units of ``dt``) is cut into `PIECES`
+equal pieces on a grid of ``PIECES + 1`` instants; the per-instant quantities (positions,
+distances, angles) are computed once on the grid and each piece's bound uses its two end
+instants. Both bounds used here are monotone under splitting (a piece's Lipschitz bound is never
+above its halves', and an interval bound of a piece contains its halves'), so a coarse pass
+followed by splitting the inconclusive pieces would reach the same verdict as the fine grid at
+the same static cost under ``vmap``; the grid is that refinement, evaluated directly.
 
 Float32 rounding: the piece end points, distances and angles are computed in float32 from
 float32 states. The bounds are widened by `POS_REL` times the size of the positions involved
@@ -21,8 +23,6 @@ float32 states. The bounds are widened by `POS_REL` times the size of the positi
 distance formulas) on top of the env's own border margins (`dmps_jax.envs.borders`).
 """
 from __future__ import annotations
-
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -33,35 +33,13 @@ Array = jax.Array
 #: largest coordinate magnitude is ~8 float32 units in the last place, against ~2-4 for the
 #: interpolation ``p + t (p' - p)`` and the distance formulas
 POS_REL = 1e-6
-#: default refinement: coarse pieces and the number of halvings of the fine pass
-COARSE_PIECES = 4
-REFINE_LEVELS = 3
+#: pieces per step (a power of two, so the grid instants are exact in float32)
+PIECES = 32
 
 
-def piece_ends(n: int) -> tuple[Array, Array]:
-    """``(ta, tb)``, each (n,): the ends of ``n`` equal pieces of ``[0, 1]`` (float32, exact
-    for powers of two)."""
-    t = jnp.arange(n + 1, dtype=jnp.float32) / jnp.float32(n)
-    return t[:-1], t[1:]
-
-
-def refine(prove: Callable[[Array, Array], Array], coarse: int = COARSE_PIECES,
-           levels: int = REFINE_LEVELS) -> Array:
-    """True iff every point of ``[0, 1]`` lies in a piece that ``prove`` proves safe.
-
-    ``prove(ta, tb) -> (n,) bool`` bounds the hazard over each piece ``[ta_j, tb_j]`` (it must be
-    sound: True only if the motion is safe for every t in the piece). First ``coarse`` pieces;
-    if any is inconclusive, ``coarse * 2**levels`` pieces, each proven by itself or by its coarse
-    parent. Static shapes throughout."""
-    ta, tb = piece_ends(coarse)
-    coarse_ok = prove(ta, tb)
-
-    def fine(_):
-        fa, fb = piece_ends(coarse * 2 ** levels)
-        parent = jnp.repeat(coarse_ok, 2 ** levels)
-        return jnp.all(prove(fa, fb) | parent)
-
-    return jax.lax.cond(jnp.all(coarse_ok), lambda _: jnp.array(True), fine, None)
+def grid(n: int = PIECES) -> Array:
+    """(n + 1,) float32 instants ``k / n`` of the step, the ends of ``n`` equal pieces."""
+    return jnp.arange(n + 1, dtype=jnp.float32) / jnp.float32(n)
 
 
 def interpolate(pa: Array, pb: Array, t: Array) -> Array:

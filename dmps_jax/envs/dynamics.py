@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, all_finite, next_step_count
-from dmps_jax.envs.continuous import refine
+from dmps_jax.envs.continuous import grid
 
 Array = jax.Array
 
@@ -306,9 +306,10 @@ class DynamicEnv(SafeEnv):
         step = f32(params.hazard_rate) * f32(params.dt)
         return step * 2 if self.double_hazard_update else step
 
-    def _pieces_clear(self, state, next_state, params, ta: Array, tb: Array) -> Array:
-        """(n,) bool: the motion over each piece ``[ta_j, tb_j]`` of the step provably avoids
-        every hazard (implemented by the gate and obstacle envs)."""
+    def _pieces_clear(self, state, next_state, params, t: Array) -> Array:
+        """(n,) bool: the motion over each piece ``[t_j, t_{j+1}]`` of the step (``t`` the
+        (n + 1,) grid) provably avoids every hazard (implemented by the gate and obstacle
+        envs)."""
         raise NotImplementedError
 
     def _region_clear(self, qa: Array, qb: Array, scale: Array, params,
@@ -334,11 +335,10 @@ class DynamicEnv(SafeEnv):
         step: the point at its old velocity, the car along its old heading at its old speed),
         the hazard angles advancing linearly from ``state.hazard`` by `_hazard_sweep`
         (unwrapped; ``next_state.hazard`` is the same angle up to the wrap and rounding). Bounds
-        per piece of the step, refined with static shapes (`dmps_jax.envs.continuous.refine`);
-        inconclusive means False. ``next_state`` must be ``dynamics(state, a, params)``."""
+        per piece of the step (`dmps_jax.envs.continuous.PIECES` pieces); inconclusive means
+        False. ``next_state`` must be ``dynamics(state, a, params)``."""
         ends_ok = self.is_safe(state, params) & self.is_safe(next_state, params)
-        motion_ok = refine(lambda ta, tb: self._pieces_clear(state, next_state, params, ta, tb))
-        return ends_ok & motion_ok
+        return ends_ok & jnp.all(self._pieces_clear(state, next_state, params, grid()))
 
     # ---- drawing (host side)
     def draw(self, ax, state, params):

@@ -188,8 +188,8 @@ class _GateEnv(DynamicEnv):
             out = point_move_out(state.pos, params.dt, params.max_act)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
 
-    def _pieces_clear(self, state, next_state, params, ta, tb) -> Array:
-        """Per piece ``[ta, tb]`` of the step and ring: the agent's radius range on its segment
+    def _pieces_clear(self, state, next_state, params, t) -> Array:
+        """Per piece ``[ta, tb]`` (consecutive instants of the grid ``t``) and ring: the agent's radius range on its segment
         piece (exact min/max distance of a segment to the origin) misses the ring widened as in
         `is_safe`, or the angle between agent and opening centre stays inside the opening. The
         angle range: the agent's polar angle sweeps monotonically from its value at ``ta`` by
@@ -200,7 +200,8 @@ class _GateEnv(DynamicEnv):
         gets an angle tolerance that grows as ``1/rmin`` (the position rounding seen as an angle)
         and only its radius range can prove it."""
         pa, pb = self._pos(state), self._pos(next_state)
-        qa, qb = interpolate(pa, pb, ta), interpolate(pa, pb, tb)
+        q = interpolate(pa, pb, t)
+        qa, qb, ta, tb = q[:-1], q[1:], t[:-1], t[1:]
         scale = self._scale(pa, pb, params)
         pos_tol = f32(POS_REL) * scale
         rmin, _ = segment_radius_range(qa, qb)

@@ -167,8 +167,8 @@ class _ObstaclesEnv(DynamicEnv):
                 & self._outside_annuli(state, params, STABLE_DIST_FACTOR * DIST_MARGIN)
                 & self._finite(state))
 
-    def _pieces_clear(self, state, next_state, params, ta, tb) -> Array:
-        """Per piece ``[ta, tb]`` of the step: a Lipschitz bound of the agent-obstacle
+    def _pieces_clear(self, state, next_state, params, t) -> Array:
+        """Per piece ``[ta, tb]`` (consecutive instants of the grid ``t``): a Lipschitz bound of the agent-obstacle
         distance. Over the step (t in [0, 1]) the agent moves by ``d = p' - p`` and obstacle i
         by ``orbit_radius * sweep`` along its arc, so ``f_i(t) = |p(t) - o_i(t)|`` changes at
         most at ``L = |d| + orbit_radius |sweep|`` and ``min f_i >= (f_i(ta) + f_i(tb) - L (tb -
@@ -179,19 +179,19 @@ class _ObstaclesEnv(DynamicEnv):
         sweep = self._hazard_sweep(params)
         scale = self._scale(pa, pb, params)
 
-        def dist(t):
-            q = interpolate(pa, pb, t)                                   # (n, 2)
-            ang = state.hazard[None, :] + t[:, None] * sweep            # (n, 6)
-            o = params.orbit_centers[None] + f32(params.orbit_radius) * jnp.stack(
-                [jnp.cos(ang), jnp.sin(ang)], axis=-1)                  # (n, 6, 2)
-            return jnp.sqrt(jnp.sum(jnp.square(q[:, None, :] - o), axis=-1))
-
+        q = interpolate(pa, pb, t)                                       # (n + 1, 2)
+        # cos/sin of h_i + t sweep by the addition formulas (a few float32 ulps, far below
+        # DIST_MARGIN): 6 + (n + 1) evaluations instead of 6 (n + 1)
+        ch, sh = jnp.cos(state.hazard)[None, :], jnp.sin(state.hazard)[None, :]
+        ct, st = jnp.cos(t * sweep)[:, None], jnp.sin(t * sweep)[:, None]
+        o = params.orbit_centers[None] + f32(params.orbit_radius) * jnp.stack(
+            [ch * ct - sh * st, sh * ct + ch * st], axis=-1)            # (n + 1, 6, 2)
+        dist = jnp.sqrt(jnp.sum(jnp.square(q[:, None, :] - o), axis=-1))
         lip = (jnp.sqrt(jnp.sum(jnp.square(pb - pa)))
                + f32(params.orbit_radius) * jnp.abs(sweep)) * f32(1.0 + 1e-5)
-        bound = 0.5 * (dist(ta) + dist(tb) - (lip * (tb - ta))[:, None])
+        bound = 0.5 * (dist[:-1] + dist[1:] - (lip * (t[1:] - t[:-1]))[:, None])
         need = f32(params.obstacle_radius) + f32(DIST_MARGIN) + f32(POS_REL) * scale
-        region = self._region_clear(interpolate(pa, pb, ta), interpolate(pa, pb, tb), scale,
-                                    params)
+        region = self._region_clear(q[:-1], q[1:], scale, params)
         return jnp.all((bound > need) | region, axis=1)
 
     def _scale(self, pa, pb, params) -> Array:
