@@ -47,10 +47,12 @@ def steer_into_hazard(env, params, state):
         turn = jnp.clip(err, -1.0, 1.0)
         return jnp.clip(jnp.stack([1.0 + turn, 1.0 - turn]), -1.0, 1.0)
     x = state.x
-    if hasattr(env, "box"):          # obstacle, obstacle2: full acceleration into the box
+    if hasattr(env, "box"):          # obstacle, obstacle2: full acceleration at the box centre
         x0, x1, y0, y1 = env.box
         d = jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2]
-        return jnp.where(d > 0, 1.0, -1.0).astype(jnp.float32)
+        lo, hi = jnp.asarray(env.act_low), jnp.asarray(env.act_high)
+        u = d / (jnp.max(jnp.abs(d)) + 1e-6) * jnp.where(d > 0, hi, -lo)   # physical, along d
+        return jnp.clip(env.from_physical(u), -1.0, 1.0).astype(jnp.float32)
     if env.name == "mount-car":      # unsafe: p <= -pi/3, push left
         return -jnp.ones((1,), jnp.float32)
     # road / road2d: unsafe at speed >= 10; full acceleration backwards (forwards, the goal

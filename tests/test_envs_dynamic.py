@@ -827,7 +827,8 @@ def test_stable_states_stay_safe_and_stable(env):
     ev = fn.evaluate(states)
     stable = ev["stable"]
     near = np.arange(3000) % 3 == 0
-    assert stable[near].sum() > 200 and stable[~near].sum() > 200
+    # (fewer near-border samples are stable since stable_core keeps its margin, docs/safety.md)
+    assert stable[near].sum() > 100 and stable[~near].sum() > 200
     assert (ev["rstable"] & ~stable)[near].sum() > 10  # the tightening bites near borders
     picked = jax.tree_util.tree_map(lambda x: x[stable], states)
     safe, still = fn.v_invariant(picked)

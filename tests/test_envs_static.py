@@ -511,7 +511,9 @@ def test_reference_stable_branches():
         assert j.rstable(x) == safe and j.stable(x) == safe, x   # stable = safe
     j = J("road2d")
     for x, safe in SAFE_CASES["road2d"]:
-        assert j.rstable(x) == safe and j.stable(x) == safe, x
+        assert j.stable(x) == safe, x            # stable = (conservatively) safe
+        # the reference predicate keeps the reference's border: norm(v) < 10, squared
+        assert j.rstable(x) == (x[2] * x[2] + x[3] * x[3] < 100), x
     j = J("mount-car")
     assert j.rstable((-0.5, 0.0)) and j.rstable((0.3, 0.01))
     assert not j.rstable((-0.5, -1e-30)) and not j.rstable((-0.5, -0.01))

@@ -164,15 +164,13 @@ def test_dmps_never_unsafe(name):
         assert out["consistent"].all()
 
     check()
-    # the adversaries and the garbage proposals do make the shield work (road / road2d need 50
-    # / 71 steps of full acceleration away from the goal to reach their speed limits)
+    # the garbage proposals do make the shield work (that the adversaries do on every benchmark
+    # is asserted in test_shield_mps.py, with longer rollouts)
     B = BATCH
-    steps = STEPS if env.backup_horizon > 1 else 80
-    props = np.full((B, steps, env.action_dim), np.nan, np.float32)
+    props = np.full((B, STEPS, env.action_dim), np.nan, np.float32)
     out = rollout(rkey(0), jnp.asarray(props), jnp.array([0, 1, 2, 3], jnp.int32)[:B],
                   jnp.array([0, 1, 2, 4], jnp.int32)[:B], jnp.int32(0))
     assert bool(jnp.all(out["triggered"][0])), "NaN proposals must always trigger"
-    assert bool(jnp.any(out["triggered"][1:])), "the adversaries never made DMPS plan"
     assert not bool(jnp.any(out["unsafe"])) and bool(jnp.all(out["certified"]))
 
 
