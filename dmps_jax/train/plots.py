@@ -30,8 +30,8 @@ def _record(env, params, pi_fn, q_fn, key, shield, planner, steps):
         k_shield, k_env = jax.random.split(key)
         obs = env.observation(state, params)
         proposed = jnp.clip(jnp.asarray(pi_fn(obs), jnp.float32), -1.0, 1.0)
-        action, triggered = shielded_action(shield, env, params, state, proposed, q_fn, pi_fn,
-                                            k_shield, planner)
+        action, triggered, _ = shielded_action(shield, env, params, state, proposed, q_fn,
+                                               pi_fn, k_shield, planner)
         _, _, reward, terminated, truncated, info = env.step(k_env, state, action, params)
         entered = info["final_state"]
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, entered)
