@@ -13,7 +13,8 @@ from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 #: notebook -> the fewest image outputs it must produce
-MIN_IMAGES = {"quickstart.ipynb": 3, "shield_anatomy.ipynb": 1, "reproduce_paper.ipynb": 2}
+MIN_IMAGES = {"quickstart.ipynb": 3, "shield_anatomy.ipynb": 1, "reproduce_paper.ipynb": 2,
+              "your_own_system.ipynb": 1}
 #: notebook -> parameter overrides for the test
 SMALL: dict = {
     "shield_anatomy.ipynb": {"CANDIDATES": 16},
