@@ -23,7 +23,6 @@ import argparse
 import os
 import platform
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
@@ -32,6 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench_recoverable import median_time  # noqa: E402
 from continuous_judge import unsafe_between  # noqa: E402
 from dmps_jax.envs import DYNAMIC_BENCHMARKS, make  # noqa: E402
 from dmps_jax.shield import check_recoverable, mps_shield  # noqa: E402
@@ -65,16 +65,6 @@ def rollouts(env, params, continuous, steps, batch, seed=0):
     return jax.block_until_ready(jax.jit(jax.vmap(one))(keys, jnp.arange(batch) % 2))
 
 
-def median_time(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 def bench_env(name, args):
     env, params = make(name)
     row = {"env": name}
@@ -97,15 +87,16 @@ def bench_env(name, args):
     for mode, cont in (("sample", False), ("cont", True)):
         fn = jax.jit(jax.vmap(lambda s, a, c=cont: check_recoverable(env, params, s, a,
                                                                       continuous=c).certified))
-        row[f"check_{mode}"] = 1e6 * median_time(lambda: fn(states, acts),
-                                                  args.repeats) / args.check_batch
+        row[f"check_{mode}"] = 1e6 * median_time(lambda: fn(states, acts), args.repeats,
+                                                  warmup=True) / args.check_batch
         planner = ShootingPlanner(continuous=cont)
         zq = jax.tree_util.Partial(lambda o, a: jnp.zeros(()))
         zpi = jax.tree_util.Partial(lambda o: jnp.zeros(env.action_dim))
         s0 = jax.tree_util.tree_map(lambda x: x[0], states)
         keys = iter(jax.random.split(jax.random.PRNGKey(2), args.calls + 1))
         row[f"plan_{mode}"] = 1e3 * median_time(
-            lambda: planner.plan(env, params, s0, zq, zpi, next(keys))[0], args.calls)
+            lambda: planner.plan(env, params, s0, zq, zpi, next(keys))[0], args.calls,
+            warmup=True)
     return row
 
 

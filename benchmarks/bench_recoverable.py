@@ -45,7 +45,11 @@ def reachable_states(env, params, key, n, steps=30):
     return jax.jit(jax.vmap(one))(jax.random.split(key, n))
 
 
-def median_time(fn, repeats):
+def median_time(fn, repeats, warmup=False):
+    """Median wall time of ``fn()`` (blocked until ready) over ``repeats`` calls, after one
+    untimed call when ``warmup`` (compilation)."""
+    if warmup:
+        jax.block_until_ready(fn())
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

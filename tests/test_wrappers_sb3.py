@@ -1,6 +1,9 @@
 """A third-party agent through the shield: stable-baselines3's PPO (torch, CPU) trains on
 gymnasium-made, MPS-shielded benchmarks with zero unsafe steps (counted from ``info["cost"]``
 on every training step by an SB3 callback)."""
+import pathlib
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -8,25 +11,11 @@ import pytest
 import dmps_jax
 
 import stable_baselines3 as sb3  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 
 gym.register_envs(dmps_jax)
-
-
-class CostCounter(BaseCallback):
-    """Sums ``info["cost"]`` and the shield triggers over every step SB3 takes."""
-
-    def __init__(self):
-        super().__init__()
-        self.steps = self.cost = self.triggers = 0
-
-    def _on_step(self) -> bool:
-        for info in self.locals["infos"]:
-            self.steps += 1
-            self.cost += info["cost"]
-            self.triggers += info["triggered"]
-        return True
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "examples"))
+from sb3_ppo_shielded import CostCounter  # noqa: E402  (the example's callback, tested here)
 
 
 def _train(env_id: str, timesteps: int, **make_kwargs) -> CostCounter:
