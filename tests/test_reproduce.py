@@ -163,6 +163,53 @@ def test_evaluate_under_another_shield(grid, tmp_path):
             evaluate.main([str(run), *bad])
 
 
+def test_diagnose_trigger_variants():
+    """The diagnosis' checks: four times the horizon, and the reference's stable set (safe and
+    reference-stable, no successor condition), which admits states the package's does not."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmps_jax.envs import make
+    from experiments import diagnose_triggers as dt
+
+    env, params = make("single-gate-point")
+    longer = dt.env_variant(env, "horizon x4")
+    assert longer.backup_horizon == 4 * env.backup_horizon and longer.name == env.name
+    reference = dt.env_variant(env, "reference")
+    assert reference.backup_horizon == dt.REFERENCE_HORIZON
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    # slow enough for the reference's stable set (|v| <= stable_speed), 1e-4 outside the ring and
+    # heading for it: one backup step (the position moves by v dt first) puts it on the ring's
+    # border, so the package's stable set (closed under the backup) refuses it
+    moving = state.replace(pos=jnp.array([0.0, 1.1001], jnp.float32),
+                           vel=jnp.array([0.0, -0.001], jnp.float32))
+    for s in (state, moving):
+        assert bool(reference.is_stable(s, params)) == bool(
+            env.reference_stable(s, params) & env.is_safe(s, params))
+    assert bool(reference.is_stable(moving, params)) and not bool(env.is_stable(moving, params))
+    with pytest.raises(ValueError, match="variant"):
+        dt.env_variant(env, "nowhere")
+
+
+@pytest.mark.slow
+def test_diagnose_triggers(grid, tmp_path):
+    """The trigger diagnosis on a trained run: three checks per seed, the reasons add up to the
+    triggers, and the package's own check never lets the agent into an unsafe state."""
+    from experiments import diagnose_triggers
+
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    assert diagnose_triggers.main([str(run), "--seeds", "1", "--episodes", "2",
+                                   "--out", str(tmp_path)]) == 0
+    rows = _rows(tmp_path / "triggers.csv")
+    assert [r["variant"] for r in rows] == list(diagnose_triggers.VARIANTS)
+    for r in rows:
+        reasons = sum(float(r[k]) for k in diagnose_triggers.REASON_NAMES)
+        assert reasons == pytest.approx(float(r["triggers"]))
+    assert float(rows[0]["unsafe"]) == 0.0
+    assert "| 1 | reference |" in (tmp_path / "triggers.md").read_text()
+
+
 @pytest.mark.slow
 def test_horizon_ablation_tiny(tmp_path):
     from experiments import evaluate

@@ -1,0 +1,180 @@
+"""Why does a trained agent trigger its shield? Reason counts, and the same agent re-evaluated
+under the reference's looser recoverability check.
+
+    python -m experiments.diagnose_triggers RUN [--seeds 0,1] [--episodes 10] [--out DIR]
+
+For each seed of ``RUN`` (reloaded with `dmps_jax.train.runner.load_agent`), deterministic
+episodes of the final actor run through the run's own shield (``mps`` or ``dmps``, the run's
+planner) under three recoverability checks, all else equal:
+
+- ``package``: the env as trained (``is_stable`` closed under the backup, the outward-rounded
+  borders' stable core, the per-env ``backup_horizon``);
+- ``horizon x4``: the same with four times the backup horizon (do proposals fail only for want of
+  backup steps?);
+- ``reference``: the reference code's check: stable = ``reference_stable`` and safe (no successor
+  condition, no widened core) and a horizon of 1,000 steps (the reference loops without a cap).
+  This check is NOT the package's guarantee (its stable set is not closed under the backup); it
+  is here only to measure how many triggers the stricter, sound check adds.
+
+Per variant and seed it prints triggers per episode (split by the proposal's reason code:
+unsafe next state, unsafe during the backup, horizon exhausted, invalid action), return per
+episode and unsafe states entered per episode; with ``--out`` it writes ``triggers.md`` and
+``triggers.csv``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Sequence
+
+REASON_NAMES = ("unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
+VARIANTS = ("package", "horizon x4", "reference")
+REFERENCE_HORIZON = 1000
+
+
+def env_variant(env, variant: str):
+    """The env with the recoverability check of ``variant`` (see the module docstring)."""
+    if variant == "package":
+        return env
+    base = type(env)
+    if variant == "horizon x4":
+        attrs = {"backup_horizon": 4 * base.backup_horizon}
+    elif variant == "reference":
+        def is_stable(self, state, params, continuous=False):
+            return self.reference_stable(state, params) & self.is_safe(state, params)
+        attrs = {"backup_horizon": REFERENCE_HORIZON, "is_stable": is_stable}
+    else:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    return type(f"{base.__name__}_{variant.replace(' ', '_')}", (base,), attrs)()
+
+
+def _episodes(env, params, pi_fn, q_fn, key, shield, planner, episodes):
+    """Per-episode (return, length, triggers, unsafe, reason counts (4,)) of ``episodes``
+    deterministic episodes through ``shield`` (vmapped; DMPS psums its gate over them)."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmps_jax.shield.dmps import dmps_shield
+    from dmps_jax.shield.mps import mps_shield
+
+    axis = "episodes"
+
+    def one(k):
+        k_reset, k = jax.random.split(k)
+        obs, state = env.reset(k_reset, params)
+
+        def cond(c):
+            return ~c["done"] & (c["t"] < params.max_steps)
+
+        def body(c):
+            k, k_shield, k_env = jax.random.split(c["key"], 3)
+            proposed = jnp.clip(jnp.asarray(pi_fn(c["obs"]), jnp.float32), -1.0, 1.0)
+            if shield == "mps":
+                action, info = mps_shield(env, params, c["state"], proposed)
+            else:
+                action, info = dmps_shield(env, params, c["state"], proposed, q_fn, pi_fn,
+                                           k_shield, planner=planner, axis_name=axis)
+            obs, state, reward, terminated, truncated, step_info = env.step(
+                k_env, c["state"], action, params)
+            hit = info.triggered & (info.reason == jnp.arange(1, 5))
+            return dict(key=k, obs=obs, state=state, t=c["t"] + 1,
+                        done=terminated | truncated, ret=c["ret"] + reward,
+                        trig=c["trig"] + info.triggered.astype(jnp.int32),
+                        reasons=c["reasons"] + hit.astype(jnp.int32),
+                        unsafe=c["unsafe"] + step_info["unsafe"].astype(jnp.int32))
+
+        c = dict(key=k, obs=obs, state=state, t=jnp.int32(0), done=jnp.zeros((), bool),
+                 ret=jnp.float32(0), trig=jnp.int32(0), reasons=jnp.zeros(4, jnp.int32),
+                 unsafe=jnp.int32(0))
+        c = jax.lax.while_loop(cond, body, c)
+        return c["ret"], c["t"], c["trig"], c["unsafe"], c["reasons"]
+
+    return jax.vmap(one, axis_name=axis)(jax.random.split(key, episodes))
+
+
+def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
+             key: int = 0) -> list[dict]:
+    """One row per (seed, variant): ``triggers``, ``return``, ``unsafe`` and the reasons'
+    triggers, all per episode."""
+    import jax
+    import numpy as np
+
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+    from dmps_jax.train.evaluate import shield_for
+    from dmps_jax.train.loop import make_planner
+
+    run_dir = Path(run_dir)
+    config = runner.config_from_run(run_dir)
+    shield = shield_for(config.method)
+    if shield == "none":
+        raise ValueError(f"{run_dir}: method {config.method!r} has no shield to diagnose")
+    stored = R.read_json(run_dir / runner.RUN_FILE).get("seeds", [0])
+    seeds = list(stored) if seeds is None else list(seeds)
+    planner = make_planner(config)
+    run = jax.jit(_episodes, static_argnames=("env", "shield", "planner", "episodes"))
+    rows = []
+    for seed in seeds:
+        env, params, pi_fn, q_fn, _ = runner.load_agent(run_dir, seed=seed)
+        for variant in VARIANTS:
+            out = jax.device_get(run(env_variant(env, variant), params, pi_fn, q_fn,
+                                     jax.random.PRNGKey(key), shield, planner, episodes))
+            rets, lens, trig, unsafe, reasons = (np.asarray(x) for x in out)
+            row = {"seed": seed, "variant": variant, "triggers": float(trig.mean()),
+                   "return": float(rets.mean()), "length": float(lens.mean()),
+                   "unsafe": float(unsafe.mean())}
+            row.update({name: float(reasons[:, i].mean())
+                        for i, name in enumerate(REASON_NAMES)})
+            rows.append(row)
+    return rows
+
+
+FIELDS = ("seed", "variant", "triggers", *REASON_NAMES, "return", "length", "unsafe")
+
+
+def markdown(run_dir, rows: list[dict]) -> str:
+    head = ("| seed | check | triggers / ep | unsafe next | unsafe backup | horizon exhausted "
+            "| invalid | return / ep | length | unsafe / ep |\n|" + "---|" * 10)
+    lines = [f"Trigger diagnosis of `{run_dir}` (per evaluation episode, deterministic actor)",
+             "", head]
+    for r in rows:
+        lines.append("| " + " | ".join(
+            [str(r["seed"]), r["variant"]]
+            + [f"{r[k]:.2f}" for k in ("triggers", *REASON_NAMES, "return", "length", "unsafe")])
+            + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", metavar="RUN", help="a run folder of python -m experiments.run")
+    p.add_argument("--seeds", default=None, help="comma-separated seeds (default: all)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", default=None, help="folder for triggers.md / triggers.csv")
+    a = p.parse_args(argv)
+    if a.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {a.episodes}")
+    seeds = None if a.seeds is None else [int(s) for s in a.seeds.split(",") if s]
+    try:
+        rows = diagnose(a.run, seeds, a.episodes)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    text = markdown(a.run, rows)
+    print(text)
+    if a.out:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "triggers.md").write_text(text)
+        with open(out / "triggers.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
