@@ -8,9 +8,13 @@ entries ``[0, size)``, with replacement, as in the reference (``np.random.randin
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from dmps_jax.agents.learner import Storage, StepRecord
 
 
 @struct.dataclass
@@ -76,3 +80,19 @@ def sample(buf: ReplayBuffer, key, batch_size: int) -> dict:
         "next_obs": buf.next_obs[idx],
         "done": buf.done[idx],
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayStorage(Storage):
+    """The replay buffer as the trainer's injected `Storage`: `add` writes ``(obs, action,
+    reward, next_obs, terminated)`` of a `StepRecord` (the executed action; ``done`` = 1.0 for a
+    terminal step, 0.0 otherwise, so time-outs bootstrap)."""
+
+    capacity: int
+
+    def init(self, example: StepRecord) -> ReplayBuffer:
+        return init_buffer(self.capacity, example.obs.shape[-1], example.action.shape[-1])
+
+    def add(self, store: ReplayBuffer, record: StepRecord, mask=True) -> ReplayBuffer:
+        return add(store, record.obs, record.action, record.reward, record.next_obs,
+                   jnp.asarray(record.terminated, jnp.float32), mask=mask)

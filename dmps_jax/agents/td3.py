@@ -8,19 +8,25 @@
 - policy delay: the actor and all three targets (polyak ``tau``) are updated on critic updates
   number 0, d, 2d, ... (the reference's ``num_updates % policy_delay == 0``).
 
-`TD3` is a frozen (static, hashable) dataclass of hyper-parameters; `TD3State` the pytree.
+`TD3` is a frozen (static, hashable) dataclass of hyper-parameters (its defaults are the paper's
+and the only declaration of them: the trainer's config reads them from here); `TD3State` the
+pytree. `TD3Learner` puts TD3 behind the trainer's `Learner` contract.
 `TD3.update(state, batch, key, do_actor)` is one full update; ``do_actor`` may be traced (the
 trainer derives it from the unbatched global step so that it stays a real ``cond``).
 """
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
 
+from dmps_jax.agents import buffer as rb
+from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
+from dmps_jax.agents.noise import ExplorationNoise
 from dmps_jax.agents.networks import (
     ActorApply, CriticApply, first_critic, init_actor, init_twin_critic, twin_q,
 )
@@ -138,3 +144,90 @@ class TD3:
             lambda s: (s, jnp.zeros((), jnp.float32)),
             state)
         return state, closs, aloss
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Learner(Learner):
+    """TD3 behind the `Learner` contract (off-policy: one env per seed, a replay `Storage`).
+
+    Acting: uniform random actions in [-1, 1]^d while ``step < warmup_steps``, then
+    ``clip(pi(obs) + noise, -1, 1)`` with the exploration ``noise`` (OU advanced only after
+    warm-up, never reset). Recording (per step): on a shield trigger the synthetic transition
+    ``(obs, proposed, trigger_penalty, 0, terminal)`` (the reference's way of teaching the actor
+    what the shield rejects; masked out when nothing triggered), then the executed transition
+    ``(obs, action, reward, next_obs, terminated)``, whose reward is ``unsafe_penalty`` on a step
+    with cost (entering an unsafe state) when ``unsafe_penalty`` is not None (the paper's
+    unshielded TD3; shielded runs pass None). Updating: ``update_every`` TD3 updates of
+    ``batch_size`` transitions sampled uniformly from the store; the actor and targets update on
+    update numbers 0, d, 2d, ... counted over the whole run (``phase * update_every + i``).
+    """
+
+    td3: TD3
+    noise: ExplorationNoise
+    batch_size: int
+    update_every: int
+    warmup_steps: int
+    trigger_penalty: float
+    unsafe_penalty: float | None = None
+    num_envs: None = None
+
+    num_act_keys: ClassVar[int] = 2
+    metric_names: ClassVar[tuple[str, ...]] = ("critic_loss", "actor_loss")
+
+    @property
+    def obs_dim(self) -> int:
+        return self.td3.obs_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.td3.action_dim
+
+    def init(self, key) -> TD3State:
+        return self.td3.init(key)
+
+    def init_explore(self) -> jax.Array:
+        return self.noise.init(self.td3.action_dim)
+
+    def act(self, state: TD3State, explore, obs, keys, step):
+        k_rand, k_noise = keys[0], keys[1]
+        warm = step < self.warmup_steps
+        pi = self.td3.act(state, obs)
+        noise, noise_state = self.noise.sample(explore, k_noise)
+        explore_action = jnp.clip(pi + noise, -1.0, 1.0)
+        random = jax.random.uniform(k_rand, (self.td3.action_dim,), jnp.float32, -1.0, 1.0)
+        proposed = jnp.where(warm, random, explore_action)
+        return proposed, jnp.where(warm, explore, noise_state), {}
+
+    def actor_fn(self, state: TD3State) -> jax.tree_util.Partial:
+        return self.td3.pi_fn(state)
+
+    def critic_fn(self, state: TD3State) -> jax.tree_util.Partial:
+        return self.td3.q_fn(state)
+
+    def record(self, storage: Storage, store, record: StepRecord):
+        penalty = record.replace(action=record.proposed,
+                                 reward=jnp.float32(self.trigger_penalty),
+                                 next_obs=jnp.zeros_like(record.obs),
+                                 terminated=jnp.ones((), bool))
+        store = storage.add(store, penalty, mask=record.triggered)
+        reward = record.reward
+        if self.unsafe_penalty is not None:
+            reward = jnp.where(record.cost > 0, jnp.float32(self.unsafe_penalty), reward)
+        return storage.add(store, record.replace(reward=reward))
+
+    def update(self, storage: Storage, store, state: TD3State, key, phase):
+        first = phase * self.update_every
+
+        def one(carry, i):
+            state, closs, aloss, n_actor = carry
+            k_sample, k_target = jax.random.split(jax.random.fold_in(key, i))
+            batch = rb.sample(store, k_sample, self.batch_size)
+            do_actor = (first + i) % self.td3.policy_delay == 0    # unbatched
+            state, c, a = self.td3.update(state, batch, k_target, do_actor)
+            return (state, closs + c, aloss + a, n_actor + do_actor.astype(jnp.int32)), None
+
+        init = (state, jnp.float32(0.0), jnp.float32(0.0), jnp.int32(0))
+        (state, closs, aloss, n_actor), _ = jax.lax.scan(one, init,
+                                                         jnp.arange(self.update_every))
+        return state, store, {"critic_loss": Mean(closs, jnp.int32(self.update_every)),
+                              "actor_loss": Mean(aloss, n_actor)}
