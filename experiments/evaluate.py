@@ -42,7 +42,7 @@ def _planner(config, **changes):
     from dmps_jax.train.loop import make_planner
 
     changes = {k: v for k, v in changes.items() if v is not None}
-    return make_planner(dataclasses.replace(config, method="dmps", **changes))
+    return make_planner(dataclasses.replace(config, shield="dmps", **changes))
 
 
 def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None = None,
@@ -53,7 +53,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
 
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.evaluate import evaluate, shield_for
+    from dmps_jax.train.evaluate import evaluate
 
     run_dir = Path(run_dir)
     config = runner.config_from_run(run_dir)
@@ -62,7 +62,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     bad = sorted(set(seeds) - set(stored))
     if bad:
         raise ValueError(f"seeds {bad} are not in {run_dir} (it has {stored})")
-    shield = shield or shield_for(config.method)
+    shield = shield or config.shield
     planner = _planner(config, **planner_changes) if shield == "dmps" else None
     episodes = int(episodes or config.eval_episodes)
     trainer, state, _, stored, step = runner.load_state(run_dir)
@@ -201,7 +201,7 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
 # ------------------------------------------------------------------------------------------
 def main(argv: Sequence[str] | None = None) -> int:
     from dmps_jax.train.config import PLANNERS, PROFILES, TrainConfig
-    from dmps_jax.train.evaluate import SHIELDS
+    from dmps_jax.train.config import SHIELDS
     from experiments import reproduce
     from experiments.run import _field_choices, _positive_int, add_dataclass_options
     from experiments.run import overrides_from

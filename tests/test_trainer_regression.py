@@ -43,7 +43,9 @@ def _case_id(case):
 
 
 def _get(metrics, name):
-    return metrics[name] if isinstance(metrics, dict) else getattr(metrics, name)
+    if isinstance(metrics, dict):                      # the trainer before the refactor
+        return metrics[name]
+    return getattr(metrics, name) if hasattr(metrics, name) else metrics.learner[name]
 
 
 def _state_digest(state) -> str:

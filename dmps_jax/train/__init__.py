@@ -2,9 +2,9 @@
 ``dmps_jax.train.runner`` / ``dmps_jax.train.results``)."""
 from dmps_jax.train.config import TrainConfig, make_config, make_custom_config
 from dmps_jax.train.evaluate import evaluate
-from dmps_jax.train.loop import SeedState, Trainer, TrainState, make_train, seed_keys
+from dmps_jax.train.loop import ChunkMetrics, SeedState, Trainer, TrainState, make_train, seed_keys
 
 __all__ = [
-    "SeedState", "TrainConfig", "TrainState", "Trainer", "evaluate", "make_config",
+    "ChunkMetrics", "SeedState", "TrainConfig", "TrainState", "Trainer", "evaluate", "make_config",
     "make_custom_config", "make_train", "seed_keys",
 ]

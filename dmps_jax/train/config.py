@@ -33,7 +33,10 @@ import dataclasses
 import math
 from typing import Any
 
-METHODS = ("td3", "mps", "dmps")
+#: the paper's method names, as presets of (learner, shield)
+METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps")}
+LEARNERS = ("td3",)
+SHIELDS = ("none", "mps", "dmps")
 PROFILES = ("paper", "quick")
 EXPLORATIONS = ("ou", "gaussian")
 PLANNERS = ("shooting", "mcts")
@@ -41,7 +44,8 @@ SEED_MODES = ("vmap", "map")
 
 _HELP = {
     "env": "benchmark id (canonical id or reference class name)",
-    "method": "td3 (unshielded), mps (backup shield) or dmps (planner shield)",
+    "learner": "the learning algorithm: " + ", ".join(LEARNERS),
+    "shield": "none (unshielded), mps (backup shield) or dmps (planner shield)",
     "profile": "paper (reference settings) or quick (few-minute CPU run)",
     "total_steps": "environment steps per seed (a multiple of chunk_steps)",
     "warmup_steps": "initial steps with uniform random actions (still shielded); no updates before",
@@ -76,7 +80,8 @@ _HELP = {
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     env: str
-    method: str = "dmps"
+    learner: str = "td3"
+    shield: str = "dmps"
     profile: str = "quick"
     total_steps: int = 30_000
     warmup_steps: int = 5_000
@@ -125,13 +130,19 @@ class TrainConfig:
         unless ``check_env=False``)."""
         if not isinstance(d, dict):
             raise ValueError(f"TrainConfig.from_dict needs a dict, got {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = {f.name for f in dataclasses.fields(cls)} | {"method"}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown TrainConfig field(s): {', '.join(unknown)}")
         if "env" not in d:
             raise ValueError("env: missing")
         d = dict(d)
+        if "method" in d:        # a config written before learner and shield were separate
+            method = d.pop("method")
+            if method not in METHODS:
+                raise ValueError(f"method: must be one of {', '.join(METHODS)}; got {method!r}")
+            d.setdefault("learner", METHODS[method][0])
+            d.setdefault("shield", METHODS[method][1])
         if check_env:
             d["env"] = _canonical_env(d["env"])
         return cls(**d)
@@ -139,6 +150,12 @@ class TrainConfig:
     @staticmethod
     def field_help() -> dict:
         return dict(_HELP)
+
+    @property
+    def method(self) -> str:
+        """The paper's name of this (learner, shield) pair when it has one (td3, mps, dmps),
+        else ``"<learner>+<shield>"``."""
+        return method_name(self.learner, self.shield)
 
     @property
     def num_chunks(self) -> int:
@@ -152,7 +169,7 @@ _INT_FIELDS = ("total_steps", "warmup_steps", "update_every", "batch_size", "pol
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
                  "exploration_sigma", "ou_theta", "ou_dt", "td3_unsafe_penalty",
                  "trigger_penalty")
-_STR_FIELDS = ("env", "method", "profile", "exploration", "planner", "seed_mode")
+_STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode")
 
 
 def _coerce(name: str, value: Any) -> Any:
@@ -197,7 +214,8 @@ def _validate(c: TrainConfig) -> None:
 
     if not c.env:
         raise ValueError("env: must be a non-empty name")
-    choice("method", METHODS)
+    choice("learner", LEARNERS)
+    choice("shield", SHIELDS)
     choice("profile", PROFILES)
     choice("exploration", EXPLORATIONS)
     choice("planner", PLANNERS)
@@ -291,6 +309,14 @@ def _canonical_env(name: Any) -> str:
     return canonical_name(name)   # the registry's ValueError lists the valid names
 
 
+def method_name(learner: str, shield: str) -> str:
+    """The preset name of ``(learner, shield)`` (td3, mps, dmps, ...) or ``learner+shield``."""
+    for name, pair in METHODS.items():
+        if pair == (learner, shield):
+            return name
+    return f"{learner}+{shield}"
+
+
 def default_seed_mode() -> str:
     """``"map"`` on CPU (lax.map over seeds measured faster for 256-256 nets), else ``"vmap"``."""
     import jax
@@ -318,7 +344,8 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
                 d[k] = bench[k]
     d["planner"] = planner
     d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS[(planner, profile)]
-    d.update(env=env, method=method, profile=profile)
+    learner, shield = METHODS[method]
+    d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d
 
 

@@ -1,45 +1,43 @@
-"""The trainer: ``make_train(config) -> Trainer``, a whole run as scans.
+"""The trainer: env + learner + storage + shield, a whole run as scans.
 
-Shapes (see ``docs/trainer_contract.md`` and ``docs/algorithm.md``):
+``make_train(config) -> Trainer`` builds the parts from the config (`dmps_jax.train.registry`);
+``Trainer(config, env, env_params, learner, storage, shield)`` takes them as given. Contracts:
+`dmps_jax.agents.learner` (learner, storage, `StepRecord`), `dmps_jax.shield.protocol`
+(shields); the design and what a new part touches: ``docs/trainer_contract.md``.
 
-- `TrainState` = ``step`` (global env step, an *unbatched* int32 scalar that drives the whole
-  schedule) + ``seeds`` (`SeedState`, leading axis S: agent, replay buffer, env state, obs, OU
-  state, rng, running-episode accumulators).
-- ``run_chunk(state)`` (jitted once, state donated) advances ``chunk_steps`` env steps for every
-  seed: a ``lax.scan`` over blocks of ``update_every`` env steps; after each block, once the block
-  ends past warm-up, ``update_every`` TD3 updates (a ``lax.scan`` inside a ``lax.cond`` on the
-  unbatched step, so it is a real branch); at the end, at evaluation boundaries, a deterministic
-  evaluation (``cond`` on the unbatched step again).
-- Seeds are batched with ``lax.map`` (``seed_mode="map"``, faster on CPU) or ``vmap`` with
-  ``in_axes=None`` for the step and a named axis (``"vmap"``); in vmap mode the DMPS shield psums
-  its trigger over the seed axis (and, in evaluation, over the episode axis too), so the planner
-  stays behind a real ``cond``.
-- ``train(keys)`` = ``init`` + ``lax.scan`` of the same chunk body ``num_chunks`` times; the runner
-  and ``--resume`` call ``run_chunk`` repeatedly; both give the same result on CPU (tested).
+Shapes:
 
-One env step (per seed): action = uniform in [-1, 1]^d during warm-up, else ``clip(pi(o) + noise,
--1, 1)`` (OU advanced only after warm-up, never reset); shield (td3: none, mps: `mps_shield`,
-dmps: `dmps_shield` with the agent's actor / first critic as ``Partial`` pytrees); ``env.step``
-with auto-reset; replay: on a trigger the synthetic penalty transition ``(o, a_proposed, 0,
-trigger_penalty, done=1)`` AND the executed transition ``(o, a_exec, o', r, terminated)`` (o' =
-``info["final_obs"]``, so time-outs bootstrap from the true last observation; ``terminated``
-excludes truncation); td3: the stored reward is ``td3_unsafe_penalty`` on a step entering an unsafe
-state (the episode goes on). Episode returns report the env's reward (as the reference logs it).
+- `TrainState` = ``step`` (steps done per env, an *unbatched* int32 scalar that drives the
+  whole schedule) + ``seeds`` (`SeedState`, leading axis S: learner state, store, env state,
+  observation, exploration state, rng, running episodes). A learner with ``num_envs = N`` runs
+  N envs per seed (their fields get a second axis N; one trainer step is N env steps); with
+  ``num_envs = None`` a seed has one unbatched env.
+- ``run_chunk(state)`` (jitted once, state donated) advances ``chunk_steps`` steps for every
+  seed: a ``lax.scan`` over blocks of ``update_every`` steps; after each block that ends past
+  warm-up, one learner update phase (inside a ``lax.cond`` on the unbatched step, so it is a
+  real branch); at the end, at evaluation boundaries, a deterministic evaluation through the
+  shield (``cond`` on the unbatched step again).
+- Seeds are batched with ``lax.map`` (``seed_mode="map"``) or ``vmap`` with ``in_axes=None``
+  for the step and a named axis (``"vmap"``); the DMPS shield psums its trigger over the named
+  seed and env axes (and, in evaluation, the episode axis), so the planner stays behind a real
+  ``cond``.
+- ``train(keys)`` = ``init`` + ``lax.scan`` of the same chunk body ``num_chunks`` times; the
+  runner and ``--resume`` call ``run_chunk`` repeatedly; both give the same result on CPU.
 
-Schedule (global step t = env steps done before the step): warm-up actions for t < warmup_steps;
-an update phase after every block whose end t_end > warmup_steps (first at warmup + update_every,
-as the reference's ``t > warmup and t % 250 == 0``); the actor/targets update on update numbers
-0, d, 2d, ... counted over the whole run; evaluation after a chunk ending at t_end with
-``t_end >= warmup_steps and t_end % eval_every == 0``, and after the last chunk.
+One step (per env): ``keys = split(key, 3 + learner.num_act_keys)`` (next key, the learner's
+keys, shield, env); the learner proposes (`Learner.act`), the shield executes the proposal or a
+certified replacement, ``env.step`` (auto-reset); the learner records the `StepRecord` into its
+store (``cost`` = 1 when the state entered is unsafe, ``next_obs`` = ``info["final_obs"]``);
+the episode bookkeeping (`_step_episodes`, the only place it happens) adds the step to the
+running episode and logs each episode that ends. Episode returns are the env's reward.
 
-Metrics of one chunk (`ChunkMetrics`, leading axis S unless noted): ``episode_return``,
-``episode_length``, ``episode_triggers``, ``episode_unsafe`` (S, E) with ``episode_mask`` (S, E)
-for the episodes that ended in the chunk (E = chunk_steps, an exact bound) and ``episode_count``
-(S,); ``train_triggers``, ``train_unsafe``, ``train_fallback_uncertified`` (S,; steps whose
-shield fallback was not certified); ``critic_loss`` and ``actor_loss`` (S,), means
-over the chunk's updates (NaN when none ran); ``eval_ran`` (scalar); ``eval_return_mean``,
-``eval_return_std``, ``eval_length``, ``eval_triggers``, ``eval_unsafe`` (S,) (NaN unless
-``eval_ran``); ``step`` (scalar, after the chunk).
+Schedule (t = steps done before the step): the learner sees ``t`` (TD3 acts at random while
+``t < warmup_steps``); an update phase after every block whose end t_end > warmup_steps,
+``phase = (t_end - first_block_end) // update_every``; evaluation after a chunk ending at t_end
+with ``t_end >= warmup_steps and t_end % eval_every == 0``, and after the last chunk.
+
+Metrics: one `ChunkMetrics` per chunk (the runner, the JSONL files, the summary and the plots
+read it).
 """
 from __future__ import annotations
 
@@ -50,193 +48,270 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dmps_jax.agents import buffer as rb
-from dmps_jax.agents.noise import ExplorationNoise
-from dmps_jax.agents.td3 import TD3, TD3State
+from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
+from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
-from dmps_jax.train.evaluate import episode_batch, shield_for, shielded_action, summarize
+from dmps_jax.train.evaluate import episode_batch, summarize
+from dmps_jax.train.registry import make_learner, make_planner, make_shield
 
 SEED_AXIS = "seeds"
-ChunkMetrics = dict
+ENV_AXIS = "envs"
+_EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
+
+__all__ = ["ChunkMetrics", "SeedState", "TrainState", "Trainer", "make_planner", "make_train",
+           "seed_keys"]
+
+
+@struct.dataclass
+class Episodes:
+    """The running episode of each env (scalars, or (N,) with N envs per seed): env reward sum,
+    steps, shield triggers, unsafe states entered (= the episode's safety cost)."""
+
+    ret: jax.Array
+    length: jax.Array
+    triggers: jax.Array
+    unsafe: jax.Array
 
 
 @struct.dataclass
 class SeedState:
-    agent: TD3State
-    buffer: rb.ReplayBuffer
+    learner: Any            # the learner's state
+    store: Any              # the learner's storage (replay buffer, rollout)
     env_state: Any
     obs: jax.Array
-    noise: jax.Array
+    explore: Any            # per-env exploration state (TD3: OU noise)
     key: jax.Array
-    ep_return: jax.Array     # running episode: env reward sum
-    ep_length: jax.Array
-    ep_triggers: jax.Array
-    ep_unsafe: jax.Array
+    episode: Episodes
 
 
 @struct.dataclass
 class TrainState:
-    step: jax.Array          # () int32, global env steps done (unbatched)
+    step: jax.Array          # () int32, steps done per env (unbatched)
     seeds: SeedState         # leading axis S
 
 
-def make_planner(config: TrainConfig):
-    """The DMPS planner a config describes (None for td3/mps)."""
-    if config.method != "dmps":
-        return None
-    if config.planner == "shooting":
-        from dmps_jax.shield.planners.shooting import ShootingPlanner
-        return ShootingPlanner(horizon=config.planner_horizon,
-                               num_candidates=config.planner_candidates,
-                               num_iters=config.planner_iters, gamma=config.gamma)
-    from dmps_jax.shield.planners.mcts import MCTSPlanner
-    return MCTSPlanner(branch_factor=config.planner_candidates, num_iters=config.planner_iters,
-                       path_len=config.planner_horizon, gamma=config.gamma)
+@struct.dataclass
+class ChunkMetrics:
+    """What one chunk reports (leading axis S = seeds unless noted).
+
+    Episodes that ended in the chunk: ``episode_return``, ``episode_length``,
+    ``episode_triggers``, ``episode_unsafe`` (S, E) with ``episode_mask`` (S, E) and
+    ``episode_count`` (S,); E = chunk_steps x envs per seed, an exact bound. ``episode_unsafe`` is
+    the episode's safety cost (a step costs 1 when the state it enters is unsafe).
+    Training steps: ``train_triggers``, ``train_unsafe``, ``train_fallback_uncertified`` (steps
+    whose shield fallback was not certified) (S,); ``train_reasons`` (S, 5): how many proposals
+    got each reason code of `dmps_jax.shield.recoverable` (the ``none`` shield checks nothing and
+    counts only invalid proposals); ``plan_first_certified`` (S,): the fraction of planner calls
+    whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
+    NaN when no plan ran or the shield does not plan).
+    ``learner``: ``{name: (S,)}`` for the learner's ``metric_names``, means over the chunk's
+    updates (NaN when none ran). ``eval_ran`` (): an evaluation ran; ``eval_return_mean``,
+    ``eval_return_std``, ``eval_length``, ``eval_triggers``, ``eval_unsafe`` (S,) (NaN unless
+    ``eval_ran``); ``step`` (): steps per env after the chunk.
+    """
+
+    episode_return: jax.Array
+    episode_length: jax.Array
+    episode_triggers: jax.Array
+    episode_unsafe: jax.Array
+    episode_mask: jax.Array
+    episode_count: jax.Array
+    train_triggers: jax.Array
+    train_unsafe: jax.Array
+    train_fallback_uncertified: jax.Array
+    train_reasons: jax.Array
+    plan_first_certified: jax.Array
+    plan_score: jax.Array
+    learner: dict
+    eval_ran: jax.Array
+    eval_return_mean: jax.Array
+    eval_return_std: jax.Array
+    eval_length: jax.Array
+    eval_triggers: jax.Array
+    eval_unsafe: jax.Array
+    step: jax.Array
+
+
+@struct.dataclass
+class _ChunkAcc:
+    log: Episodes            # (E,) ended episodes
+    count: jax.Array         # () episodes ended
+    triggers: jax.Array
+    unsafe: jax.Array
+    fallback_uncertified: jax.Array
+    reasons: jax.Array       # (NUM_REASONS,)
+    plan_certified: jax.Array
+    plan_score: jax.Array
+    losses: dict             # name -> Mean
 
 
 class Trainer:
-    """See the module docstring. Attributes: ``config``, ``env``, ``env_params``, ``agent``
-    (`TD3`), ``noise``, ``planner``, ``num_chunks``, ``trace_count`` (how many times the chunk
-    body was traced for ``run_chunk``: 1 after any number of calls)."""
+    """See the module docstring. Attributes: ``config``, ``env``, ``env_params``, ``learner``,
+    ``storage``, ``shield``, ``planner`` (the shield's, or None), ``num_chunks``,
+    ``trace_count`` (how many times the chunk body was traced for ``run_chunk``: 1 after any
+    number of calls)."""
 
-    def __init__(self, config: TrainConfig, env=None, env_params=None):
-        if env is None:
-            from dmps_jax.envs.registry import make
-            env, default_params = make(config.env)
-            env_params = default_params if env_params is None else env_params
-        elif env_params is None:
-            env_params = env.default_params()
+    def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
+                 shield):
         env.validate_params(env_params)
+        if config.update_every != learner.update_every:
+            raise ValueError(f"update_every: the learner updates every {learner.update_every} "
+                             f"steps, the config says {config.update_every}")
         self.config = config
         self.env = env
         self.env_params = env_params
-        self.agent = TD3(obs_dim=env.obs_dim, action_dim=env.action_dim,
-                         hidden=tuple(config.hidden), actor_lr=config.actor_lr,
-                         critic_lr=config.critic_lr, gamma=config.gamma, tau=config.tau,
-                         policy_delay=config.policy_delay, target_noise=config.target_noise,
-                         target_noise_clip=config.target_noise_clip)
-        self.noise = ExplorationNoise(config.exploration, config.exploration_sigma,
-                                      config.ou_theta, config.ou_dt)
-        self.planner = make_planner(config)
-        self.shield = shield_for(config.method)
+        self.learner = learner
+        self.storage = storage
+        self.shield = shield
+        self.planner = getattr(shield, "planner", None)
+        self.num_envs = learner.num_envs
         self.num_chunks = config.total_steps // config.chunk_steps
-        self.episode_slots = config.chunk_steps
+        self.episode_slots = config.chunk_steps * (self.num_envs or 1)
         self.trace_count = 0
-        self._train_trace_count = 0
         self.init = jax.jit(self._init)
         self.run_chunk = jax.jit(self._run_chunk_traced, donate_argnums=0)
         self._train = jax.jit(self._train_impl)
 
     # ---- state ------------------------------------------------------------------------------
+    def _env_shape(self, x):
+        return x if self.num_envs is None else jnp.broadcast_to(x, (self.num_envs,) + x.shape)
+
     def _init_seed(self, key) -> SeedState:
         k_agent, k_env, k_run = jax.random.split(key, 3)
-        obs, env_state = self.env.reset(k_env, self.env_params)
+        env, learner = self.env, self.learner
+        if self.num_envs is None:
+            obs, env_state = env.reset(k_env, self.env_params)
+        else:
+            obs, env_state = jax.vmap(lambda k: env.reset(k, self.env_params))(
+                jax.random.split(k_env, self.num_envs))
+        obs = jnp.asarray(obs, jnp.float32)
+        state = learner.init(k_agent)
+        explore = jax.tree_util.tree_map(self._env_shape, learner.init_explore())
+        example = jax.eval_shape(lambda: self._record_example(state, explore, obs))
         f32, i32 = jnp.float32, jnp.int32
         return SeedState(
-            agent=self.agent.init(k_agent),
-            buffer=rb.init_buffer(self.config.buffer_size, self.env.obs_dim,
-                                  self.env.action_dim),
-            env_state=env_state, obs=jnp.asarray(obs, f32),
-            noise=self.noise.init(self.env.action_dim), key=k_run,
-            ep_return=f32(0.0), ep_length=i32(0), ep_triggers=i32(0), ep_unsafe=i32(0),
-        )
+            learner=state, store=self.storage.init(example), env_state=env_state, obs=obs,
+            explore=explore, key=k_run,
+            episode=Episodes(ret=self._env_shape(f32(0.0)), length=self._env_shape(i32(0)),
+                             triggers=self._env_shape(i32(0)), unsafe=self._env_shape(i32(0))))
+
+    def _record_example(self, state, explore, obs) -> StepRecord:
+        """A `StepRecord` of the right shapes (for `Storage.init`)."""
+        keys = jax.random.split(jax.random.PRNGKey(0), self.learner.num_act_keys)
+
+        def one(e, o):
+            p, _, extras = self.learner.act(state, e, o, keys, jnp.int32(0))
+            return p, extras
+
+        if self.num_envs is None:
+            proposed, extras = one(explore, obs)
+        else:
+            proposed, extras = jax.vmap(one)(explore, obs)
+        lead = obs.shape[:-1]
+        f, b = jnp.zeros(lead, jnp.float32), jnp.zeros(lead, bool)
+        return StepRecord(obs=obs, proposed=proposed, action=jnp.zeros_like(proposed), reward=f,
+                          cost=f, next_obs=obs, terminated=b, truncated=b, triggered=b,
+                          episode_cost=f, extras=extras)
 
     def _init(self, keys) -> TrainState:
         return TrainState(step=jnp.int32(0), seeds=jax.vmap(self._init_seed)(keys))
 
     # ---- one env step -----------------------------------------------------------------------
-    def _env_step(self, seed: SeedState, acc: dict, t, axis):
-        cfg, env, params, agent = self.config, self.env, self.env_params, self.agent
-        key, k_rand, k_noise, k_shield, k_env = jax.random.split(seed.key, 5)
-        d = env.action_dim
-        warm = t < cfg.warmup_steps                                   # unbatched
-        pi = agent.act(seed.agent, seed.obs)
-        noise, noise_state = self.noise.sample(seed.noise, k_noise)
-        explore = jnp.clip(pi + noise, -1.0, 1.0)
-        random = jax.random.uniform(k_rand, (d,), jnp.float32, -1.0, 1.0)
-        proposed = jnp.where(warm, random, explore)
-        noise_state = jnp.where(warm, seed.noise, noise_state)       # OU advances after warm-up
-
-        action, triggered, fallback_ok = shielded_action(
-            self.shield, env, params, seed.env_state, proposed, agent.q_fn(seed.agent),
-            agent.pi_fn(seed.agent), k_shield, self.planner, axis)
-        obs2, state2, reward, terminated, truncated, info = env.step(k_env, seed.env_state,
+    def _one_env(self, lstate, explore, obs, env_state, keys, t, axis):
+        """Propose, shield, step one env; ``keys``: (num_act_keys + 2, 2)."""
+        env, params, learner = self.env, self.env_params, self.learner
+        n = learner.num_act_keys
+        proposed, explore, extras = learner.act(lstate, explore, obs, keys[:n], t)
+        action, sinfo = self.shield(env, params, env_state, proposed, learner.actor_fn(lstate),
+                                    learner.critic_fn(lstate), keys[n], axis)
+        obs2, state2, reward, terminated, truncated, info = env.step(keys[n + 1], env_state,
                                                                      action, params)
+        return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
+            truncated, info
+
+    def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
+        n = self.learner.num_act_keys
+        keys = jax.random.split(seed.key, 3 + n)
+        key = keys[0]
+        if self.num_envs is None:
+            out = self._one_env(seed.learner, seed.explore, seed.obs, seed.env_state, keys[1:],
+                                t, axis)
+        else:
+            env_axis = ENV_AXIS if axis is None else (axis, ENV_AXIS)
+            env_keys = jax.vmap(lambda k: jax.random.split(k, 2 + n))(
+                jax.random.split(keys[1], self.num_envs))
+            out = jax.vmap(
+                lambda e, o, s, k: self._one_env(seed.learner, e, o, s, k, t, env_axis),
+                axis_name=ENV_AXIS)(seed.explore, seed.obs, seed.env_state, env_keys)
+        (proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, truncated,
+         info) = out
         unsafe = info["unsafe"]
-        stored_reward = reward
-        if cfg.method == "td3":
-            stored_reward = jnp.where(unsafe, jnp.float32(cfg.td3_unsafe_penalty), reward)
-
-        buf = seed.buffer
-        if cfg.method != "td3":
-            buf = rb.add(buf, seed.obs, proposed, cfg.trigger_penalty,
-                         jnp.zeros_like(seed.obs), 1.0, mask=triggered)
-        buf = rb.add(buf, seed.obs, action, stored_reward, info["final_obs"],
-                     terminated.astype(jnp.float32))
-
-        # running episode and chunk counters
-        trig_i, unsafe_i = triggered.astype(jnp.int32), unsafe.astype(jnp.int32)
-        ep_return = seed.ep_return + reward
-        ep_length = seed.ep_length + 1
-        ep_triggers = seed.ep_triggers + trig_i
-        ep_unsafe = seed.ep_unsafe + unsafe_i
-        done = terminated | truncated
-        slot = jnp.minimum(acc["ep_count"], self.episode_slots - 1)
-        write = done & (acc["ep_count"] < self.episode_slots)
-
-        def record(store, value):
-            return store.at[slot].set(jnp.where(write, value.astype(store.dtype), store[slot]))
-
-        acc = dict(acc,
-                   ep_return=record(acc["ep_return"], ep_return),
-                   ep_length=record(acc["ep_length"], ep_length),
-                   ep_triggers=record(acc["ep_triggers"], ep_triggers),
-                   ep_unsafe=record(acc["ep_unsafe"], ep_unsafe),
-                   ep_count=acc["ep_count"] + done.astype(jnp.int32),
-                   triggers=acc["triggers"] + trig_i, unsafe=acc["unsafe"] + unsafe_i,
-                   fallback_uncertified=acc["fallback_uncertified"]
-                   + (~fallback_ok).astype(jnp.int32))
-        zero_f, zero_i = jnp.float32(0.0), jnp.int32(0)
-        seed = seed.replace(
-            buffer=buf, env_state=state2, obs=obs2, noise=noise_state, key=key,
-            ep_return=jnp.where(done, zero_f, ep_return),
-            ep_length=jnp.where(done, zero_i, ep_length),
-            ep_triggers=jnp.where(done, zero_i, ep_triggers),
-            ep_unsafe=jnp.where(done, zero_i, ep_unsafe),
-        )
+        episode, acc = self._step_episodes(seed.episode, acc, reward, sinfo, unsafe,
+                                           terminated | truncated)
+        record = StepRecord(
+            obs=seed.obs, proposed=proposed, action=action, reward=reward,
+            cost=unsafe.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated,
+            truncated=truncated, triggered=sinfo.triggered,
+            episode_cost=(seed.episode.unsafe + unsafe.astype(jnp.int32)).astype(jnp.float32),
+            extras=extras)
+        store = self.learner.record(self.storage, seed.store, record)
+        seed = seed.replace(store=store, env_state=state2, obs=obs2, explore=explore, key=key,
+                            episode=episode)
         return seed, acc
 
-    # ---- one update phase -------------------------------------------------------------------
-    def _updates(self, seed: SeedState, first_update_index):
-        cfg, agent = self.config, self.agent
-        key, k_upd = jax.random.split(seed.key)
-
-        def one(carry, i):
-            state, closs, aloss, n_actor = carry
-            k_sample, k_target = jax.random.split(jax.random.fold_in(k_upd, i))
-            batch = rb.sample(seed.buffer, k_sample, cfg.batch_size)
-            do_actor = (first_update_index + i) % cfg.policy_delay == 0    # unbatched
-            state, c, a = agent.update(state, batch, k_target, do_actor)
-            return (state, closs + c, aloss + a, n_actor + do_actor.astype(jnp.int32)), None
-
-        init = (seed.agent, jnp.float32(0.0), jnp.float32(0.0), jnp.int32(0))
-        (state, closs, aloss, n_actor), _ = jax.lax.scan(one, init, jnp.arange(cfg.update_every))
-        return seed.replace(agent=state, key=key), (closs, aloss, jnp.int32(cfg.update_every),
-                                                    n_actor)
+    def _step_episodes(self, ep: Episodes, acc: _ChunkAcc, reward, sinfo, unsafe, done):
+        """The episode bookkeeping of one step: running episodes, the log of ended ones, the
+        chunk's step counters. Returns ``(episodes, acc)``."""
+        trig_i, unsafe_i = sinfo.triggered.astype(jnp.int32), unsafe.astype(jnp.int32)
+        ended = Episodes(ret=ep.ret + reward, length=ep.length + 1,
+                         triggers=ep.triggers + trig_i, unsafe=ep.unsafe + unsafe_i)
+        # log ended episodes at the next free slots (the rest are dropped, E is a bound)
+        done1 = jnp.atleast_1d(done)
+        idx = acc.count + jnp.cumsum(done1.astype(jnp.int32)) - 1
+        idx = jnp.where(done1 & (idx < self.episode_slots), idx, self.episode_slots)
+        log = jax.tree_util.tree_map(
+            lambda store, v: store.at[idx].set(jnp.atleast_1d(v).astype(store.dtype),
+                                               mode="drop"), acc.log, ended)
+        reasons = jnp.sum(jax.nn.one_hot(jnp.atleast_1d(sinfo.reason), NUM_REASONS,
+                                         dtype=jnp.int32), axis=0)
+        plan_certified, plan_score = acc.plan_certified, acc.plan_score
+        if sinfo.plan is not None:
+            plan_certified = plan_certified + jnp.sum(
+                sinfo.triggered & sinfo.plan.first_certified).astype(jnp.int32)
+            plan_score = plan_score + jnp.sum(jnp.where(sinfo.triggered, sinfo.plan.score, 0.0))
+        acc = acc.replace(
+            log=log, count=acc.count + jnp.sum(done1.astype(jnp.int32)),
+            triggers=acc.triggers + jnp.sum(trig_i), unsafe=acc.unsafe + jnp.sum(unsafe_i),
+            fallback_uncertified=acc.fallback_uncertified
+            + jnp.sum((~sinfo.fallback_certified).astype(jnp.int32)),
+            reasons=acc.reasons + reasons, plan_certified=plan_certified, plan_score=plan_score)
+        zero = jax.tree_util.tree_map(jnp.zeros_like, ended)
+        running = jax.tree_util.tree_map(lambda z, e: jnp.where(done, z, e), zero, ended)
+        return running, acc
 
     # ---- one chunk for one seed -------------------------------------------------------------
     def _seed_chunk(self, step, seed: SeedState, axis):
-        cfg = self.config
+        cfg, learner = self.config, self.learner
         U = cfg.update_every
         E = self.episode_slots
-        acc = dict(
-            ep_return=jnp.zeros((E,), jnp.float32), ep_length=jnp.zeros((E,), jnp.int32),
-            ep_triggers=jnp.zeros((E,), jnp.int32), ep_unsafe=jnp.zeros((E,), jnp.int32),
-            ep_count=jnp.int32(0), triggers=jnp.int32(0), unsafe=jnp.int32(0),
-            fallback_uncertified=jnp.int32(0), closs=jnp.float32(0.0), aloss=jnp.float32(0.0), n_closs=jnp.int32(0),
-            n_aloss=jnp.int32(0),
-        )
+        i32 = jnp.int32
+        acc = _ChunkAcc(
+            log=Episodes(ret=jnp.zeros((E,), jnp.float32), length=jnp.zeros((E,), i32),
+                         triggers=jnp.zeros((E,), i32), unsafe=jnp.zeros((E,), i32)),
+            count=i32(0), triggers=i32(0), unsafe=i32(0), fallback_uncertified=i32(0),
+            reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
+            plan_score=jnp.float32(0.0),
+            losses={k: Mean.zero() for k in learner.metric_names})
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
+
+        def update(s, phase):
+            key, k_upd = jax.random.split(s.key)
+            lstate, store, metrics = learner.update(self.storage, s.store, s.learner, k_upd,
+                                                    phase)
+            return s.replace(learner=lstate, store=store, key=key), metrics
+
+        def skip(s, _):
+            return s, {k: Mean.zero() for k in learner.metric_names}
 
         def block(carry, b):
             seed, acc = carry
@@ -248,16 +323,10 @@ class Trainer:
 
             (seed, acc), _ = jax.lax.scan(env_step, (seed, acc), jnp.arange(U))
             t_end = t0 + U
-            first_index = ((t_end - first_block_end) // U) * U
-
-            def skip(s, _):
-                return s, (jnp.float32(0.0), jnp.float32(0.0), jnp.int32(0), jnp.int32(0))
-
-            seed, (cl, al, nc, na) = jax.lax.cond(t_end > cfg.warmup_steps, self._updates,
-                                                  skip, seed, first_index)
-            acc = dict(acc, closs=acc["closs"] + cl, aloss=acc["aloss"] + al,
-                       n_closs=acc["n_closs"] + nc, n_aloss=acc["n_aloss"] + na)
-            return (seed, acc), None
+            phase = (t_end - first_block_end) // U
+            seed, metrics = jax.lax.cond(t_end > cfg.warmup_steps, update, skip, seed, phase)
+            losses = {k: acc.losses[k] + metrics[k] for k in learner.metric_names}
+            return (seed, acc.replace(losses=losses)), None
 
         (seed, acc), _ = jax.lax.scan(block, (seed, acc), jnp.arange(cfg.chunk_steps // U))
 
@@ -267,31 +336,27 @@ class Trainer:
 
         def run_eval(seed):
             key, k_eval = jax.random.split(seed.key)
-            out = episode_batch(self.env, self.env_params, self.agent.pi_fn(seed.agent),
-                                self.agent.q_fn(seed.agent), k_eval, self.shield,
-                                cfg.eval_episodes, self.planner, outer_axes=axis)
+            out = episode_batch(self.env, self.env_params, learner.actor_fn(seed.learner),
+                                learner.critic_fn(seed.learner), k_eval, self.shield,
+                                cfg.eval_episodes, outer_axes=axis)
             return seed.replace(key=key), summarize(*out)
 
         def no_eval(seed):
-            return seed, {k: nan for k in ("return_mean", "return_std", "length", "triggers",
-                                           "unsafe")}
+            return seed, {k: nan for k in _EVAL_FIELDS}
 
         seed, ev = jax.lax.cond(self._eval_due(t_end), run_eval, no_eval, seed)
-        mask = jnp.arange(E) < acc["ep_count"]
-        metrics = {
-            "episode_return": acc["ep_return"], "episode_length": acc["ep_length"],
-            "episode_triggers": acc["ep_triggers"], "episode_unsafe": acc["ep_unsafe"],
-            "episode_mask": mask, "episode_count": acc["ep_count"],
-            "train_triggers": acc["triggers"], "train_unsafe": acc["unsafe"],
-            "train_fallback_uncertified": acc["fallback_uncertified"],
-            "critic_loss": jnp.where(acc["n_closs"] > 0,
-                                     acc["closs"] / jnp.maximum(acc["n_closs"], 1), nan),
-            "actor_loss": jnp.where(acc["n_aloss"] > 0,
-                                    acc["aloss"] / jnp.maximum(acc["n_aloss"], 1), nan),
-            "eval_return_mean": ev["return_mean"], "eval_return_std": ev["return_std"],
-            "eval_length": ev["length"], "eval_triggers": ev["triggers"],
-            "eval_unsafe": ev["unsafe"],
-        }
+        planned = jnp.maximum(acc.triggers, 1).astype(jnp.float32)
+        plan_ok = self.shield.plans & (acc.triggers > 0)
+        metrics = dict(
+            episode_return=acc.log.ret, episode_length=acc.log.length,
+            episode_triggers=acc.log.triggers, episode_unsafe=acc.log.unsafe,
+            episode_mask=jnp.arange(E) < acc.count, episode_count=acc.count,
+            train_triggers=acc.triggers, train_unsafe=acc.unsafe,
+            train_fallback_uncertified=acc.fallback_uncertified, train_reasons=acc.reasons,
+            plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
+            plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
+            learner={k: acc.losses[k].value() for k in learner.metric_names},
+            **{f"eval_{k}": ev[k] for k in _EVAL_FIELDS})
         return seed, metrics
 
     def _eval_due(self, t_end):
@@ -309,16 +374,14 @@ class Trainer:
         else:
             seeds, metrics = jax.lax.map(lambda s: self._seed_chunk(step, s, None), state.seeds)
         t_end = step + self.config.chunk_steps
-        metrics["eval_ran"] = self._eval_due(t_end)
-        metrics["step"] = t_end
-        return TrainState(step=t_end, seeds=seeds), metrics
+        return TrainState(step=t_end, seeds=seeds), ChunkMetrics(
+            **metrics, eval_ran=self._eval_due(t_end), step=t_end)
 
     def _run_chunk_traced(self, state: TrainState):
         self.trace_count += 1
         return self._chunk(state)
 
     def _train_impl(self, keys):
-        self._train_trace_count += 1
         state = self._init(keys)
         return jax.lax.scan(lambda s, _: self._chunk(s), state, None, length=self.num_chunks)
 
@@ -328,9 +391,10 @@ class Trainer:
         return self._train(keys)
 
     def agent_fns(self, state: TrainState, seed: int = 0):
-        """``(pi_fn, q_fn)`` of seed index ``seed``: ``Partial`` actor and first critic."""
-        agent = jax.tree_util.tree_map(lambda x: x[seed], state.seeds.agent)
-        return self.agent.pi_fn(agent), self.agent.q_fn(agent)
+        """``(actor_fn, critic_fn)`` of seed index ``seed`` (`Learner.actor_fn` /
+        `Learner.critic_fn`, as ``Partial`` pytrees)."""
+        lstate = jax.tree_util.tree_map(lambda x: x[seed], state.seeds.learner)
+        return self.learner.actor_fn(lstate), self.learner.critic_fn(lstate)
 
     def evaluate(self, state: TrainState, key, seed: int = 0, episodes: int | None = None,
                  shield: str | None = None, planner=None) -> dict:
@@ -338,18 +402,26 @@ class Trainer:
         shield and planner (any of them overridable)."""
         from dmps_jax.train.evaluate import evaluate
         pi_fn, q_fn = self.agent_fns(state, seed)
-        shield = self.shield if shield is None else shield
+        shield = self.shield.name if shield is None else shield
         planner = planner if planner is not None else self.planner
         return evaluate(self.env, self.env_params, pi_fn, q_fn, key, shield=shield,
                         episodes=episodes or self.config.eval_episodes, planner=planner)
 
 
 def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
-    """A `Trainer` for ``config``. ``env`` / ``env_params`` override the registry's env (for
-    envs outside the registry, e.g. test probes; ``config.env`` is then only a label)."""
+    """A `Trainer` for ``config``, its learner, storage and shield built by
+    `dmps_jax.train.registry`. ``env`` / ``env_params`` override the registry's env (for envs
+    outside the registry, e.g. test probes; ``config.env`` is then only a label)."""
     if not isinstance(config, TrainConfig):
         raise TypeError(f"make_train needs a TrainConfig, got {type(config).__name__}")
-    return Trainer(config, env=env, env_params=env_params)
+    if env is None:
+        from dmps_jax.envs.registry import make
+        env, default_params = make(config.env)
+        env_params = default_params if env_params is None else env_params
+    elif env_params is None:
+        env_params = env.default_params()
+    learner, storage = make_learner(config, env)
+    return Trainer(config, env, env_params, learner, storage, make_shield(config))
 
 
 def seed_keys(seeds) -> jax.Array:

@@ -17,11 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dmps_jax.envs.base import sanitize_action
+from dmps_jax.shield.protocol import make_shield
 
-@functools.partial(jax.jit, static_argnames=("env", "shield", "planner", "steps"))
-def _record(env, params, pi_fn, q_fn, key, shield, planner, steps):
-    from dmps_jax.train.evaluate import shielded_action
 
+@functools.partial(jax.jit, static_argnames=("env", "shield", "steps"))
+def _record(env, params, pi_fn, q_fn, key, shield, steps):
     k_reset, key = jax.random.split(key)
     _, state = env.reset(k_reset, params)
 
@@ -29,9 +30,9 @@ def _record(env, params, pi_fn, q_fn, key, shield, planner, steps):
         state, done = c
         k_shield, k_env = jax.random.split(key)
         obs = env.observation(state, params)
-        proposed = jnp.clip(jnp.asarray(pi_fn(obs), jnp.float32), -1.0, 1.0)
-        action, triggered, _ = shielded_action(shield, env, params, state, proposed, q_fn,
-                                               pi_fn, k_shield, planner)
+        proposed = sanitize_action(pi_fn(obs))
+        action, sinfo = shield(env, params, state, proposed, pi_fn, q_fn, k_shield)
+        triggered = sinfo.triggered
         _, _, reward, terminated, truncated, info = env.step(k_env, state, action, params)
         entered = info["final_state"]
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, entered)
@@ -48,11 +49,9 @@ def _record(env, params, pi_fn, q_fn, key, shield, planner, steps):
 def episode_states(env, params, pi_fn, q_fn, key, shield: str = "dmps", planner=None) -> dict:
     """One recorded episode (see the module docstring): ``states`` (host pytree, length + 1
     states), ``length``, ``return``, ``triggered`` and ``unsafe`` (per decision, bool arrays)."""
-    if planner is None:
-        from dmps_jax.shield.planners.shooting import ShootingPlanner
-        planner = ShootingPlanner()
     states, live, trig, unsafe, rewards = jax.device_get(
-        _record(env, params, pi_fn, q_fn, key, shield, planner, int(params.max_steps)))
+        _record(env, params, pi_fn, q_fn, key, make_shield(shield, planner),
+                int(params.max_steps)))
     n = int(np.sum(live))
     return {"states": jax.tree_util.tree_map(lambda x: x[:n + 1], states), "length": n,
             "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n]}
@@ -65,17 +64,13 @@ def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     from matplotlib.figure import Figure
 
     from dmps_jax.envs.render import render_episode
-    from dmps_jax.train.evaluate import shield_for
-    from dmps_jax.train.loop import make_planner
-
     config = trainer.config
     env, params = trainer.env, trainer.env_params
     if not callable(getattr(env, "draw", None)):
         return None
     pi_fn, q_fn = trainer.agent_fns(state, 0)
-    shield = shield_for(config.method)
-    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
-                        make_planner(config))
+    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), trainer.shield.name,
+                        trainer.planner)
     title = (f"{config.env} / {config.method}, seed {seeds[0]}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
              f"{int(ep['unsafe'].sum())} unsafe steps")

@@ -852,14 +852,14 @@ def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield: str | None
                    episodes: int = 10, key: int | jax.Array = 0, planner=None,
                    step: int | None = None) -> dict:
     """Evaluate a trained seed through ``shield`` ("dmps", "mps" or "none"; default: the run's
-    method, "none" for td3) with `dmps_jax.train.evaluate.evaluate`. ``planner``: default the
+    shield) with `dmps_jax.train.evaluate.evaluate`. ``planner``: default the
     run's own planner for a dmps run, else evaluate's default (``ShootingPlanner()``)."""
     from dmps_jax.train.evaluate import evaluate
 
     env, params, pi_fn, q_fn, config = load_agent(run_dir, seed, step)
     if shield is None:
-        shield = {"td3": "none"}.get(config.method, config.method)
-    if planner is None and shield == "dmps" and config.method == "dmps":
+        shield = config.shield
+    if planner is None and shield == "dmps" and config.shield == "dmps":
         from dmps_jax.train.loop import make_planner
         planner = make_planner(config)        # the planner the agent was trained with
     if isinstance(key, (int, np.integer)):
