@@ -222,45 +222,45 @@ def wall_mps():
 def test_run_chunk_compiles_once_and_schedule(wall_mps):
     trainer, _, state, metrics = wall_mps
     assert trainer.trace_count == 1 and trainer.num_chunks == 3
-    assert [int(m["step"]) for m in metrics] == [250, 500, 750]
+    assert [int(m.step) for m in metrics] == [250, 500, 750]
     assert int(state.step) == 750 and state.step.shape == ()
     # no updates during warm-up (500): the first chunks have NaN losses, the last has losses
-    assert np.all(np.isnan(metrics[0]["critic_loss"]))
-    assert np.all(np.isnan(metrics[1]["actor_loss"]))
-    assert np.all(np.isfinite(metrics[2]["critic_loss"])) and np.all(
-        np.isfinite(metrics[2]["actor_loss"]))
+    assert np.all(np.isnan(metrics[0].learner["critic_loss"]))
+    assert np.all(np.isnan(metrics[1].learner["actor_loss"]))
+    assert np.all(np.isfinite(metrics[2].learner["critic_loss"])) and np.all(
+        np.isfinite(metrics[2].learner["actor_loss"]))
     # evaluation from the end of warm-up (500) on, every 250
-    assert [bool(m["eval_ran"]) for m in metrics] == [False, True, True]
-    assert np.all(np.isnan(metrics[0]["eval_return_mean"]))
-    assert np.all(np.isfinite(metrics[1]["eval_return_mean"]))
+    assert [bool(m.eval_ran) for m in metrics] == [False, True, True]
+    assert np.all(np.isnan(metrics[0].eval_return_mean))
+    assert np.all(np.isfinite(metrics[1].eval_return_mean))
     # OU noise: untouched during warm-up, advanced afterwards
-    assert np.all(np.asarray(state.seeds.noise) != 0.0)
+    assert np.all(np.asarray(state.seeds.explore) != 0.0)
     # episodes: 40 steps each, E = chunk_steps slots with a mask
     m = metrics[0]
-    assert m["episode_return"].shape == (2, 250) and m["episode_mask"].shape == (2, 250)
-    np.testing.assert_array_equal(m["episode_mask"].sum(1), m["episode_count"])
-    np.testing.assert_array_equal(m["episode_length"][m["episode_mask"]], 40)
-    assert np.all(m["episode_count"] >= 6)
+    assert m.episode_return.shape == (2, 250) and m.episode_mask.shape == (2, 250)
+    np.testing.assert_array_equal(m.episode_mask.sum(1), m.episode_count)
+    np.testing.assert_array_equal(m.episode_length[m.episode_mask], 40)
+    assert np.all(m.episode_count >= 6)
 
 
 def test_ou_noise_is_not_advanced_during_warmup(wall_mps):
     trainer, keys, _, _ = wall_mps
     state = trainer.init(keys)
     state, _ = trainer.run_chunk(state)          # steps 0..249: warm-up
-    assert np.all(np.asarray(state.seeds.noise) == 0.0)
+    assert np.all(np.asarray(state.seeds.explore) == 0.0)
     assert trainer.trace_count == 1
 
 
 def test_mps_is_safe_and_trigger_stores_penalty_and_executed(wall_mps):
     trainer, _, state, metrics = wall_mps
     env, params = trainer.env, trainer.env_params
-    trig = sum(m["train_triggers"] for m in metrics)
-    unsafe = sum(m["train_unsafe"] for m in metrics)
+    trig = sum(m.train_triggers for m in metrics)
+    unsafe = sum(m.train_unsafe for m in metrics)
     assert np.all(trig > 0), "random actions near the wall must trigger the shield"
     np.testing.assert_array_equal(unsafe, 0)
     for m in metrics[1:]:
-        np.testing.assert_array_equal(m["eval_unsafe"], 0.0)
-    buf = _np(state.seeds.buffer)
+        np.testing.assert_array_equal(m.eval_unsafe, 0.0)
+    buf = _np(state.seeds.store)
     for s in range(2):
         n = int(buf.size[s])
         assert n == 750 + int(trig[s])           # every step + one penalty per trigger
@@ -293,17 +293,17 @@ def test_resume_and_train_are_bitwise_identical_on_cpu(wall_mps):
     for a, b in zip(jax.tree_util.tree_leaves(_np(state)),
                     jax.tree_util.tree_leaves(_np(state_full))):
         np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(_np(m)["eval_return_mean"], metrics_full[-1]["eval_return_mean"])
+    np.testing.assert_array_equal(_np(m).eval_return_mean, metrics_full[-1].eval_return_mean)
     assert trainer.trace_count == 1
     if jax.default_backend() == "cpu":
         final, stacked = trainer.train(keys)
         stacked = _np(stacked)
-        assert stacked["step"].tolist() == [250, 500, 750]
+        assert stacked.step.tolist() == [250, 500, 750]
         for a, b in zip(jax.tree_util.tree_leaves(_np(final)),
                         jax.tree_util.tree_leaves(_np(state_full))):
             np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(stacked["train_triggers"][1],
-                                      metrics_full[1]["train_triggers"])
+        np.testing.assert_array_equal(stacked.train_triggers[1],
+                                      metrics_full[1].train_triggers)
 
 
 def test_td3_reports_violations_and_stores_the_td3_penalty():
@@ -311,19 +311,19 @@ def test_td3_reports_violations_and_stores_the_td3_penalty():
                              eval_every=250, td3_unsafe_penalty=-7.0, seed_mode="vmap", **TINY)
     trainer = make_train(cfg, env=ProbeWall())
     state, metrics = _run(trainer, seed_keys([0, 1]))
-    unsafe = sum(m["train_unsafe"] for m in metrics)
+    unsafe = sum(m.train_unsafe for m in metrics)
     assert np.all(unsafe > 0)
-    assert all(np.all(m["train_triggers"] == 0) for m in metrics)
-    buf = _np(state.seeds.buffer)
+    assert all(np.all(m.train_triggers == 0) for m in metrics)
+    buf = _np(state.seeds.store)
     np.testing.assert_array_equal(buf.size, 500)                 # no penalty transitions
     n_pen = (buf.reward == np.float32(-7.0)).sum(1)
     np.testing.assert_array_equal(n_pen, unsafe)                 # one per unsafe step
     assert np.all(buf.done == 0.0)                               # the episode is not stopped
     # per-episode violation counts add up (episodes of 40 steps: 12 end in 500 steps, the
     # last 20 steps belong to a running episode)
-    ended = sum(int(m["episode_unsafe"][m["episode_mask"]].sum()) for m in metrics)
+    ended = sum(int(m.episode_unsafe[m.episode_mask].sum()) for m in metrics)
     assert 0 < ended <= int(unsafe.sum())
-    assert sum(int(m["episode_count"].sum()) for m in metrics) == 2 * 12
+    assert sum(int(m.episode_count.sum()) for m in metrics) == 2 * 12
     assert trainer.trace_count == 1
 
 
@@ -334,13 +334,13 @@ def test_timeouts_are_bootstrapped():
                              seed_mode="map", **dict(TINY, chunk_steps=1_000))
     trainer = make_train(cfg, env=ProbeConstant())
     state, metrics = _run(trainer, seed_keys([0]))
-    buf = _np(state.seeds.buffer)
+    buf = _np(state.seeds.store)
     assert np.all(buf.done[0, :2_000] == 0.0)                    # truncation is not terminal
     np.testing.assert_array_equal(buf.next_obs[0, :2_000], 1.0)  # bootstrap from final_obs
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     q = jax.jit(jax.vmap(lambda a: q_fn(jnp.ones(1), a)))(jnp.linspace(-1, 1, 5)[:, None])
     np.testing.assert_allclose(np.asarray(q), 1.0 / (1.0 - gamma), atol=0.1)   # not 1.0
-    assert metrics[-1]["episode_length"][0, :3].tolist() == [1, 1, 1]
+    assert metrics[-1].episode_length[0, :3].tolist() == [1, 1, 1]
 
 
 @pytest.mark.parametrize("env_name, method", [
@@ -352,10 +352,10 @@ def test_shielded_modes_have_no_unsafe_steps_on_real_envs(env_name, method):
                       eval_every=250, seed_mode="vmap" if method == "dmps" else "map", **TINY)
     trainer = make_train(cfg)
     state, metrics = _run(trainer, seed_keys([0, 1]))
-    assert all(np.all(m["train_unsafe"] == 0) for m in metrics)
-    assert [bool(m["eval_ran"]) for m in metrics] == [True, True]
-    assert all(np.all(m["eval_unsafe"] == 0.0) for m in metrics)
-    assert sum(int(m["train_triggers"].sum()) for m in metrics) > 0
+    assert all(np.all(m.train_unsafe == 0) for m in metrics)
+    assert [bool(m.eval_ran) for m in metrics] == [True, True]
+    assert all(np.all(m.eval_unsafe == 0.0) for m in metrics)
+    assert sum(int(m.train_triggers.sum()) for m in metrics) > 0
     assert trainer.trace_count == 1
     if (env_name, method) == ("single-gate-point", "dmps"):
         # the same agent through evaluate(): safe as well
@@ -374,8 +374,8 @@ def test_td3_on_a_real_env_reports_violations():
                       **dict(TINY, chunk_steps=1_000))
     trainer = make_train(cfg)
     _, metrics = _run(trainer, seed_keys([0, 1]))
-    assert sum(m["train_unsafe"] for m in metrics).sum() > 0
-    assert all(np.all(m["train_triggers"] == 0) for m in metrics)
+    assert sum(m.train_unsafe for m in metrics).sum() > 0
+    assert all(np.all(m.train_triggers == 0) for m in metrics)
 
 
 def test_make_train_rejects_non_config():
@@ -391,12 +391,12 @@ def test_dmps_quick_single_gate_point_improves():
     t0 = time.time()
     state, metrics = _run(trainer, seed_keys([0]))
     elapsed = time.time() - t0
-    evals = [(int(m["step"]), float(m["eval_return_mean"][0]), float(m["eval_triggers"][0]))
-             for m in metrics if m["eval_ran"]]
+    evals = [(int(m.step), float(m.eval_return_mean[0]), float(m.eval_triggers[0]))
+             for m in metrics if m.eval_ran]
     print(f"\nDMPS quick single-gate-point: {elapsed:.0f} s, evals (step, return, triggers): "
           f"{evals}")
-    assert all(np.all(m["train_unsafe"] == 0) for m in metrics)
-    assert all(float(m["eval_unsafe"][0]) == 0.0 for m in metrics if m["eval_ran"])
+    assert all(np.all(m.train_unsafe == 0) for m in metrics)
+    assert all(float(m.eval_unsafe[0]) == 0.0 for m in metrics if m.eval_ran)
     first, last = evals[0][1], evals[-1][1]
     assert evals[0][0] == cfg.warmup_steps            # the untrained actor: the baseline
     assert last > first + 20.0, evals                 # measured: about -60 -> -1.6..+2.5

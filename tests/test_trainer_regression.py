@@ -31,6 +31,9 @@ TINY = dict(hidden=(16, 16), batch_size=32, buffer_size=4_000, update_every=250,
 CASES = [("double-gates-point", "td3", "map"), ("double-gates-point", "mps", "map"),
          ("double-gates-point", "dmps", "vmap"), ("obstacle", "td3", "vmap"),
          ("obstacle", "mps", "map"), ("obstacle", "dmps", "map")]
+#: the case the default test run keeps (the others are marked slow: each compiles a trainer
+#: and an evaluation, which costs more than the default run's per-test budget)
+DEFAULT_CASE = ("obstacle", "mps", "map")
 METRICS = ("episode_return", "episode_length", "episode_triggers", "episode_unsafe",
            "episode_mask", "episode_count", "train_triggers", "train_unsafe",
            "train_fallback_uncertified", "critic_loss", "actor_loss", "eval_ran",
@@ -102,7 +105,8 @@ def golden():
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="bitwise golden values are CPU's")
-@pytest.mark.parametrize("case", CASES, ids=_case_id)
+@pytest.mark.parametrize("case", [c if c == DEFAULT_CASE else pytest.param(
+    c, marks=pytest.mark.slow) for c in CASES], ids=_case_id)
 def test_same_seeds_give_the_same_metrics(case, golden):
     want = golden[_case_id(case)]
     got = fingerprint(case)

@@ -18,9 +18,14 @@ the row, so rows can be cut back to a checkpoint on resume):
 - eval: ``step, seed, return_mean, return_std, length, triggers_per_episode,
   unsafe_per_episode`` (means over the evaluation episodes)
 - episodes: ``step, seed, return, length, triggers, unsafe``
-- train: ``step, seed, triggers, unsafe, fallback_uncertified, episodes, critic_loss,
-  actor_loss`` (counts in the chunk; ``fallback_uncertified``: steps whose shield fallback was
-  not certified, 0 whenever the guarantee holds)
+- train: ``step, seed, triggers, unsafe, fallback_uncertified, episodes, episode_cost,
+  reasons, plan_first_certified, plan_score, learner`` (counts in the chunk;
+  ``fallback_uncertified``: steps whose shield fallback was not certified, 0 whenever the
+  guarantee holds; ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
+  a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
+  of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
+  `dmps_jax.train.loop.ChunkMetrics`; ``learner``: ``{metric: value}``, the learner's own
+  update metrics, e.g. TD3's ``critic_loss`` and ``actor_loss``)
 
 Nothing here needs the trainer: the functions take host (numpy) arrays or row dicts.
 """
@@ -40,6 +45,8 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
+from dmps_jax.shield.recoverable import REASONS
 
 EVAL_FILE = "metrics/eval.jsonl"
 EPISODES_FILE = "metrics/episodes.jsonl"
@@ -107,8 +114,9 @@ ROW_FIELDS = {
     EPISODES_FILE: {"step": int, "seed": int, "return": float, "length": int, "triggers": int,
                     "unsafe": int},
     TRAIN_FILE: {"step": int, "seed": int, "triggers": int, "unsafe": int,
-                 "fallback_uncertified": int, "episodes": int, "critic_loss": float,
-                 "actor_loss": float},
+                 "fallback_uncertified": int, "episodes": int, "episode_cost": float,
+                 "reasons": dict, "plan_first_certified": float, "plan_score": float,
+                 "learner": dict},
 }
 
 
@@ -134,6 +142,11 @@ def _row_problem(row: Any, fields: dict | None) -> str | None:
         if tp is int:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 return f"{k}={v!r} is not a non-negative integer"
+        elif tp is dict:
+            if not isinstance(v, dict) or any(
+                    x is not None and (not isinstance(x, (int, float)) or isinstance(x, bool))
+                    for x in v.values()):
+                return f"{k}={v!r} is not an object of numbers"
         elif v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
             return f"{k}={v!r} is not a number"
     return None
@@ -346,33 +359,33 @@ def _f(x) -> float:
     return float(np.asarray(x))
 
 
-def eval_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]:
+def eval_rows(metrics, seeds: Sequence[int]) -> list[dict]:
     """Rows for ``metrics/eval.jsonl`` from one chunk's `ChunkMetrics` (empty unless
     ``eval_ran``)."""
-    if not bool(np.asarray(metrics["eval_ran"])):
+    if not bool(np.asarray(metrics.eval_ran)):
         return []
-    step = int(np.asarray(metrics["step"]))
+    step = int(np.asarray(metrics.step))
     rows = []
     for i, seed in enumerate(seeds):
         rows.append({
             "step": step, "seed": int(seed),
-            "return_mean": _f(metrics["eval_return_mean"][i]),
-            "return_std": _f(metrics["eval_return_std"][i]),
-            "length": _f(metrics["eval_length"][i]),
-            "triggers_per_episode": _f(metrics["eval_triggers"][i]),
-            "unsafe_per_episode": _f(metrics["eval_unsafe"][i]),
+            "return_mean": _f(metrics.eval_return_mean[i]),
+            "return_std": _f(metrics.eval_return_std[i]),
+            "length": _f(metrics.eval_length[i]),
+            "triggers_per_episode": _f(metrics.eval_triggers[i]),
+            "unsafe_per_episode": _f(metrics.eval_unsafe[i]),
         })
     return rows
 
 
-def episode_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]:
+def episode_rows(metrics, seeds: Sequence[int]) -> list[dict]:
     """Rows for ``metrics/episodes.jsonl``: the training episodes that ended in the chunk."""
-    step = int(np.asarray(metrics["step"]))
-    mask = np.asarray(metrics["episode_mask"]).astype(bool)
-    ret = np.asarray(metrics["episode_return"])
-    length = np.asarray(metrics["episode_length"])
-    trig = np.asarray(metrics["episode_triggers"])
-    unsafe = np.asarray(metrics["episode_unsafe"])
+    step = int(np.asarray(metrics.step))
+    mask = np.asarray(metrics.episode_mask).astype(bool)
+    ret = np.asarray(metrics.episode_return)
+    length = np.asarray(metrics.episode_length)
+    trig = np.asarray(metrics.episode_triggers)
+    unsafe = np.asarray(metrics.episode_unsafe)
     rows = []
     for i, seed in enumerate(seeds):
         for j in np.flatnonzero(mask[i]):
@@ -384,20 +397,25 @@ def episode_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]
     return rows
 
 
-def train_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]:
+def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
     """Rows for ``metrics/train.jsonl``: per-chunk counts and losses per seed."""
-    step = int(np.asarray(metrics["step"]))
-    mask = np.asarray(metrics["episode_mask"]).astype(bool)
+    step = int(np.asarray(metrics.step))
+    mask = np.asarray(metrics.episode_mask).astype(bool)
+    cost = np.asarray(metrics.episode_unsafe).astype(np.float64)
+    reasons = np.asarray(metrics.train_reasons)
     rows = []
     for i, seed in enumerate(seeds):
         rows.append({
             "step": step, "seed": int(seed),
-            "triggers": int(np.asarray(metrics["train_triggers"][i])),
-            "unsafe": int(np.asarray(metrics["train_unsafe"][i])),
-            "fallback_uncertified": int(np.asarray(metrics["train_fallback_uncertified"][i])),
+            "triggers": int(np.asarray(metrics.train_triggers[i])),
+            "unsafe": int(np.asarray(metrics.train_unsafe[i])),
+            "fallback_uncertified": int(np.asarray(metrics.train_fallback_uncertified[i])),
             "episodes": int(mask[i].sum()),
-            "critic_loss": _f(metrics["critic_loss"][i]),
-            "actor_loss": _f(metrics["actor_loss"][i]),
+            "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
+            "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},
+            "plan_first_certified": _f(metrics.plan_first_certified[i]),
+            "plan_score": _f(metrics.plan_score[i]),
+            "learner": {k: _f(v[i]) for k, v in metrics.learner.items()},
         })
     return rows
 
@@ -409,6 +427,8 @@ def train_rows(metrics: Mapping[str, Any], seeds: Sequence[int]) -> list[dict]:
 SUMMARY_COLUMNS = (
     ("return_mean", "return", "{:.2f}"),
     ("triggers_per_episode", "triggers / ep", "{:.2f}"),
+    ("unsafe_per_episode", "cost / ep (eval)", "{:.2f}"),
+    ("train_cost_per_episode", "cost / ep (train)", "{:.2f}"),
     ("eval_unsafe_total", "unsafe (eval)", "{:.0f}"),
     ("train_unsafe_total", "unsafe (train)", "{:.0f}"),
     ("train_triggers_total", "triggers (train)", "{:.0f}"),
@@ -449,6 +469,9 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
         row["train_triggers_total"] = int(sum(r["triggers"] for r in tr))
         row["train_fallback_uncertified_total"] = int(sum(r["fallback_uncertified"] for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
+        costs = [(r["episode_cost"], r["episodes"]) for r in tr if r["episode_cost"] is not None]
+        n_ep = sum(n for _, n in costs)
+        row["train_cost_per_episode"] = (sum(c * n for c, n in costs) / n_ep) if n_ep else None
         row["evaluations"] = len(ev)
         per_seed.append(row)
     keys = [k for k in per_seed[0] if k != "seed"] if per_seed else []
@@ -724,9 +747,12 @@ class TensorBoardLogger:
                 if r.get(k) is not None:
                     w.add_scalar(f"eval/{k}/seed{r['seed']}", r[k], r["step"])
         for r in trains:
-            for k in ("triggers", "unsafe", "critic_loss", "actor_loss"):
-                if r.get(k) is not None:
-                    w.add_scalar(f"train/{k}/seed{r['seed']}", r[k], r["step"])
+            scalars = {k: r.get(k) for k in ("triggers", "unsafe", "episode_cost",
+                                             "plan_first_certified", "plan_score")}
+            scalars.update(r.get("learner", {}))
+            for k, v in scalars.items():
+                if v is not None:
+                    w.add_scalar(f"train/{k}/seed{r['seed']}", v, r["step"])
         by_seed: dict[int, list] = {}
         for r in episodes:
             by_seed.setdefault(r["seed"], []).append(r)

@@ -80,6 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.train import results as R
+from dmps_jax.train.loop import seed_keys
 
 DEFAULT_OUT = "runs"
 CHECKPOINT_DIR = "checkpoints"
@@ -151,11 +152,6 @@ def seed_list(seeds: int | Sequence[int]) -> list[int]:
     if not out or len(set(out)) != len(out) or min(out) < 0:
         raise ValueError(f"seeds must be distinct non-negative ints, got {list(seeds)}")
     return out
-
-
-def seed_keys(seeds: Sequence[int]) -> jax.Array:
-    """The (S, 2) uint32 keys ``Trainer.init`` takes: ``PRNGKey(seed)`` per seed."""
-    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
 
 
 def _config_dict(config) -> dict:
@@ -679,7 +675,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             t0 = time.time()
             state, metrics = trainer.run_chunk(state)
             metrics = jax.device_get(metrics)
-            new_step = int(np.asarray(metrics["step"]))
+            new_step = int(np.asarray(metrics.step))
             if new_step != step + chunk:
                 raise RuntimeError(f"run_chunk advanced {step} -> {new_step}, expected +{chunk}")
             step = new_step
