@@ -158,3 +158,55 @@ def twin_q(hidden, twin_params, obs, action):
     """Both critics' values, shape ``(2,) + obs.shape[:-1]``."""
     apply = CriticApply(tuple(hidden))
     return jax.vmap(apply, in_axes=(0, None, None))(twin_params, obs, action)
+
+
+# ---- on-policy (PPO family) networks ----------------------------------------------------------
+# OmniSafe's on-policy defaults (omnisafe/configs/on-policy/PPOLag.yaml, CPO.yaml, `model_cfgs`):
+# hidden [64, 64], tanh activations, weights "kaiming_uniform" with a = sqrt(5) and PyTorch's
+# default bias, i.e. exactly `torch_init`'s uniform +-1/sqrt(fan_in); a state-independent
+# log-std initialised to 0 (`GaussianLearningActor`).
+
+class TanhMLP(nn.Module):
+    """tanh hidden layers of sizes ``hidden``, then a linear layer of size ``out``."""
+
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = jnp.tanh(TorchDense(width)(x))
+        return TorchDense(self.out)(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianMeanApply:
+    """``GaussianMeanApply(hidden, action_dim)(params, obs) -> mean`` of the Gaussian policy
+    (unsquashed); ``params = {"mean": <TanhMLP params>, "log_std": (action_dim,)}``."""
+
+    hidden: tuple
+    action_dim: int
+
+    def __call__(self, params, obs):
+        return TanhMLP(self.hidden, self.action_dim).apply(params["mean"], obs)
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueApply:
+    """``ValueApply(hidden)(params, obs) -> V(obs)``, shape ``obs.shape[:-1]``."""
+
+    hidden: tuple
+
+    def __call__(self, params, obs):
+        return TanhMLP(self.hidden, 1).apply(params, obs)[..., 0]
+
+
+def init_gaussian_actor(key, hidden, obs_dim: int, action_dim: int):
+    """``{"mean": MLP params (torch init), "log_std": zeros(action_dim)}``."""
+    mean = torch_init(key, TanhMLP(tuple(hidden), action_dim), jnp.zeros((obs_dim,), jnp.float32))
+    return {"mean": mean, "log_std": jnp.zeros((action_dim,), jnp.float32)}
+
+
+def init_value(key, hidden, obs_dim: int):
+    """Parameters of a state-value network ``obs -> scalar`` (torch init)."""
+    return torch_init(key, TanhMLP(tuple(hidden), 1), jnp.zeros((obs_dim,), jnp.float32))

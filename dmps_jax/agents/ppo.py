@@ -1,0 +1,394 @@
+"""On-policy learners: the shared Gaussian actor-critic (`OnPolicy`), PPO and PPO-Lagrangian.
+
+Policy: a Gaussian ``N(mu(obs), diag(exp(log_std)^2))`` with a state-independent, learned
+log-std (OmniSafe's ``gaussian_learning`` actor), NOT squashed: the sample is stored with its
+log-probability and the env clips it to [-1, 1] (`dmps_jax.envs.sanitize_action`), so the
+log-probabilities stay exact and cheap (no tanh Jacobian). The deterministic action (the mean,
+clipped to [-1, 1]) is what evaluation and a shield's proposal use. Critics: a reward value
+``V(obs)`` and a cost value ``V_C(obs)`` (same architecture). Observations are normalised by
+running statistics (`dmps_jax.agents.normalizer`) that are frozen during a rollout and its update
+and refreshed with the rollout's observations at the end of the update, so the stored
+log-probabilities are exactly those the update's "old" policy gives.
+
+Safety cost: the trainer writes ``cost = 1.0`` for a step whose next state is unsafe
+(``info["unsafe"]``); episode costs are counted by `dmps_jax.agents.rollout`; rewards carry no
+penalty. ``cost_limit`` is per episode.
+
+`PPO` (``lagrangian=False``: plain PPO, no cost critic; ``lagrangian=True``: PPO-Lagrangian):
+the multiplier is updated first from the mean episode cost (`dmps_jax.agents.lagrange`), then
+``update_epochs`` epochs of shuffled minibatches, each minibatch one step of the reward critic,
+the cost critic and the actor (OmniSafe's order), on the clipped surrogate with the advantage
+``(A_R - lambda A_C) / (1 + lambda)``; after each epoch the KL(old || new) on the whole batch is
+measured and, above ``target_kl``, the remaining epochs are skipped (masked, fixed shapes).
+CPO (`dmps_jax.agents.cpo`) shares everything but the actor step.
+
+All hyper-parameter defaults and their sources: ``docs/learners.md``. Everything is pure and
+jittable; vmap `init` / `update` over seeds.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dmps_jax.agents.lagrange import Lagrange, LagrangeState
+from dmps_jax.agents.networks import (
+    GaussianMeanApply, ValueApply, init_gaussian_actor, init_value,
+)
+from dmps_jax.agents.normalizer import Normalized, ObsStats, init_stats, normalize, update_stats
+from dmps_jax.agents.rollout import Rollout, gae, mean_episode_cost, normalize_advantage
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+# ---- diagonal Gaussian with a state-independent log-std ---------------------------------------
+def gaussian_logp(mean, log_std, action):
+    """log N(action; mean, exp(log_std)^2), summed over the last axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * _LOG_2PI, axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1)
+
+
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q):
+    """KL(p || q) of two diagonal Gaussians, summed over the last axis."""
+    var_p, var_q = jnp.exp(2.0 * log_std_p), jnp.exp(2.0 * log_std_q)
+    return jnp.sum(log_std_q - log_std_p + (var_p + jnp.square(mean_p - mean_q)) / (2.0 * var_q)
+                   - 0.5, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class DeterministicPolicy:
+    """``DeterministicPolicy(hidden, action_dim)(actor_params, obs) = clip(mu(obs), -1, 1)``
+    (observations already normalised: wrap in `Normalized`); hashable by value."""
+
+    hidden: tuple
+    action_dim: int
+
+    def __call__(self, params, obs):
+        return jnp.clip(GaussianMeanApply(self.hidden, self.action_dim)(params, obs), -1.0, 1.0)
+
+
+# ---- state and diagnostics ----------------------------------------------------------------------
+@struct.dataclass
+class OnPolicyState:
+    actor: dict              # {"mean": MLP params, "log_std": (action_dim,)}
+    critic: object           # reward value V(obs)
+    cost_critic: object      # cost value V_C(obs) (None for plain PPO)
+    actor_opt: object        # Adam state (None for CPO, whose actor step is not gradient descent)
+    critic_opt: object
+    cost_critic_opt: object
+    obs_stats: ObsStats
+    lagrange: object         # LagrangeState (PPO-Lag) or None
+    ep_cost: jax.Array       # () latest mean episode cost measured (0 before any episode ended)
+    ep_cost_seen: jax.Array  # () bool: an episode has ended at some update
+    updates: jax.Array       # () int32: updates done (drives the actor's linear LR decay)
+
+
+@struct.dataclass
+class UpdateInfo:
+    """Scalars of one update; the same fields for every on-policy learner (NaN / -1 where a
+    field does not apply)."""
+
+    actor_loss: jax.Array       # surrogate loss (PPO: clipped, mean over active epochs)
+    value_loss: jax.Array       # reward critic MSE (mean over critic steps)
+    cost_value_loss: jax.Array  # cost critic MSE (NaN for plain PPO)
+    kl: jax.Array               # KL(old || new) on the whole batch after the update
+    entropy: jax.Array          # policy entropy after the update
+    epochs: jax.Array           # PPO epochs actually run (KL early stop); CPO: critic epochs
+    multiplier: jax.Array       # PPO-Lag's lambda after its update (NaN otherwise)
+    ep_cost: jax.Array          # the mean episode cost the update used
+    cpo_case: jax.Array         # CPO's optimisation case 0..4 (-1 otherwise)
+    accept_step: jax.Array      # CPO's accepted line-search step (1-based, 0: none; -1 otherwise)
+
+
+def _adam(max_grad_norm: float):
+    """Gradient clipping by global norm, then Adam's scaling; the learning rate is applied by the
+    caller (so that it can decay without re-building the optimiser)."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam())
+
+
+def _descend(params, opt_state, grads, lr, max_grad_norm):
+    upd, opt_state = _adam(max_grad_norm).update(grads, opt_state, params)
+    return jax.tree_util.tree_map(lambda p, u: p - lr * u, params, upd), opt_state
+
+
+def _select(pred, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+# ---- shared actor-critic ------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class OnPolicy:
+    """Shared parts of the on-policy learners (hyper-parameters are static, hashable)."""
+
+    obs_dim: int
+    action_dim: int
+    hidden: tuple = (64, 64)
+    gamma: float = 0.99
+    lam: float = 0.95
+    cost_gamma: float = 0.99
+    cost_lam: float = 0.95
+    critic_lr: float = 3e-4
+    critic_norm_coef: float = 0.001
+    max_grad_norm: float = 40.0
+    obs_normalize: bool = True
+    update_epochs: int = 40
+    minibatch_size: int = 64
+    cost_limit: float = 1.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        for name in ("obs_dim", "action_dim", "update_epochs", "minibatch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{type(self).__name__}: {name} must be >= 1, "
+                                 f"got {getattr(self, name)}")
+        for name in ("gamma", "lam", "cost_gamma", "cost_lam"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{type(self).__name__}: {name} must be in [0, 1], "
+                                 f"got {getattr(self, name)}")
+        for name in ("critic_lr", "max_grad_norm"):
+            if not float(getattr(self, name)) > 0.0:
+                raise ValueError(f"{type(self).__name__}: {name} must be > 0, "
+                                 f"got {getattr(self, name)}")
+        if not float(self.cost_limit) >= 0.0:
+            raise ValueError(f"{type(self).__name__}: cost_limit must be >= 0, "
+                             f"got {self.cost_limit}")
+
+    # -- what differs between learners ------------------------------------------------------
+    @property
+    def use_cost(self) -> bool:
+        """Whether the learner trains a cost critic and reads episode costs."""
+        return True
+
+    def _actor_opt_init(self, actor):
+        return _adam(self.max_grad_norm).init(actor)
+
+    def _lagrange_init(self):
+        return None
+
+    # -- networks ---------------------------------------------------------------------------
+    @property
+    def mean_apply(self) -> GaussianMeanApply:
+        return GaussianMeanApply(self.hidden, self.action_dim)
+
+    @property
+    def value_apply(self) -> ValueApply:
+        return ValueApply(self.hidden)
+
+    def init(self, key) -> OnPolicyState:
+        ka, kv, kc = jax.random.split(key, 3)
+        actor = init_gaussian_actor(ka, self.hidden, self.obs_dim, self.action_dim)
+        critic = init_value(kv, self.hidden, self.obs_dim)
+        cost_critic = init_value(kc, self.hidden, self.obs_dim) if self.use_cost else None
+        opt = _adam(self.max_grad_norm)
+        return OnPolicyState(
+            actor=actor, critic=critic, cost_critic=cost_critic,
+            actor_opt=self._actor_opt_init(actor), critic_opt=opt.init(critic),
+            cost_critic_opt=opt.init(cost_critic) if self.use_cost else None,
+            obs_stats=init_stats(self.obs_dim), lagrange=self._lagrange_init(),
+            ep_cost=jnp.float32(0.0), ep_cost_seen=jnp.array(False), updates=jnp.int32(0))
+
+    def _norm(self, state: OnPolicyState, obs):
+        return normalize(state.obs_stats, obs) if self.obs_normalize else obs
+
+    def _stats(self, state: OnPolicyState):
+        return state.obs_stats if self.obs_normalize else None
+
+    def act(self, state: OnPolicyState, obs, key):
+        """A stochastic action and its log-probability: ``(action, logp)``, ``action`` of shape
+        ``obs.shape[:-1] + (action_dim,)``, NOT clipped (store it as is; the env clips)."""
+        mean = self.mean_apply(state.actor, self._norm(state, obs))
+        log_std = state.actor["log_std"]
+        action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+        return action, gaussian_logp(mean, log_std, action)
+
+    def act_deterministic(self, state: OnPolicyState, obs):
+        """The mean action, clipped to [-1, 1]."""
+        return self.pi_fn(state)(obs)
+
+    def value(self, state: OnPolicyState, obs):
+        return self.value_fn(state)(obs)
+
+    def cost_value(self, state: OnPolicyState, obs):
+        return self.value_apply(state.cost_critic, self._norm(state, obs))
+
+    def pi_fn(self, state: OnPolicyState) -> jax.tree_util.Partial:
+        """``pi_fn(obs) -> clip(mean, -1, 1)`` as a pytree (weights and obs stats are leaves)."""
+        return jax.tree_util.Partial(
+            Normalized(DeterministicPolicy(self.hidden, self.action_dim)),
+            (state.actor, self._stats(state)))
+
+    def value_fn(self, state: OnPolicyState) -> jax.tree_util.Partial:
+        """``value_fn(obs) -> V(obs)`` as a pytree: what the DMPS planner scores look-aheads with
+        (the trainer wraps it as a critic that ignores the action)."""
+        return jax.tree_util.Partial(Normalized(self.value_apply),
+                                     (state.critic, self._stats(state)))
+
+    # -- the update's shared parts ----------------------------------------------------------
+    def _episode_cost(self, state: OnPolicyState, rollout: Rollout):
+        jc, any_done = mean_episode_cost(rollout)
+        return jnp.where(any_done, jc, state.ep_cost), state.ep_cost_seen | any_done
+
+    def _prepare(self, state: OnPolicyState, rollout: Rollout):
+        """Values, GAE and normalised advantages, flattened to ``B = T * N`` samples."""
+        obs, next_obs = self._norm(state, rollout.obs), self._norm(state, rollout.next_obs)
+        v, nv = (self.value_apply(state.critic, o) for o in (obs, next_obs))
+        adv_r, ret_r = gae(rollout.reward, v, nv, rollout.terminated, rollout.truncated,
+                           self.gamma, self.lam)
+        flat = lambda x: jnp.reshape(x, (-1,) + x.shape[2:])
+        batch = {"obs": flat(obs), "action": flat(rollout.action), "logp": flat(rollout.logp),
+                 "adv_r": normalize_advantage(flat(adv_r)), "ret_r": flat(ret_r)}
+        if self.use_cost:
+            vc, nvc = (self.value_apply(state.cost_critic, o) for o in (obs, next_obs))
+            adv_c, ret_c = gae(rollout.cost, vc, nvc, rollout.terminated, rollout.truncated,
+                               self.cost_gamma, self.cost_lam)
+            batch["adv_c"] = normalize_advantage(flat(adv_c), center_only=True)
+            batch["ret_c"] = flat(ret_c)
+        n = batch["logp"].shape[0]
+        if n % self.minibatch_size:
+            raise ValueError(f"{type(self).__name__}: the rollout's T * N = {n} samples must be "
+                             f"a multiple of minibatch_size = {self.minibatch_size}")
+        return batch
+
+    def _critic_loss(self, params, obs, target):
+        sq = sum(jnp.sum(jnp.square(p)) for p in jax.tree_util.tree_leaves(params))
+        return jnp.mean(jnp.square(self.value_apply(params, obs) - target)) + \
+            self.critic_norm_coef * sq
+
+    def _critic_step(self, params, opt, obs, target):
+        loss, grads = jax.value_and_grad(self._critic_loss)(params, obs, target)
+        params, opt = _descend(params, opt, grads, self.critic_lr, self.max_grad_norm)
+        return params, opt, loss
+
+    def _critics_step(self, state: OnPolicyState, mb):
+        """One step of the reward critic and (if used) the cost critic on a minibatch."""
+        critic, copt, vloss = self._critic_step(state.critic, state.critic_opt, mb["obs"],
+                                                mb["ret_r"])
+        state = state.replace(critic=critic, critic_opt=copt)
+        closs = jnp.float32(jnp.nan)
+        if self.use_cost:
+            cc, ccopt, closs = self._critic_step(state.cost_critic, state.cost_critic_opt,
+                                                 mb["obs"], mb["ret_c"])
+            state = state.replace(cost_critic=cc, cost_critic_opt=ccopt)
+        return state, vloss, closs
+
+    def _minibatches(self, key, n: int):
+        m = self.minibatch_size
+        return jnp.reshape(jax.random.permutation(key, n), (n // m, m))
+
+    def _kl(self, old_actor, new_actor, obs):
+        return jnp.mean(gaussian_kl(self.mean_apply(old_actor, obs), old_actor["log_std"],
+                                    self.mean_apply(new_actor, obs), new_actor["log_std"]))
+
+    def _finish(self, state: OnPolicyState, rollout: Rollout, ep_cost, seen) -> OnPolicyState:
+        stats = update_stats(state.obs_stats, rollout.obs) if self.obs_normalize \
+            else state.obs_stats
+        return state.replace(obs_stats=stats, ep_cost=ep_cost, ep_cost_seen=seen,
+                             updates=state.updates + 1)
+
+
+# ---- PPO and PPO-Lagrangian ---------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class PPO(OnPolicy):
+    """PPO (Schulman et al. 2017) with the clipped surrogate; ``lagrangian=True`` is
+    PPO-Lagrangian (Ray et al. 2019, OmniSafe's ``PPOLag``). ``total_updates > 0`` decays the
+    actor's learning rate linearly to 0 over that many updates (OmniSafe's ``linear_lr_decay``);
+    0 keeps it constant."""
+
+    actor_lr: float = 3e-4
+    clip: float = 0.2
+    target_kl: float = 0.02
+    kl_early_stop: bool = True
+    entropy_coef: float = 0.0
+    lagrangian: bool = False
+    multiplier_init: float = 0.001
+    lambda_lr: float = 0.035
+    total_updates: int = 0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not float(self.actor_lr) > 0.0:
+            raise ValueError(f"PPO: actor_lr must be > 0, got {self.actor_lr}")
+        if not 0.0 < float(self.clip) < 1.0:
+            raise ValueError(f"PPO: clip must be in (0, 1), got {self.clip}")
+        if not float(self.target_kl) > 0.0:
+            raise ValueError(f"PPO: target_kl must be > 0, got {self.target_kl}")
+        if int(self.total_updates) < 0:
+            raise ValueError(f"PPO: total_updates must be >= 0, got {self.total_updates}")
+        self.lagrange  # validates cost_limit / lambda_lr
+
+    @property
+    def use_cost(self) -> bool:
+        return bool(self.lagrangian)
+
+    @property
+    def lagrange(self) -> Lagrange:
+        return Lagrange(self.cost_limit, self.multiplier_init, self.lambda_lr)
+
+    def _lagrange_init(self):
+        return self.lagrange.init() if self.lagrangian else None
+
+    def actor_loss(self, actor, mb, adv):
+        """Clipped surrogate ``-mean(min(rho A, clip(rho, 1 -+ eps) A)) - c_ent H``."""
+        logp = gaussian_logp(self.mean_apply(actor, mb["obs"]), actor["log_std"], mb["action"])
+        ratio = jnp.exp(logp - mb["logp"])
+        clipped = jnp.clip(ratio, 1.0 - self.clip, 1.0 + self.clip)
+        loss = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
+        return loss - self.entropy_coef * gaussian_entropy(actor["log_std"])
+
+    def actor_lr_at(self, updates):
+        if self.total_updates <= 0:
+            return jnp.float32(self.actor_lr)
+        frac = jnp.maximum(1.0 - updates.astype(jnp.float32) / self.total_updates, 0.0)
+        return self.actor_lr * frac
+
+    def update(self, state: OnPolicyState, rollout: Rollout, key):
+        """One PPO(-Lag) update on a full rollout: ``(state, UpdateInfo)``."""
+        batch = self._prepare(state, rollout)
+        ep_cost, seen = self._episode_cost(state, rollout)
+        multiplier = jnp.float32(jnp.nan)
+        adv = batch["adv_r"]
+        if self.lagrangian:
+            lag = self.lagrange.update(state.lagrange, ep_cost, seen)
+            state = state.replace(lagrange=lag)
+            multiplier = lag.multiplier
+            adv = (adv - multiplier * batch["adv_c"]) / (1.0 + multiplier)
+        batch = dict(batch, adv=adv)
+        n = batch["logp"].shape[0]
+        lr = self.actor_lr_at(state.updates)
+        old_actor = state.actor
+
+        def minibatch(s, idx):
+            mb = jax.tree_util.tree_map(lambda x: x[idx], batch)
+            s, vloss, closs = self._critics_step(s, mb)
+            aloss, grads = jax.value_and_grad(self.actor_loss)(s.actor, mb, mb["adv"])
+            actor, aopt = _descend(s.actor, s.actor_opt, grads, lr, self.max_grad_norm)
+            return s.replace(actor=actor, actor_opt=aopt), (aloss, vloss, closs)
+
+        def epoch(carry, k):
+            s, active = carry
+            new, losses = jax.lax.scan(minibatch, s, self._minibatches(k, n))
+            s = _select(active, new, s)
+            kl = self._kl(old_actor, s.actor, batch["obs"])
+            stop = self.kl_early_stop & (kl > self.target_kl)
+            return (s, active & ~stop), (jax.tree_util.tree_map(jnp.mean, losses), active)
+
+        keys = jax.random.split(key, self.update_epochs)
+        (state, _), ((aloss, vloss, closs), ran) = jax.lax.scan(
+            epoch, (state, jnp.array(True)), keys)
+        w = ran.astype(jnp.float32) / jnp.sum(ran)
+        info = UpdateInfo(
+            actor_loss=jnp.sum(w * aloss), value_loss=jnp.sum(w * vloss),
+            cost_value_loss=jnp.sum(w * closs),
+            kl=self._kl(old_actor, state.actor, batch["obs"]),
+            entropy=gaussian_entropy(state.actor["log_std"]),
+            epochs=jnp.sum(ran).astype(jnp.int32), multiplier=multiplier, ep_cost=ep_cost,
+            cpo_case=jnp.int32(-1), accept_step=jnp.int32(-1))
+        return self._finish(state, rollout, ep_cost, seen), info
