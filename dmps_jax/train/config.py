@@ -35,7 +35,21 @@ from typing import Any
 
 #: the paper's method names, as presets of (learner, shield)
 METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps")}
-LEARNERS = ("td3",)
+LEARNERS = ("td3", "ppo", "ppo-lag", "cpo")
+ON_POLICY = ("ppo", "ppo-lag", "cpo")
+METHODS.update({"ppo-lag": ("ppo-lag", "none"), "cpo": ("cpo", "none")})
+#: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
+#: learner's own default, `dmps_jax.agents.ppo` / `dmps_jax.agents.cpo`, sources in
+#: docs/learners.md); the learner rejects what it does not have
+ON_POLICY_FIELDS = {
+    "ppo_actor_lr": "actor_lr", "ppo_critic_lr": "critic_lr", "ppo_lam": "lam",
+    "ppo_update_epochs": "update_epochs", "ppo_minibatch_size": "minibatch_size",
+    "ppo_clip": "clip", "ppo_target_kl": "target_kl", "ppo_entropy_coef": "entropy_coef",
+    "ppo_max_grad_norm": "max_grad_norm", "cost_limit": "cost_limit",
+    "lagrange_multiplier_init": "multiplier_init", "lagrange_lr": "lambda_lr",
+    "cpo_cg_iters": "cg_iters", "cpo_cg_damping": "cg_damping",
+    "cpo_line_search_steps": "line_search_steps", "cpo_line_search_decay": "line_search_decay",
+}
 SHIELDS = ("none", "mps", "dmps")
 PROFILES = ("paper", "quick")
 EXPLORATIONS = ("ou", "gaussian")
@@ -72,6 +86,23 @@ _HELP = {
     "planner_horizon": "planner horizon (shooting: plan length H; mcts: path_len)",
     "planner_candidates": "shooting: candidates per iteration; mcts: branch factor",
     "planner_iters": "shooting: CEM iterations; mcts: search iterations",
+    "num_envs": "envs per seed (on-policy learners; td3 runs 1); one step = num_envs env steps",
+    "ppo_actor_lr": "on-policy: actor learning rate (None: the learner's default)",
+    "ppo_critic_lr": "on-policy: critic learning rate (None: the learner's default)",
+    "ppo_lam": "on-policy: GAE lambda (None: the learner's default)",
+    "ppo_update_epochs": "on-policy: epochs per update (None: the learner's default)",
+    "ppo_minibatch_size": "on-policy: minibatch size (None: the learner's default)",
+    "ppo_clip": "ppo / ppo-lag: surrogate clip epsilon (None: the learner's default)",
+    "ppo_target_kl": "on-policy: KL early-stop / trust-region size (None: the default)",
+    "ppo_entropy_coef": "ppo / ppo-lag: entropy bonus (None: the learner's default)",
+    "ppo_max_grad_norm": "on-policy: gradient clip norm (None: the learner's default)",
+    "cost_limit": "ppo-lag / cpo: per-episode safety cost limit (None: the learner's default)",
+    "lagrange_multiplier_init": "ppo-lag: initial multiplier (None: the learner's default)",
+    "lagrange_lr": "ppo-lag: multiplier learning rate (None: the learner's default)",
+    "cpo_cg_iters": "cpo: conjugate-gradient iterations (None: the learner's default)",
+    "cpo_cg_damping": "cpo: Fisher damping (None: the learner's default)",
+    "cpo_line_search_steps": "cpo: backtracking steps (None: the learner's default)",
+    "cpo_line_search_decay": "cpo: backtracking factor (None: the learner's default)",
     "chunk_steps": "env steps per run_chunk call (multiple of update_every dividing eval_every)",
     "seed_mode": "how seeds are batched: map (lax.map, CPU) or vmap (accelerators)",
 }
@@ -110,6 +141,23 @@ class TrainConfig:
     planner_iters: int = 2
     chunk_steps: int = 2_500
     seed_mode: str = "map"
+    num_envs: int = 1
+    ppo_actor_lr: float | None = None
+    ppo_critic_lr: float | None = None
+    ppo_lam: float | None = None
+    ppo_update_epochs: int | None = None
+    ppo_minibatch_size: int | None = None
+    ppo_clip: float | None = None
+    ppo_target_kl: float | None = None
+    ppo_entropy_coef: float | None = None
+    ppo_max_grad_norm: float | None = None
+    cost_limit: float | None = None
+    lagrange_multiplier_init: float | None = None
+    lagrange_lr: float | None = None
+    cpo_cg_iters: int | None = None
+    cpo_cg_damping: float | None = None
+    cpo_line_search_steps: int | None = None
+    cpo_line_search_decay: float | None = None
 
     def __post_init__(self):
         # normalise types first (frozen: go through object.__setattr__), then check values
@@ -163,7 +211,7 @@ class TrainConfig:
 
 
 # ------------------------------------------------------------------------------ validation
-_INT_FIELDS = ("total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
+_INT_FIELDS = ("num_envs", "total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
                "buffer_size", "eval_every", "eval_episodes", "planner_horizon",
                "planner_candidates", "planner_iters", "chunk_steps")
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
@@ -172,7 +220,17 @@ _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "targe
 _STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode")
 
 
+_OPTIONAL_INT = ("ppo_update_epochs", "ppo_minibatch_size", "cpo_cg_iters",
+                 "cpo_line_search_steps")
+
+
 def _coerce(name: str, value: Any) -> Any:
+    if name in ON_POLICY_FIELDS:
+        if value is None:
+            return None
+        if name in _OPTIONAL_INT:
+            return _coerce("num_envs", value)
+        return _coerce("gamma", value)
     if name in _INT_FIELDS:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{name}: expected an integer, got {value!r}")
@@ -224,6 +282,16 @@ def _validate(c: TrainConfig) -> None:
                  "eval_every", "eval_episodes", "chunk_steps", "planner_horizon"):
         positive(name)
     positive("warmup_steps", 0)
+    positive("num_envs")
+    if c.learner in ON_POLICY:
+        if c.warmup_steps != 0:
+            raise ValueError(f"warmup_steps: must be 0 for {c.learner} (on-policy), "
+                             f"got {c.warmup_steps}")
+    elif c.num_envs != 1:
+        raise ValueError(f"num_envs: {c.learner} runs one env per seed, got {c.num_envs}")
+    for name in _OPTIONAL_INT:
+        if getattr(c, name) is not None:
+            positive(name)
     if c.planner == "shooting":
         positive("planner_candidates", 2)
         positive("planner_iters", 1)
@@ -323,9 +391,23 @@ def default_seed_mode() -> str:
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
+def _on_policy_schedule(bench_total: int, profile: str) -> dict:
+    """The on-policy schedule: rollouts of 125 steps of ``num_envs`` envs (paper: 64 envs,
+    8,000 env steps per update, about the TD3 budget of env steps rounded down to whole
+    evaluation periods of 1,250 steps per env; quick: 16 envs, 80,000 env steps), MLPs 64-64
+    (OmniSafe's), no warm-up."""
+    if profile == "paper":
+        total = max(1, bench_total // (64 * 1_250)) * 1_250
+        return dict(num_envs=64, update_every=125, warmup_steps=0, total_steps=total,
+                    eval_every=1_250, chunk_steps=1_250, hidden=(64, 64))
+    return dict(num_envs=16, update_every=125, warmup_steps=0, total_steps=5_000,
+                eval_every=1_250, chunk_steps=1_250, hidden=(64, 64))
+
+
 def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
-                     planner: str = "shooting") -> dict:
-    """The profile's field values for a canonical benchmark id (before overrides)."""
+                     planner: str = "shooting", learner: str | None = None) -> dict:
+    """The profile's field values for a canonical benchmark id (before overrides);
+    ``learner`` (default: the method's) picks the on-policy schedule for ppo / ppo-lag / cpo."""
     if profile not in PROFILES:
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     if planner not in PLANNERS:
@@ -344,7 +426,10 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
                 d[k] = bench[k]
     d["planner"] = planner
     d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS[(planner, profile)]
-    learner, shield = METHODS[method]
+    preset_learner, shield = METHODS[method]
+    learner = preset_learner if learner is None else learner
+    if learner in ON_POLICY:
+        d.update(_on_policy_schedule(bench["total_steps"], profile))
     d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d
 
@@ -363,7 +448,9 @@ def _build(env: str, method, profile, overrides: dict) -> TrainConfig:
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     planner = overrides.get("planner", "shooting")
     planner = planner.strip().lower() if isinstance(planner, str) else planner
-    d = profile_defaults(env, method.strip().lower(), profile.strip().lower(), planner)
+    learner = overrides.get("learner")
+    learner = learner.strip().lower() if isinstance(learner, str) else learner
+    d = profile_defaults(env, method.strip().lower(), profile.strip().lower(), planner, learner)
     d["seed_mode"] = default_seed_mode()
     d.update(overrides)
     return TrainConfig(**d)

@@ -30,8 +30,44 @@ def build_td3(config, env):
     return learner, ReplayStorage(config.buffer_size)
 
 
+def build_on_policy(config, env):
+    """PPO (``ppo``), PPO-Lagrangian (``ppo-lag``) or CPO (``cpo``) on ``num_envs`` envs per
+    seed with a rollout of ``update_every`` steps; hyper-parameters the config leaves at None
+    are the learner's own defaults. PPO's actor learning rate decays linearly to 0 over the
+    run's updates (OmniSafe's ``linear_lr_decay``)."""
+    import dataclasses
+
+    from dmps_jax.agents.cpo import CPO
+    from dmps_jax.agents.on_policy_learner import OnPolicyLearner, RolloutStorage
+    from dmps_jax.agents.ppo import PPO
+    from dmps_jax.train.config import ON_POLICY_FIELDS
+
+    cls = CPO if config.learner == "cpo" else PPO
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for field, name in ON_POLICY_FIELDS.items():
+        value = getattr(config, field)
+        if value is None:
+            continue
+        if name not in names:
+            raise ValueError(f"{field}: {config.learner} has no {name}")
+        kwargs[name] = value
+    if cls is PPO:
+        kwargs.update(lagrangian=config.learner == "ppo-lag",
+                      total_updates=config.total_steps // config.update_every)
+    algo = cls(obs_dim=env.obs_dim, action_dim=env.action_dim, hidden=tuple(config.hidden),
+               gamma=config.gamma, **kwargs)
+    learner = OnPolicyLearner(algo=algo, num_envs=config.num_envs,
+                              update_every=config.update_every,
+                              warmup_steps=config.warmup_steps)
+    return learner, RolloutStorage(config.update_every, config.num_envs)
+
+
 LEARNERS = {
     "td3": build_td3,
+    "ppo": build_on_policy,
+    "ppo-lag": build_on_policy,
+    "cpo": build_on_policy,
 }
 
 
