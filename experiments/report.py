@@ -34,10 +34,29 @@ from typing import Sequence
 
 import numpy as np
 
+#: the paper's rows; cells of other methods (ppo-lag, cpo, <learner>+<shield>) add rows
 METHODS = ("td3", "mps", "dmps")
-METHOD_LABEL = {"td3": "TD3", "mps": "MPS", "dmps": "DMPS"}
+METHOD_LABEL = {"td3": "TD3", "mps": "MPS", "dmps": "DMPS", "ppo-lag": "PPO-Lag", "cpo": "CPO"}
 TABLE1_METRIC = {"td3": "unsafe_per_episode", "mps": "triggers_per_episode",
                  "dmps": "triggers_per_episode"}
+
+
+def methods_of(cells: dict) -> tuple[str, ...]:
+    """The paper's three methods, then the other methods that have a cell, sorted."""
+    extra = sorted({m for (_, m) in cells} - set(METHODS))
+    return METHODS + tuple(extra)
+
+
+def _label(m: str) -> str:
+    return METHOD_LABEL.get(m, m.upper())
+
+
+def _table1_metric(m: str) -> str:
+    """Triggers per episode for a shielded method, unsafe steps per episode for one without."""
+    if m in TABLE1_METRIC:
+        return TABLE1_METRIC[m]
+    from dmps_jax.train.config import resolve_method
+    return "unsafe_per_episode" if resolve_method(m)[1] == "none" else "triggers_per_episode"
 CURVE_PANELS = (("return_mean", "evaluation return"),
                 ("triggers_per_episode", "shield triggers / episode"),
                 ("unsafe_per_episode", "unsafe steps / episode"))
@@ -148,14 +167,16 @@ def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
 
     t1, t2 = [], []
     for env in BENCHMARKS:
-        for m in METHODS:
+        for m in methods_of(cells):
             c = cells.get((env, m))
-            t1.append({"benchmark": env, "method": m, "metric": TABLE1_METRIC[m],
-                       **_stat(c, TABLE1_METRIC[m])})
+            t1.append({"benchmark": env, "method": m, "metric": _table1_metric(m),
+                       **_stat(c, _table1_metric(m))})
             t1.append({"benchmark": env, "method": m, "metric": "unsafe_steps_total",
                        **_unsafe_total(c)})
             t2.append({"benchmark": env, "method": m, "metric": "return_mean",
                        **_stat(c, "return_mean")})
+            t2.append({"benchmark": env, "method": m, "metric": "cost_per_episode",
+                       **_stat(c, "unsafe_per_episode")})
     return t1, t2
 
 
@@ -192,7 +213,8 @@ def tables_markdown(cells: dict, profile: str) -> str:
 
     t1, t2 = table_rows(cells)
     idx1 = {(r["benchmark"], r["method"], r["metric"]): r for r in t1}
-    idx2 = {(r["benchmark"], r["method"]): r for r in t2}
+    idx2 = {(r["benchmark"], r["method"], r["metric"]): r for r in t2}
+    methods = methods_of(cells)
     prov = provenance_line(cells)
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
@@ -200,22 +222,28 @@ def tables_markdown(cells: dict, profile: str) -> str:
              "`missing`: no run; `incomplete`: the run has not finished.", "",
              "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
              prov, "",
-             "| benchmark | TD3 unsafe steps / ep | MPS triggers / ep | DMPS triggers / ep "
-             "| TD3 unsafe steps (train + eval) | MPS unsafe steps (train + eval) "
-             "| DMPS unsafe steps (train + eval) |",
-             "|---|---|---|---|---|---|---|"]
+             "| benchmark | " + " | ".join(
+                 [f"{_label(m)} {'unsafe steps' if _table1_metric(m) == 'unsafe_per_episode' else 'triggers'} / ep"
+                  for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
+                                       for m in methods]) + " |",
+             "|" + "---|" * (1 + 2 * len(methods))]
     for env in BENCHMARKS:
-        lines.append("| " + " | ".join([
-            env, _entry(idx1[(env, "td3", "unsafe_per_episode")]),
-            _entry(idx1[(env, "mps", "triggers_per_episode")]),
-            _entry(idx1[(env, "dmps", "triggers_per_episode")]),
-            _entry(idx1[(env, "td3", "unsafe_steps_total")]),
-            _entry(idx1[(env, "mps", "unsafe_steps_total")]),
-            _entry(idx1[(env, "dmps", "unsafe_steps_total")])]) + " |")
+        lines.append("| " + " | ".join(
+            [env] + [_entry(idx1[(env, m, _table1_metric(m))]) for m in methods]
+            + [_entry(idx1[(env, m, "unsafe_steps_total")]) for m in methods]) + " |")
     lines += ["", "## Table 2: return per episode", "", prov, "",
-              "| benchmark | TD3 | MPS | DMPS |", "|---|---|---|---|"]
+              "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
+              "|" + "---|" * (1 + len(methods))]
     for env in BENCHMARKS:
-        lines.append("| " + " | ".join([env] + [_entry(idx2[(env, m)]) for m in METHODS]) + " |")
+        lines.append("| " + " | ".join(
+            [env] + [_entry(idx2[(env, m, "return_mean")]) for m in methods]) + " |")
+    lines += ["", "## Safety cost per episode (evaluation; a step costs 1 when the state it "
+              "enters is unsafe)", "", prov, "",
+              "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
+              "|" + "---|" * (1 + len(methods))]
+    for env in BENCHMARKS:
+        lines.append("| " + " | ".join(
+            [env] + [_entry(idx2[(env, m, "cost_per_episode")]) for m in methods]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -242,7 +270,7 @@ def cell_rows(cells: dict) -> list[dict]:
 
     rows = []
     for env in BENCHMARKS:
-        for m in METHODS:
+        for m in methods_of(cells):
             c = cells.get((env, m))
             if c is None or not c["completed"]:
                 continue
@@ -266,28 +294,28 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 
     from dmps_jax.train.results import _curves as seed_curves
 
-    have = [m for m in METHODS if (env, m) in cells and cells[(env, m)]["completed"]]
+    have = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]]
     if not have:
         return None
     fig = Figure(figsize=(15, 4), dpi=90)
     axes = fig.subplots(1, 3)
     for ax, (key, label) in zip(axes, CURVE_PANELS):
         for m in have:
-            if key == "triggers_per_episode" and m == "td3":
+            if key == "triggers_per_episode" and _table1_metric(m) == "unsafe_per_episode":
                 continue                      # no shield, nothing to trigger
             steps, vals, seeds = seed_curves(cells[(env, m)]["evals"], key)
             if len(steps) == 0:
                 continue
-            color = METHOD_COLOR[m]
+            color = METHOD_COLOR.get(m)
             ax.fill_between(steps, np.nanmin(vals, 0), np.nanmax(vals, 0), color=color,
                             alpha=0.18, lw=0)
             ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
-                    label=f"{METHOD_LABEL[m]} ({len(seeds)} seeds)")
+                    label=f"{_label(m)} ({len(seeds)} seeds)")
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    missing = [METHOD_LABEL[m] for m in METHODS if m not in have]
+    missing = [_label(m) for m in METHODS if m not in have]
     fig.suptitle(f"{env}, {profile} profile: mean over seeds, band = min-max"
                  + (f"  (missing: {', '.join(missing)})" if missing else ""), fontsize=10)
     fig.tight_layout()

@@ -40,6 +40,7 @@ RESULTS = REPO / "experiments" / "results"
 LOG_FILE = "worker.log"
 LOCK_FILE = "grid.lock"
 WORKER_PID_FILE = "worker.pid"
+#: the default rows: the paper's three methods (any preset or ``<learner>+<shield>`` is accepted)
 METHODS = ("td3", "mps", "dmps")
 
 
@@ -105,10 +106,17 @@ def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
         envs = [canonical_name(e) for e in envs] if envs else list(BENCHMARKS)
     except ValueError as e:
         raise GridError(f"--envs: {e}") from None
-    bad = [m for m in methods if m not in METHODS]
+    from dmps_jax.train.config import resolve_method
+
+    bad = []
+    for m in methods:
+        try:
+            resolve_method(m)
+        except ValueError:
+            bad.append(m)
     if bad or not methods:
         raise GridError(f"--methods: unknown method(s) {', '.join(bad) or '(none)'}; "
-                        f"choose from {', '.join(METHODS)}")
+                        f"choose from {', '.join(METHODS)}, ppo-lag, cpo or <learner>+<shield>")
     if len(set(envs)) != len(envs) or len(set(methods)) != len(methods):
         raise GridError("--envs / --methods: a name is given twice")
     seed_list = runner.seed_list(seeds)

@@ -2,13 +2,17 @@
 
     python -m experiments.run                                   # DMPS, single-gate-point, quick
     python -m experiments.run --env double-gates+-point --method mps --seeds 5 --profile paper
+    python -m experiments.run --learner ppo --shield dmps --env obstacle
     python -m experiments.run --steps 20000 --hidden 64,64 --batch-size 128
     python -m experiments.run --resume runs/single-gate-point_dmps_quick_20250101-120000
     python -m experiments.run --list-envs
 
 Every `TrainConfig` field is an option ``--field-name VALUE`` (tuples as ``256,256``, booleans as
 ``true``/``false``); unset fields take the profile's value. Bad values stop with a message and exit
-code 2 before anything is compiled. The results folder (default ``runs/<env>_<method>_<profile>_
+code 2 before anything is compiled. A method is a learner and a shield: ``--learner
+{td3,ppo,ppo-lag,cpo} --shield {none,mps,dmps}``; ``--method`` names the paper's pairs (td3 =
+td3 + none, mps = td3 + mps, dmps = td3 + dmps, ppo-lag = ppo-lag + none, cpo = cpo + none), and
+``--learner`` / ``--shield`` given with it replace its half. The results folder (default ``runs/<env>_<method>_<profile>_
 <timestamp>``, git-ignored) holds config.json, provenance.json, metrics/*.jsonl, summary.json,
 summary.md, plots/*.png and orbax checkpoints; see `dmps_jax.train.results`. SIGTERM or Ctrl-C
 saves a checkpoint and exits 143 / 130 with the resume command; faults the run cannot go on
@@ -25,8 +29,8 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence
 
-METHODS = ("td3", "mps", "dmps")
-PROFILES = ("paper", "quick")
+from dmps_jax.train.config import METHODS, PROFILES
+
 DEFAULT_ENV = "single-gate-point"
 DEFAULT_METHOD = "dmps"
 DEFAULT_PROFILE = "quick"
@@ -203,10 +207,15 @@ def benchmarks_help() -> str:
     for name, alias, kind in benchmark_table():
         lines.append(f"  {name:<26} {alias:<22} {kind}")
     lines.append("")
-    lines.append("methods (--method):")
-    lines.append("  td3   unshielded TD3 (unsafe steps get the benchmark's TD3 unsafe penalty)")
-    lines.append("  mps   TD3 + Model Predictive Shielding (execute the backup on a trigger)")
-    lines.append("  dmps  TD3 + Dynamic MPS (plan the best recoverable action on a trigger)")
+    lines.append("methods (--method; each a --learner and a --shield):")
+    lines.append("  td3      unshielded TD3 (unsafe steps get the benchmark's TD3 unsafe penalty)")
+    lines.append("  mps      TD3 + Model Predictive Shielding (execute the backup on a trigger)")
+    lines.append("  dmps     TD3 + Dynamic MPS (plan the best recoverable action on a trigger)")
+    lines.append("  ppo-lag  unshielded PPO-Lagrangian (safety cost 1 per unsafe step, a limit "
+                 "per episode)")
+    lines.append("  cpo      unshielded Constrained Policy Optimization")
+    lines.append("learners (--learner): td3, ppo, ppo-lag, cpo; shields (--shield): none, mps, "
+                 "dmps")
     lines.append("")
     lines.append("profiles (--profile): paper (the paper's sizes and step counts), quick "
                  "(minutes on a laptop CPU)")
@@ -218,14 +227,14 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
 
     parser = argparse.ArgumentParser(
         prog="python -m experiments.run",
-        description="Train TD3 / MPS / DMPS on a DMPS benchmark over several seeds and write a "
+        description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, DMPS) on a DMPS benchmark over several seeds and write a "
                     "results folder (metrics, summary table, learning curves, checkpoints, "
                     "provenance).",
         epilog=benchmarks_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=None,
                         help=f"benchmark (canonical id or alias; default {DEFAULT_ENV})")
-    parser.add_argument("--method", default=None, choices=METHODS,
+    parser.add_argument("--method", default=None, choices=tuple(METHODS),
                         help=f"default {DEFAULT_METHOD}")
     parser.add_argument("--profile", default=None, choices=PROFILES,
                         help=f"default {DEFAULT_PROFILE}")
@@ -267,7 +276,8 @@ def _field_choices() -> dict[str, tuple]:
     from dmps_jax.train import config as C
     out = {}
     for field, const in (("exploration", "EXPLORATIONS"), ("planner", "PLANNERS"),
-                         ("seed_mode", "SEED_MODES")):
+                         ("seed_mode", "SEED_MODES"), ("learner", "LEARNERS"),
+                         ("shield", "SHIELDS")):
         values = getattr(C, const, None)
         if isinstance(values, tuple) and values:
             out[field] = values
@@ -314,6 +324,8 @@ def resolve(argv: Sequence[str] | None = None):
                              ("profile", args.profile)):
                 if opt is not None:
                     d[key] = canonical_name(opt) if key == "env" else opt
+            if args.method is not None:      # the preset replaces the stored pair
+                d.pop("learner"), d.pop("shield")
             d.update(overrides)
             config = TrainConfig.from_dict(d)
             diff = runner._config_diff(runner._config_dict(stored), runner._config_dict(config))

@@ -186,11 +186,9 @@ class TrainConfig:
             raise ValueError("env: missing")
         d = dict(d)
         if "method" in d:        # a config written before learner and shield were separate
-            method = d.pop("method")
-            if method not in METHODS:
-                raise ValueError(f"method: must be one of {', '.join(METHODS)}; got {method!r}")
-            d.setdefault("learner", METHODS[method][0])
-            d.setdefault("shield", METHODS[method][1])
+            learner, shield = resolve_method(d.pop("method"))
+            d.setdefault("learner", learner)
+            d.setdefault("shield", shield)
         if check_env:
             d["env"] = _canonical_env(d["env"])
         return cls(**d)
@@ -377,6 +375,21 @@ def _canonical_env(name: Any) -> str:
     return canonical_name(name)   # the registry's ValueError lists the valid names
 
 
+def resolve_method(method: Any) -> tuple[str, str]:
+    """``(learner, shield)`` of a method name: a preset (`METHODS`) or ``"<learner>+<shield>"``;
+    ``ValueError`` naming the choices otherwise."""
+    name = method.strip().lower() if isinstance(method, str) else method
+    if name in METHODS:
+        return METHODS[name]
+    if isinstance(name, str) and name.count("+") == 1:
+        learner, shield = name.split("+")
+        if learner in LEARNERS and shield in SHIELDS:
+            return learner, shield
+    raise ValueError(f"method: must be one of {', '.join(METHODS)} or <learner>+<shield> "
+                     f"(learners {', '.join(LEARNERS)}; shields {', '.join(SHIELDS)}); "
+                     f"got {method!r}")
+
+
 def method_name(learner: str, shield: str) -> str:
     """The preset name of ``(learner, shield)`` (td3, mps, dmps, ...) or ``learner+shield``."""
     for name, pair in METHODS.items():
@@ -426,7 +439,7 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
                 d[k] = bench[k]
     d["planner"] = planner
     d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS[(planner, profile)]
-    preset_learner, shield = METHODS[method]
+    preset_learner, shield = resolve_method(method)
     learner = preset_learner if learner is None else learner
     if learner in ON_POLICY:
         d.update(_on_policy_schedule(bench["total_steps"], profile))
@@ -442,8 +455,7 @@ def _build(env: str, method, profile, overrides: dict) -> TrainConfig:
     for key in ("env", "method", "profile"):
         if key in overrides:
             raise ValueError(f"{key}: pass it positionally, not as an override")
-    if not isinstance(method, str) or method.strip().lower() not in METHODS:
-        raise ValueError(f"method: must be one of {', '.join(METHODS)}; got {method!r}")
+    resolve_method(method)
     if not isinstance(profile, str) or profile.strip().lower() not in PROFILES:
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     planner = overrides.get("planner", "shooting")
