@@ -45,6 +45,7 @@ def _rows(path):
 def test_bad_input_one_line_error(tmp_path, capsys):
     for argv, text in ((["--envs", "nowhere"], "unknown benchmark"),
                        (["--methods", "td3,ppo"], "unknown method(s) ppo"),
+                       (["--methods", "td3,ppo+dmpss"], "unknown method(s) ppo+dmpss"),
                        (["--hidden", "0"], "hidden")):
         with pytest.raises(SystemExit) as e:
             reproduce.main(["--out", str(tmp_path / "g"), "--dry-run", *argv])

@@ -19,6 +19,7 @@ import pytest
 
 from dmps_jax.train import results as R
 from dmps_jax.train import runner
+from dmps_jax.train.loop import ChunkMetrics
 from experiments import run as cli
 
 
@@ -30,7 +31,7 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
     mask = np.zeros((S, E), bool)
     mask[:, 0] = True
     mask[0, 1] = True
-    return {
+    return ChunkMetrics(**{
         "episode_return": rng.normal(size=(S, E)).astype(np.float32),
         "episode_length": np.full((S, E), 50, np.int32),
         "episode_triggers": np.arange(S * E, dtype=np.int32).reshape(S, E),
@@ -39,8 +40,12 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
         "train_triggers": np.array([3, 4][:S], np.int32),
         "train_unsafe": np.array([0, 1][:S], np.int32),
         "train_fallback_uncertified": np.array([0, 0][:S], np.int32),
-        "critic_loss": np.array([0.5, 0.25][:S], np.float32),
-        "actor_loss": np.array([-1.0, np.nan][:S], np.float32),
+        "episode_count": mask.sum(1).astype(np.int32),
+        "train_reasons": np.array([[5, 2, 1, 0, 0], [4, 3, 0, 1, 0]][:S], np.int32),
+        "plan_first_certified": np.array([1.0, np.nan][:S], np.float32),
+        "plan_score": np.array([2.5, np.nan][:S], np.float32),
+        "learner": {"critic_loss": np.array([0.5, 0.25][:S], np.float32),
+                    "actor_loss": np.array([-1.0, np.nan][:S], np.float32)},
         "eval_ran": np.array(eval_ran),
         "eval_return_mean": np.array([1.0, 2.0][:S], np.float32) + step / 1000 + seed_offset,
         "eval_return_std": np.array([0.1, 0.2][:S], np.float32),
@@ -48,7 +53,7 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
         "eval_triggers": np.array([0.5, 1.5][:S], np.float32),
         "eval_unsafe": np.array([0.0, 0.0][:S], np.float32),
         "step": np.array(step, np.int32),
-    }
+    })
 
 
 def test_rows_from_chunk_metrics():
@@ -64,8 +69,13 @@ def test_rows_from_chunk_metrics():
     assert set(ep[0]) == {"step", "seed", "return", "length", "triggers", "unsafe"}
     tr = R.train_rows(m, [0, 1])
     assert [r["episodes"] for r in tr] == [2, 1] and tr[1]["unsafe"] == 1
+    assert tr[0]["reasons"] == {"certified": 5, "unsafe_next": 2, "unsafe_backup": 1,
+                                "horizon_exhausted": 0, "invalid_action": 0}
+    assert tr[0]["plan_first_certified"] == 1.0 and tr[0]["plan_score"] == 2.5
+    assert tr[0]["episode_cost"] == 0.0 and tr[0]["learner"]["critic_loss"] == 0.5
     # NaN becomes null in JSON
-    assert json.loads(json.dumps(R.to_jsonable(tr[1])))["actor_loss"] is None
+    row = json.loads(json.dumps(R.to_jsonable(tr[1])))
+    assert row["learner"]["actor_loss"] is None and row["plan_score"] is None
 
 
 def test_jsonl_writer_torn_line_and_truncate(tmp_path):
