@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from dmps_jax.envs.base import SafeEnv
+from dmps_jax.envs.registry import STATIC_BENCHMARKS, env_class
 from dmps_jax.envs.static import (
-    STATIC_ENVS, MountainCar, Obstacle, Obstacle2, Road, Road2d, StaticParams, StaticState,
+    MountainCar, Obstacle, Obstacle2, Road, Road2d, StaticParams, StaticState,
 )
 
 NAMES = ["obstacle", "obstacle2", "mount-car", "road", "road2d"]
@@ -48,7 +49,7 @@ class Jitted:
     B = 8
 
     def __init__(self, name):
-        self.env = env = STATIC_ENVS[name]()
+        self.env = env = env_class(name)()
         self.P = env.default_params()
 
         def one(key, state, action, params):
@@ -173,11 +174,11 @@ def test_class_attributes_and_params():
         "road": (Road, "Road", 1, 2),
         "road2d": (Road2d, "Road2d", 2, 4),
     }
-    assert set(STATIC_ENVS) == set(expect)
+    assert set(STATIC_BENCHMARKS) == set(expect)
     for name, (cls, ref, adim, odim) in expect.items():
         env = cls()
         assert isinstance(env, SafeEnv)
-        assert STATIC_ENVS[name] is cls
+        assert env_class(name) is cls
         assert env.name == name and env.reference_class == ref
         assert env.action_dim == adim and env.obs_dim == odim
         assert isinstance(env.backup_horizon, int) and env.backup_horizon >= 1

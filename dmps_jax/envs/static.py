@@ -53,7 +53,7 @@ from dmps_jax.envs.continuous import segment_clear_of_box
 
 __all__ = [
     "StaticState", "StaticParams", "StaticEnv",
-    "Obstacle", "Obstacle2", "MountainCar", "Road", "Road2d", "STATIC_ENVS",
+    "Obstacle", "Obstacle2", "MountainCar", "Road", "Road2d",
 ]
 
 
@@ -670,7 +670,3 @@ class MountainCar(StaticEnv):
         ax.set_title(f"{self.name}  v = {x[1]:+.4f}  (step {int(np.asarray(state.steps))})")
         ax.legend(loc="upper center", fontsize="small")
         return ax
-
-
-#: the five static benchmarks, by canonical id
-STATIC_ENVS = {cls.name: cls for cls in (Obstacle, Obstacle2, MountainCar, Road, Road2d)}

@@ -14,9 +14,10 @@ Profiles
 - ``quick``: a one-to-two-minute CPU run for smoke tests and tutorials: MLPs 64-64, 30,000 steps,
   warm-up 5,000, buffer 1e5, chunks of 2,500 steps, evaluation every 5,000 steps (the first at
   the end of warm-up: the untrained actor through the shield, a baseline), the same penalties
-  and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5).
-  DMPS on single-gate-point, seed 0: evaluation return -60 at 5k -> about -1.5 to +2.5 from 10k
-  on (some episodes reach the goal, +11.5), zero unsafe steps, ~40 s of CPU time.
+  and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5)
+  (what it reaches: ``tests/test_train_loop.py::test_dmps_quick_single_gate_point_improves``).
+- on-policy learners (ppo, ppo-lag, cpo) take the profile's benchmark but their own schedule
+  (`_on_policy_schedule`): rollouts of 125 steps of 64 (paper) / 16 (quick) envs per seed.
 
 ``chunk_steps`` (how many env steps one ``run_chunk`` call advances) must be a multiple of
 ``update_every`` and divide ``eval_every`` and ``total_steps``; checkpoints can only be taken at
@@ -399,7 +400,8 @@ def method_name(learner: str, shield: str) -> str:
 
 
 def default_seed_mode() -> str:
-    """``"map"`` on CPU (lax.map over seeds measured faster for 256-256 nets), else ``"vmap"``."""
+    """``"map"`` on CPU (lax.map over seeds is the faster there for 256-256 nets,
+    ``benchmarks/bench_train.py``), else ``"vmap"``."""
     import jax
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
