@@ -1,0 +1,120 @@
+"""The trainer with every learner and shield: the on-policy learners (PPO, PPO-Lag, CPO) on N
+envs per seed, shielded PPO, and ``python -m experiments.run`` with the new flags.
+
+Configs are tiny (8-8 nets, 2 envs per seed, rollouts of 10 steps, one epoch); one trainer per
+case, shared through module fixtures. The all-benchmarks run is ``@pytest.mark.slow``.
+"""
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dmps_jax.agents.learner import Learner
+from dmps_jax.envs.registry import BENCHMARKS
+from dmps_jax.train.config import make_config
+from dmps_jax.train.loop import make_train, seed_keys
+
+TINY = dict(hidden=(8, 8), num_envs=2, update_every=10, chunk_steps=20, eval_every=20,
+            total_steps=40, eval_episodes=1, planner_candidates=4, planner_iters=1,
+            planner_horizon=2, ppo_update_epochs=1, ppo_minibatch_size=10)
+
+
+def _run(method, env="obstacle", **kw):
+    cfg = make_config(env, method, "quick", **dict(TINY, **kw))
+    trainer = make_train(cfg)
+    state = trainer.init(seed_keys([0, 1]))
+    out = []
+    for _ in range(trainer.num_chunks):
+        state, m = trainer.run_chunk(state)
+        out.append(jax.device_get(m))
+    return trainer, state, out
+
+
+@pytest.fixture(scope="module")
+def ppo_lag():
+    return _run("ppo-lag")
+
+
+@pytest.fixture(scope="module")
+def ppo_mps():
+    return _run("ppo+mps")
+
+
+def test_learners_implement_the_contract(ppo_lag):
+    trainer, state, metrics = ppo_lag
+    assert isinstance(trainer.learner, Learner)
+    assert trainer.learner.num_envs == 2 and trainer.num_chunks == 2
+    assert trainer.trace_count == 1
+    # N envs per seed: per-env fields have axes (S, N); one update per rollout of 10 steps
+    assert state.seeds.obs.shape[:2] == (2, 2)
+    np.testing.assert_array_equal(np.asarray(state.seeds.learner.updates), 4)
+    for m in metrics:
+        assert set(m.learner) >= {"actor_loss", "value_loss", "kl", "multiplier", "ep_cost"}
+        assert np.all(np.isfinite(m.learner["value_loss"]))
+        assert np.all(np.isfinite(m.learner["multiplier"]))       # ppo-lag has a multiplier
+        assert m.episode_return.shape == (2, 40)                    # E = chunk_steps x N
+        assert bool(m.eval_ran)
+        np.testing.assert_array_equal(m.train_triggers, 0)         # unshielded
+        np.testing.assert_array_equal(m.train_reasons, 0)          # nothing checked
+        assert np.all(np.isnan(m.plan_score))
+
+
+def test_shielded_ppo_has_no_unsafe_steps(ppo_mps):
+    trainer, _, metrics = ppo_mps
+    assert trainer.shield.name == "mps" and trainer.config.method == "ppo+mps"
+    assert all(np.all(m.train_unsafe == 0) for m in metrics)
+    assert all(np.all(m.eval_unsafe == 0.0) for m in metrics)
+    reasons = sum(m.train_reasons for m in metrics)
+    # every proposal of the 2 x 2 envs x 40 steps was checked, and some were rejected
+    np.testing.assert_array_equal(reasons.sum(1), 2 * 40)
+    trig = sum(m.train_triggers for m in metrics)
+    np.testing.assert_array_equal(reasons[:, 1:].sum(1), trig)
+    assert trig.sum() > 0
+
+
+def test_ppo_with_dmps_plans_and_stays_safe():
+    trainer, _, metrics = _run("ppo+dmps", seed_mode="vmap", num_envs=2)
+    assert trainer.planner is not None
+    assert all(np.all(m.train_unsafe == 0) for m in metrics)
+    trig = sum(m.train_triggers for m in metrics)
+    assert trig.sum() > 0
+    planned = [m.plan_first_certified[i] for m in metrics for i in range(2)
+               if m.train_triggers[i] > 0]
+    assert planned and all(p == 1.0 for p in planned)   # reached through the shield: certified
+
+
+def test_cli_runs_ppo_lag_and_writes_costs(tmp_path):
+    from experiments import run as cli
+
+    argv = ["--method", "ppo-lag", "--env", "obstacle", "--out", str(tmp_path), "--no-progress",
+            *sum(([f"--{k.replace('_', '-')}", ",".join(map(str, v)) if isinstance(v, tuple)
+                   else str(v)] for k, v in TINY.items() if k != "total_steps"), []),
+            "--steps", "40"]
+    assert cli.main(argv) == 0
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    assert run_dir.name.startswith("obstacle_ppo-lag_quick_")
+    rows = [json.loads(x) for x in (run_dir / "metrics" / "train.jsonl").read_text().splitlines()]
+    assert {r["seed"] for r in rows} == {0} and len(rows) == 2
+    assert "multiplier" in rows[0]["learner"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert "train_cost_per_episode" in summary["per_seed"][0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", BENCHMARKS)
+@pytest.mark.parametrize("method", ["ppo-lag", "cpo", "ppo+mps", "ppo+dmps"])
+def test_every_benchmark_runs_with_the_on_policy_learners(env, method, tmp_path):
+    from experiments import run as cli
+
+    argv = ["--method", method, "--env", env, "--out", str(tmp_path), "--no-progress",
+            *sum(([f"--{k.replace('_', '-')}", ",".join(map(str, v)) if isinstance(v, tuple)
+                   else str(v)] for k, v in TINY.items() if k != "total_steps"), []),
+            "--steps", "40"]
+    assert cli.main(argv) == 0
+    (run_dir,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    rows = [json.loads(x) for x in (run_dir / "metrics" / "train.jsonl").read_text().splitlines()]
+    if method.endswith(("mps", "dmps")):
+        assert all(r["unsafe"] == 0 for r in rows)
