@@ -41,6 +41,7 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
         "train_unsafe": np.array([0, 1][:S], np.int32),
         "train_fallback_uncertified": np.array([0, 0][:S], np.int32),
         "episode_count": mask.sum(1).astype(np.int32),
+        "train_no_slot": np.array([0, 2][:S], np.int32),
         "train_reasons": np.array([[5, 2, 1, 0, 0], [4, 3, 0, 1, 0]][:S], np.int32),
         "plan_first_certified": np.array([1.0, np.nan][:S], np.float32),
         "plan_score": np.array([2.5, np.nan][:S], np.float32),

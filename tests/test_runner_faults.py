@@ -281,7 +281,7 @@ def test_torn_and_deleted_metrics_rows(full, tmp_path, capsys):
 def test_jsonl_writer_never_leaves_half_a_row(tmp_path):
     p = tmp_path / "metrics" / "train.jsonl"
     row = {"step": 250, "seed": 0, "triggers": 0, "unsafe": 0, "fallback_uncertified": 0,
-           "episodes": 0, "episode_cost": None, "reasons": {"certified": 3},
+           "no_slot": 0, "episodes": 0, "episode_cost": None, "reasons": {"certified": 3},
            "plan_first_certified": None, "plan_score": None,
            "learner": {"critic_loss": 0.5, "actor_loss": None}}
     with R.JsonlWriter(p) as w:

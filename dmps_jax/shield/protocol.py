@@ -12,6 +12,16 @@
   scoring look-aheads with ``critic_fn`` and rolling out ``actor_fn``; ``axis_name`` names the
   enclosing vmap axes its planner gate psums over.
 
+``shield.batch(env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None)`` is
+the same for a leading batch axis of envs (``axis_name``: enclosing vmap axes). By default it is
+the per-env call vmapped over a named axis (for DMPS: the planner runs for the whole batch as soon
+as one env triggers, the psum gate of `dmps_jax.shield.dmps`). ``DMPSShield(planner, slots=K)``
+plans instead only for the triggered envs, in ``K`` planner slots: the first ``K`` triggered
+envs (in env order, ``lax.top_k``: fixed shapes) get a slot; a triggered env without one
+executes its certified backup action, as MPS does, and reports ``ShieldInfo.no_slot``. Both are
+as safe as MPS: every executed action is a certified proposal, a plan's certified first action,
+or the backup.
+
 Every shield returns the full `ShieldInfo`; ``ShieldInfo.plan`` is a `PlanInfo` for DMPS and
 None otherwise (``plans`` tells which, statically). ``actor_fn(obs) -> action`` and
 ``critic_fn(obs, action) -> scalar`` are ``jax.tree_util.Partial`` pytrees (`Learner.actor_fn`,
@@ -24,13 +34,34 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
+import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import sanitize_action
-from dmps_jax.shield.dmps import dmps_shield
+from dmps_jax.shield.dmps import _placeholder_info, dmps_shield
 from dmps_jax.shield.mps import mps_shield
-from dmps_jax.shield.recoverable import INVALID_ACTION, REASONS
+from dmps_jax.shield.recoverable import (
+    INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_action,
+    validate_concrete_params,
+)
 from dmps_jax.shield.types import ShieldInfo
+
+BATCH_AXIS = "shield_batch"
+
+
+def _names(axis_name, inner):
+    outer = () if axis_name is None else (
+        (axis_name,) if isinstance(axis_name, str) else tuple(axis_name))
+    return outer + (inner,) if outer else inner
+
+
+class _Batched:
+    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None):
+        """The per-env call over a leading batch axis (see the module docstring)."""
+        names = _names(axis_name, BATCH_AXIS)
+        return jax.vmap(
+            lambda s, p, k: self(env, params, s, p, actor_fn, critic_fn, k, names),
+            axis_name=BATCH_AXIS)(states, proposed, keys)
 
 #: ``ShieldInfo.reason`` of a proposal no shield checked (the ``none`` shield)
 UNCHECKED = -1
@@ -39,7 +70,7 @@ NUM_REASONS = len(REASONS)
 
 
 @dataclasses.dataclass(frozen=True)
-class NoShield:
+class NoShield(_Batched):
     name: ClassVar[str] = "none"
     plans: ClassVar[bool] = False
 
@@ -53,7 +84,7 @@ class NoShield:
 
 
 @dataclasses.dataclass(frozen=True)
-class MPSShield:
+class MPSShield(_Batched):
     name: ClassVar[str] = "mps"
     plans: ClassVar[bool] = False
 
@@ -63,10 +94,15 @@ class MPSShield:
 
 
 @dataclasses.dataclass(frozen=True)
-class DMPSShield:
+class DMPSShield(_Batched):
     planner: Any
+    slots: int | None = None
     name: ClassVar[str] = "dmps"
     plans: ClassVar[bool] = True
+
+    def __post_init__(self):
+        if self.slots is not None and int(self.slots) < 1:
+            raise ValueError(f"DMPSShield: slots must be None or >= 1, got {self.slots}")
 
     def __call__(self, env, params, state, proposed, actor_fn, critic_fn, key, axis_name=None):
         if critic_fn is None or actor_fn is None:
@@ -76,17 +112,75 @@ class DMPSShield:
                            planner=self.planner, axis_name=axis_name)
 
 
+    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None):
+        if self.slots is None:
+            return super().batch(env, params, states, proposed, actor_fn, critic_fn, keys,
+                                 axis_name)
+        return self._slots(env, params, states, proposed, actor_fn, critic_fn, keys, axis_name)
+
+    def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name):
+        validate_concrete_params(env, params)
+        planner = self.planner
+        horizon = getattr(planner, "check_horizon", None)
+
+        def check(s, p):
+            action, valid = validate_action(env, p)
+            rec = check_recoverable(env, params, s, action, horizon)
+            fallback = check_fallback(env, params, s, horizon).certified
+            return action, valid, rec, fallback, env.backup_action(s, params)
+
+        action, valid, rec, fallback_ok, backup = jax.vmap(check)(states, proposed)
+        accept = valid & rec.certified
+        triggered = ~accept
+        n = triggered.shape[0]
+        k = min(int(self.slots), n)
+        # the first k triggered envs, in env order (fixed shapes)
+        _, idx = jax.lax.top_k(jnp.where(triggered, n - jnp.arange(n), 0), k)
+        used = triggered[idx]
+        sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
+
+        def plan_all(_):
+            a, info = jax.vmap(lambda s, key: planner.plan(env, params, s, critic_fn, actor_fn,
+                                                           key))(sub_states, keys[idx])
+            return jnp.asarray(a, jnp.float32), info
+
+        shapes = jax.eval_shape(plan_all, None)
+
+        def skip(_):
+            return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        pred = jnp.any(used)
+        if axis_name is not None:
+            pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
+        plan_action, plan_info = jax.lax.cond(pred, plan_all, skip, None)
+        executed = jnp.where(accept[:, None], action, backup)
+        executed = executed.at[idx].set(jnp.where(used[:, None], plan_action, executed[idx]))
+        has_slot = jnp.zeros((n,), bool).at[idx].set(used)
+        one_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                                           shapes[1])
+        info = jax.vmap(lambda a: _placeholder_info(one_shape, a))(action)
+        info = jax.tree_util.tree_map(
+            lambda full, got: full.at[idx].set(
+                jnp.where(used.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
+            info, plan_info)
+        return executed, ShieldInfo(
+            triggered=triggered,
+            reason=jnp.where(valid, rec.reason, INVALID_ACTION).astype(jnp.int32),
+            backup_steps=rec.backup_steps, fallback_certified=fallback_ok, plan=info,
+            no_slot=triggered & ~has_slot)
+
+
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}
 
 
-def make_shield(name: str, planner=None):
-    """The shield called ``name``; ``planner`` is required for (and only used by) ``dmps``
-    (default: a `ShootingPlanner` with its defaults)."""
+def make_shield(name: str, planner=None, slots: int | None = None):
+    """The shield called ``name``; ``planner`` and ``slots`` are only used by ``dmps``
+    (default planner: a `ShootingPlanner` with its defaults; ``slots`` None: no slots)."""
     if name not in SHIELDS:
         raise ValueError(f"shield must be one of {', '.join(SHIELDS)}, got {name!r}")
     if name == "dmps":
         if planner is None:
             from dmps_jax.shield.planners.shooting import ShootingPlanner
             planner = ShootingPlanner()
-        return DMPSShield(planner)
+        return DMPSShield(planner, slots)
     return SHIELDS[name]()

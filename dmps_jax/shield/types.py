@@ -19,6 +19,9 @@ class ShieldInfo:
     own fallback carries no guarantee here (a start state that is not certified, or parameters
     outside the tested range), and the trainer and wrappers count it.
     ``plan``: the planner's diagnostics (a `PlanInfo`) for DMPS; ``None`` for MPS.
+    ``no_slot``: DMPS with planner slots only (`dmps_jax.shield.protocol.DMPSShield`): the
+    proposal was rejected but no planner slot was free, so the certified backup action ran
+    (as MPS would); ``None`` otherwise.
     """
 
     triggered: jax.Array
@@ -26,3 +29,4 @@ class ShieldInfo:
     backup_steps: jax.Array
     fallback_certified: jax.Array
     plan: object = None
+    no_slot: object = None

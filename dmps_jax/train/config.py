@@ -87,6 +87,8 @@ _HELP = {
     "planner_horizon": "planner horizon (shooting: plan length H; mcts: path_len)",
     "planner_candidates": "shooting: candidates per iteration; mcts: branch factor",
     "planner_iters": "shooting: CEM iterations; mcts: search iterations",
+    "planner_slots": "dmps with num_envs > 1: plan only for the first K triggered envs of a "
+                     "step, the others execute the backup (0: plan for all when any triggers)",
     "num_envs": "envs per seed (on-policy learners; td3 runs 1); one step = num_envs env steps",
     "ppo_actor_lr": "on-policy: actor learning rate (None: the learner's default)",
     "ppo_critic_lr": "on-policy: critic learning rate (None: the learner's default)",
@@ -143,6 +145,7 @@ class TrainConfig:
     chunk_steps: int = 2_500
     seed_mode: str = "map"
     num_envs: int = 1
+    planner_slots: int = 0
     ppo_actor_lr: float | None = None
     ppo_critic_lr: float | None = None
     ppo_lam: float | None = None
@@ -210,7 +213,7 @@ class TrainConfig:
 
 
 # ------------------------------------------------------------------------------ validation
-_INT_FIELDS = ("num_envs", "total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
+_INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
                "buffer_size", "eval_every", "eval_episodes", "planner_horizon",
                "planner_candidates", "planner_iters", "chunk_steps")
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
@@ -282,6 +285,10 @@ def _validate(c: TrainConfig) -> None:
         positive(name)
     positive("warmup_steps", 0)
     positive("num_envs")
+    positive("planner_slots", 0)
+    if c.planner_slots and (c.shield != "dmps" or c.num_envs < 2):
+        raise ValueError(f"planner_slots: needs shield dmps and num_envs > 1, got shield "
+                         f"{c.shield!r} and num_envs {c.num_envs}")
     if c.learner in ON_POLICY:
         if c.warmup_steps != 0:
             raise ValueError(f"warmup_steps: must be 0 for {c.learner} (on-policy), "

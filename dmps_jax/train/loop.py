@@ -101,7 +101,9 @@ class ChunkMetrics:
     Training steps: ``train_triggers``, ``train_unsafe``, ``train_fallback_uncertified`` (steps
     whose shield fallback was not certified) (S,); ``train_reasons`` (S, 5): how many proposals
     got each reason code of `dmps_jax.shield.recoverable` (the ``none`` shield checks nothing and
-    counts only invalid proposals); ``plan_first_certified`` (S,): the fraction of planner calls
+    counts only invalid proposals); ``train_no_slot`` (S,): triggers that found no free planner
+    slot and executed the certified backup (DMPS with ``planner_slots``; else 0);
+    ``plan_first_certified`` (S,): the fraction of planner calls
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
     ``learner``: ``{name: (S,)}`` for the learner's ``metric_names``, means over the chunk's
@@ -120,6 +122,7 @@ class ChunkMetrics:
     train_unsafe: jax.Array
     train_fallback_uncertified: jax.Array
     train_reasons: jax.Array
+    train_no_slot: jax.Array
     plan_first_certified: jax.Array
     plan_score: jax.Array
     learner: dict
@@ -142,6 +145,8 @@ class _ChunkAcc:
     reasons: jax.Array       # (NUM_REASONS,)
     plan_certified: jax.Array
     plan_score: jax.Array
+    planned: jax.Array       # () planner results used (triggers with a planner slot)
+    no_slot: jax.Array       # () triggers that found no planner slot (backup executed)
     losses: dict             # name -> Mean
 
 
@@ -229,6 +234,21 @@ class Trainer:
         return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
             truncated, info
 
+    def _envs(self, seed: SeedState, keys, t, axis):
+        """`_one_env` for the N envs of a seed: act and step vmapped, the shield on the batch
+        (`Shield.batch`, which may plan in slots); ``keys``: (N, num_act_keys + 2, 2)."""
+        env, params, learner = self.env, self.env_params, self.learner
+        n = learner.num_act_keys
+        lstate = seed.learner
+        proposed, explore, extras = jax.vmap(
+            lambda e, o, k: learner.act(lstate, e, o, k[:n], t))(seed.explore, seed.obs, keys)
+        action, sinfo = self.shield.batch(env, params, seed.env_state, proposed,
+                                          learner.actor_fn(lstate), learner.critic_fn(lstate),
+                                          keys[:, n], axis)
+        stepped = jax.vmap(lambda k, s, a: env.step(k, s, a, params))(keys[:, n + 1],
+                                                                     seed.env_state, action)
+        return (proposed, explore, extras, action, sinfo) + tuple(stepped)
+
     def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
         n = self.learner.num_act_keys
         keys = jax.random.split(seed.key, 3 + n)
@@ -237,12 +257,8 @@ class Trainer:
             out = self._one_env(seed.learner, seed.explore, seed.obs, seed.env_state, keys[1:],
                                 t, axis)
         else:
-            env_axis = ENV_AXIS if axis is None else (axis, ENV_AXIS)
-            env_keys = jax.vmap(lambda k: jax.random.split(k, 2 + n))(
-                jax.random.split(keys[1], self.num_envs))
-            out = jax.vmap(
-                lambda e, o, s, k: self._one_env(seed.learner, e, o, s, k, t, env_axis),
-                axis_name=ENV_AXIS)(seed.explore, seed.obs, seed.env_state, env_keys)
+            out = self._envs(seed, jax.vmap(lambda k: jax.random.split(k, 2 + n))(
+                jax.random.split(keys[1], self.num_envs)), t, axis)
         (proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, truncated,
          info) = out
         unsafe = info["unsafe"]
@@ -275,16 +291,20 @@ class Trainer:
         reasons = jnp.sum(jax.nn.one_hot(jnp.atleast_1d(sinfo.reason), NUM_REASONS,
                                          dtype=jnp.int32), axis=0)
         plan_certified, plan_score = acc.plan_certified, acc.plan_score
+        no_slot = (jnp.zeros_like(sinfo.triggered) if sinfo.no_slot is None else sinfo.no_slot)
+        planned = sinfo.triggered & ~no_slot
         if sinfo.plan is not None:
             plan_certified = plan_certified + jnp.sum(
-                sinfo.triggered & sinfo.plan.first_certified).astype(jnp.int32)
-            plan_score = plan_score + jnp.sum(jnp.where(sinfo.triggered, sinfo.plan.score, 0.0))
+                planned & sinfo.plan.first_certified).astype(jnp.int32)
+            plan_score = plan_score + jnp.sum(jnp.where(planned, sinfo.plan.score, 0.0))
         acc = acc.replace(
             log=log, count=acc.count + jnp.sum(done1.astype(jnp.int32)),
             triggers=acc.triggers + jnp.sum(trig_i), unsafe=acc.unsafe + jnp.sum(unsafe_i),
             fallback_uncertified=acc.fallback_uncertified
             + jnp.sum((~sinfo.fallback_certified).astype(jnp.int32)),
-            reasons=acc.reasons + reasons, plan_certified=plan_certified, plan_score=plan_score)
+            reasons=acc.reasons + reasons, plan_certified=plan_certified, plan_score=plan_score,
+            planned=acc.planned + jnp.sum(planned.astype(jnp.int32)),
+            no_slot=acc.no_slot + jnp.sum(no_slot.astype(jnp.int32)))
         zero = jax.tree_util.tree_map(jnp.zeros_like, ended)
         running = jax.tree_util.tree_map(lambda z, e: jnp.where(done, z, e), zero, ended)
         return running, acc
@@ -300,7 +320,7 @@ class Trainer:
                          triggers=jnp.zeros((E,), i32), unsafe=jnp.zeros((E,), i32)),
             count=i32(0), triggers=i32(0), unsafe=i32(0), fallback_uncertified=i32(0),
             reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
-            plan_score=jnp.float32(0.0),
+            plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0),
             losses={k: Mean.zero() for k in learner.metric_names})
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
@@ -345,14 +365,15 @@ class Trainer:
             return seed, {k: nan for k in _EVAL_FIELDS}
 
         seed, ev = jax.lax.cond(self._eval_due(t_end), run_eval, no_eval, seed)
-        planned = jnp.maximum(acc.triggers, 1).astype(jnp.float32)
-        plan_ok = self.shield.plans & (acc.triggers > 0)
+        planned = jnp.maximum(acc.planned, 1).astype(jnp.float32)
+        plan_ok = self.shield.plans & (acc.planned > 0)
         metrics = dict(
             episode_return=acc.log.ret, episode_length=acc.log.length,
             episode_triggers=acc.log.triggers, episode_unsafe=acc.log.unsafe,
             episode_mask=jnp.arange(E) < acc.count, episode_count=acc.count,
             train_triggers=acc.triggers, train_unsafe=acc.unsafe,
             train_fallback_uncertified=acc.fallback_uncertified, train_reasons=acc.reasons,
+            train_no_slot=acc.no_slot,
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},

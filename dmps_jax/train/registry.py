@@ -94,4 +94,5 @@ def make_planner(config):
 
 def make_shield(config):
     """The training and evaluation shield of ``config`` (with its planner for dmps)."""
-    return protocol.make_shield(config.shield, make_planner(config))
+    return protocol.make_shield(config.shield, make_planner(config),
+                                config.planner_slots or None)

@@ -18,10 +18,10 @@ the row, so rows can be cut back to a checkpoint on resume):
 - eval: ``step, seed, return_mean, return_std, length, triggers_per_episode,
   unsafe_per_episode`` (means over the evaluation episodes)
 - episodes: ``step, seed, return, length, triggers, unsafe``
-- train: ``step, seed, triggers, unsafe, fallback_uncertified, episodes, episode_cost,
+- train: ``step, seed, triggers, unsafe, fallback_uncertified, no_slot, episodes, episode_cost,
   reasons, plan_first_certified, plan_score, learner`` (counts in the chunk;
   ``fallback_uncertified``: steps whose shield fallback was not certified, 0 whenever the
-  guarantee holds; ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
+  guarantee holds; ``no_slot``: triggers that found no free planner slot and ran the backup; ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
   `dmps_jax.train.loop.ChunkMetrics`; ``learner``: ``{metric: value}``, the learner's own
@@ -114,7 +114,8 @@ ROW_FIELDS = {
     EPISODES_FILE: {"step": int, "seed": int, "return": float, "length": int, "triggers": int,
                     "unsafe": int},
     TRAIN_FILE: {"step": int, "seed": int, "triggers": int, "unsafe": int,
-                 "fallback_uncertified": int, "episodes": int, "episode_cost": float,
+                 "fallback_uncertified": int, "no_slot": int, "episodes": int,
+                 "episode_cost": float,
                  "reasons": dict, "plan_first_certified": float, "plan_score": float,
                  "learner": dict},
 }
@@ -410,6 +411,7 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
             "triggers": int(np.asarray(metrics.train_triggers[i])),
             "unsafe": int(np.asarray(metrics.train_unsafe[i])),
             "fallback_uncertified": int(np.asarray(metrics.train_fallback_uncertified[i])),
+            "no_slot": int(np.asarray(metrics.train_no_slot[i])),
             "episodes": int(mask[i].sum()),
             "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
             "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},

@@ -1,0 +1,114 @@
+"""DMPS with planner slots (`dmps_jax.shield.protocol.DMPSShield(planner, slots=K)`): a batch of
+envs stepping together, where only the first K triggered envs plan and the other triggered envs
+execute their certified backup. Property: zero unsafe states and only certified states entered,
+whatever the proposals (random, huge, NaN / inf, steering into the nearest hazard); and the slot
+accounting: a triggered env either planned or is reported ``no_slot``, at most K plan per step.
+"""
+from __future__ import annotations
+
+import functools
+
+import hypothesis.extra.numpy as hnp
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+
+from dmps_jax.envs.registry import BENCHMARKS, make
+from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.protocol import DMPSShield
+from dmps_jax.shield.recoverable import certify_state
+from tests.shield_harness import steer_into_hazard
+
+N, K, STEPS = 4, 1, 6
+FAST = ("single-gate-point", "obstacle")
+
+
+def _critic(obs, action):
+    return -jnp.sum(jnp.square(obs))
+
+
+def _actor(zero, obs):
+    return zero
+
+
+@functools.lru_cache(maxsize=None)
+def slot_rollout(name):
+    env, params = make(name)
+    shield = DMPSShield(ShootingPlanner(horizon=2, num_candidates=4, num_iters=1), slots=K)
+    critic = jax.tree_util.Partial(_critic)
+    actor = jax.tree_util.Partial(_actor, jnp.zeros((env.action_dim,), jnp.float32))
+
+    @jax.jit
+    def rollout(key, proposals, steer):
+        k_reset, key = jax.random.split(key)
+        _, states = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(k_reset, N))
+
+        def step(carry, given):
+            states, key = carry
+            key, k_shield, k_env = jax.random.split(key, 3)
+            hazard = jax.vmap(lambda s: steer_into_hazard(env, params, s))(states)
+            proposal = jnp.where(steer[:, None], hazard, given)
+            action, info = shield.batch(env, params, states, proposal, actor, critic,
+                                        jax.random.split(k_shield, N))
+            _, nxt, _, _, _, env_info = jax.vmap(
+                lambda k, s, a: env.step(k, s, a, params))(jax.random.split(k_env, N), states,
+                                                           action)
+            entered = env_info["final_state"]
+            out = {"unsafe": env_info["unsafe"],
+                   "certified": jax.vmap(lambda s: certify_state(env, params, s).certified)(
+                       entered),
+                   "triggered": info.triggered, "no_slot": info.no_slot,
+                   "plan_ok": jnp.where(info.triggered & ~info.no_slot,
+                                        info.plan.first_certified, True),
+                   "action": action}
+            return (nxt, key), out
+
+        _, outs = jax.lax.scan(step, (states, key), jnp.swapaxes(proposals, 0, 1))
+        return outs
+
+    return env, rollout
+
+
+values = st.one_of(st.floats(-1.0, 1.0, width=32), st.floats(-1e6, 1e6, width=32),
+                   st.sampled_from([np.nan, np.inf, -np.inf, 1.0, -1.0, 0.0]))
+
+
+def _check_safe(name):
+    env, rollout = slot_rollout(name)
+
+    @settings(deadline=None, max_examples=8)
+    @given(proposals=hnp.arrays(np.float32, (N, STEPS, env.action_dim), elements=values),
+           steer=hnp.arrays(bool, (N,)), seed=st.integers(0, 2**31 - 1))
+    def check(proposals, steer, seed):
+        out = jax.device_get(rollout(jax.random.PRNGKey(seed), jnp.asarray(proposals),
+                                     jnp.asarray(steer)))
+        assert not out["unsafe"].any(), "DMPS with planner slots entered an unsafe state"
+        assert out["certified"].all(), "DMPS with planner slots entered an uncertified state"
+        assert out["plan_ok"].all()
+        assert np.isfinite(out["action"]).all() and (np.abs(out["action"]) <= 1.0).all()
+        planned = out["triggered"] & ~out["no_slot"]
+        assert (planned.sum(axis=1) <= K).all()                 # at most K plans per step
+        assert not (out["no_slot"] & ~out["triggered"]).any()
+
+    check()
+    # NaN proposals: every env triggers at every step; K plan, N - K run their backup
+    out = jax.device_get(rollout(jax.random.PRNGKey(0),
+                                 jnp.full((N, STEPS, env.action_dim), jnp.nan),
+                                 jnp.zeros((N,), bool)))
+    assert out["triggered"].all()
+    np.testing.assert_array_equal(out["no_slot"].sum(axis=1), N - K)
+    assert not out["unsafe"].any() and out["certified"].all()
+
+
+@pytest.mark.parametrize("name", FAST)
+def test_slots_never_unsafe(name):
+    _check_safe(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [b for b in BENCHMARKS if b not in FAST])
+def test_slots_never_unsafe_on_every_benchmark(name):
+    _check_safe(name)
