@@ -14,7 +14,9 @@ then the warm-up chunk runs, then ``--steps`` env steps per seed are timed chunk
 warm-up (``block_until_ready`` per chunk). Evaluation is excluded from the rate: the schedule
 evaluates only after the last step, in one extra chunk timed separately ("final chunk with eval").
 
-env-steps/s counts one env step of every seed (S seeds x steps / s); updates (one per env step
+Any method name of the CLI is accepted (``--methods td3,dmps,ppo-lag,ppo+dmps``); on-policy
+learners run the paper profile's 64 envs per seed with no warm-up. env-steps/s counts one env
+step of every env of every seed (S seeds x envs x steps / s); updates (one per env step
 per seed after warm-up) are included. ``--seeds 5`` runs each method with 1 and with 5 seeds and
 reports both, so the cost of batched seeds shows. The bound is measured in the same run: a jitted
 ``lax.scan`` of 250 `dmps_jax.agents.td3.TD3.update` calls (policy delay 2) on batches of 256
@@ -49,10 +51,11 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
     import numpy as np
 
     from dmps_jax.train import results as R
-    from dmps_jax.train.config import make_config
-    from dmps_jax.train.loop import make_train
-    from dmps_jax.train.runner import seed_keys
+    from dmps_jax.train.config import ON_POLICY, make_config, resolve_method
+    from dmps_jax.train.loop import make_train, seed_keys
 
+    if resolve_method(method)[0] in ON_POLICY:
+        warmup = 0                          # on-policy learners have no warm-up
     timed_chunks = max(1, steps // chunk)
     total = warmup + timed_chunks * chunk + chunk       # + one final chunk that evaluates
     overrides = dict(total_steps=total, warmup_steps=warmup, chunk_steps=chunk,
@@ -91,9 +94,9 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
     for _ in range(timed_chunks):
         state, m, dt = chunk_call(state)
         times.append(dt)
-        triggers += int(np.sum(m["train_triggers"]))
-        unsafe += int(np.sum(m["train_unsafe"]))
-        assert not bool(m["eval_ran"]), "an evaluation ran inside the timed window"
+        triggers += int(np.sum(m.train_triggers))
+        unsafe += int(np.sum(m.train_unsafe))
+        assert not bool(m.eval_ran), "an evaluation ran inside the timed window"
     state, m, eval_chunk_s = chunk_call(state)
     times = np.asarray(times)
     return {
@@ -103,10 +106,12 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
         "compile_s": compile_s, "compile_is_aot": aot,
         "warmup_chunk_s": float(np.median(warm_times[1:] if len(warm_times) > 1 else warm_times)),
         "chunk_s_median": float(np.median(times)), "chunk_s_min": float(times.min()),
-        "env_steps_per_s": float(seeds * chunk / np.median(times)),
-        "env_steps_per_s_per_seed": float(chunk / np.median(times)),
+        "env_steps_per_s": float(seeds * config.num_envs * chunk / np.median(times)),
+        "env_steps_per_s_per_seed": float(config.num_envs * chunk / np.median(times)),
+        "num_envs": config.num_envs,
         "final_eval_chunk_s": eval_chunk_s,
-        "train_triggers_per_1k_steps": 1000.0 * triggers / (seeds * timed_chunks * chunk),
+        "train_triggers_per_1k_steps": 1000.0 * triggers / (
+            seeds * config.num_envs * timed_chunks * chunk),
         "train_unsafe": unsafe,
         "peak_rss_mb": R.peak_rss_mb(),
         "hidden": list(config.hidden), "batch_size": config.batch_size,

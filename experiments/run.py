@@ -327,11 +327,7 @@ def resolve(argv: Sequence[str] | None = None):
             if args.method is not None:      # the preset replaces the stored pair
                 d.pop("learner"), d.pop("shield")
             d.update(overrides)
-            config = TrainConfig.from_dict(d)
-            diff = runner._config_diff(runner._config_dict(stored), runner._config_dict(config))
-            if diff:
-                parser.error(f"--resume {run_dir}: the options differ from the stored config:"
-                             "\n  " + "\n  ".join(diff))
+            config, _ = runner.check_resume(run_dir, TrainConfig.from_dict(d), args.seeds)
             seeds = args.seeds
             kwargs = dict(run_dir=run_dir, resume=True)
         else:
@@ -347,12 +343,6 @@ def resolve(argv: Sequence[str] | None = None):
             runner.validate_checkpoint_every(config, ck)
         if args.stop_at_step is not None and args.stop_at_step % config.chunk_steps:
             parser.error(f"--stop-at-step must be a multiple of chunk_steps={config.chunk_steps}")
-        if args.seeds is not None and args.resume is not None:
-            stored_seeds = (runner.R.read_json(Path(args.resume) / runner.RUN_FILE)
-                            .get("seeds") if (Path(args.resume) / runner.RUN_FILE).exists()
-                            else None)
-            if stored_seeds is not None and runner.seed_list(args.seeds) != stored_seeds:
-                parser.error(f"--seeds {args.seeds}: the run has seeds {stored_seeds}")
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     if args.tensorboard:

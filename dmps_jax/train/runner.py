@@ -563,6 +563,30 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
         lock.release()
 
 
+def check_resume(run_dir: str | os.PathLike, config=None, seeds=None):
+    """``(config, seeds)`` to resume ``run_dir`` with: the stored ones where None is given;
+    ``ValueError`` (one message naming the differences) when a given config or seed list differs
+    from the stored one. The CLI calls it before compiling anything, `run` again under the
+    folder's lock."""
+    run_dir = Path(run_dir)
+    stored_cfg = config_from_run(run_dir)
+    stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
+    if config is None:
+        config = stored_cfg
+    else:
+        diff = _config_diff(_config_dict(stored_cfg), _config_dict(config))
+        if diff:
+            raise ValueError(f"cannot resume {run_dir}: the config differs from the stored "
+                             "one:\n  " + "\n  ".join(diff))
+    stored_seeds = stored_run.get("seeds")
+    if seeds is None:
+        seeds = stored_seeds if stored_seeds is not None else 1
+    elif stored_seeds is not None and seed_list(seeds) != list(stored_seeds):
+        raise ValueError(f"cannot resume {run_dir}: seeds {seed_list(seeds)} differ from "
+                         f"the stored seeds {stored_seeds}")
+    return config, seeds
+
+
 def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
                 tensorboard, progress, stop_at_step, command, trainer, signals: _Signals,
                 t_start: float) -> RunResult:
@@ -571,21 +595,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
 
     stored_run: dict = {}
     if resume:
-        stored_cfg = config_from_run(run_dir)
+        config, seeds = check_resume(run_dir, config, seeds)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
-        if config is None:
-            config = stored_cfg
-        else:
-            diff = _config_diff(_config_dict(stored_cfg), _config_dict(config))
-            if diff:
-                raise ValueError(f"cannot resume {run_dir}: the config differs from the stored "
-                                 "one:\n  " + "\n  ".join(diff))
-        stored_seeds = stored_run.get("seeds")
-        if seeds is None:
-            seeds = stored_seeds if stored_seeds is not None else 1
-        elif stored_seeds is not None and seed_list(seeds) != list(stored_seeds):
-            raise ValueError(f"cannot resume {run_dir}: seeds {seed_list(seeds)} differ from "
-                             f"the stored seeds {stored_seeds}")
         if checkpoint_every is None:
             checkpoint_every = stored_run.get("checkpoint_every")
     elif (run_dir / CONFIG_FILE).exists():          # written since the check before the lock
