@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from dmps_jax.agents.lagrange import Lagrange, LagrangeState
 from dmps_jax.agents.networks import (
@@ -110,13 +111,20 @@ class UpdateInfo:
 
 def _adam(max_grad_norm: float):
     """Gradient clipping by global norm, then Adam's scaling; the learning rate is applied by the
-    caller (so that it can decay without re-building the optimiser)."""
+    caller (so that it can decay without re-building the optimiser). It runs on the parameters
+    raveled into one vector (`_adam_init`, `_descend`): the same numbers as leaf by leaf (both
+    steps are element-wise or global), in far fewer XLA ops (compile time)."""
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam())
 
 
+def _adam_init(params, max_grad_norm: float):
+    return _adam(max_grad_norm).init(ravel_pytree(params)[0])
+
+
 def _descend(params, opt_state, grads, lr, max_grad_norm):
-    upd, opt_state = _adam(max_grad_norm).update(grads, opt_state, params)
-    return jax.tree_util.tree_map(lambda p, u: p - lr * u, params, upd), opt_state
+    flat, unravel = ravel_pytree(params)
+    upd, opt_state = _adam(max_grad_norm).update(ravel_pytree(grads)[0], opt_state, flat)
+    return unravel(flat - lr * upd), opt_state
 
 
 def _select(pred, a, b):
@@ -168,7 +176,7 @@ class OnPolicy:
         return True
 
     def _actor_opt_init(self, actor):
-        return _adam(self.max_grad_norm).init(actor)
+        return _adam_init(actor, self.max_grad_norm)
 
     def _lagrange_init(self):
         return None
@@ -187,11 +195,12 @@ class OnPolicy:
         actor = init_gaussian_actor(ka, self.hidden, self.obs_dim, self.action_dim)
         critic = init_value(kv, self.hidden, self.obs_dim)
         cost_critic = init_value(kc, self.hidden, self.obs_dim) if self.use_cost else None
-        opt = _adam(self.max_grad_norm)
         return OnPolicyState(
             actor=actor, critic=critic, cost_critic=cost_critic,
-            actor_opt=self._actor_opt_init(actor), critic_opt=opt.init(critic),
-            cost_critic_opt=opt.init(cost_critic) if self.use_cost else None,
+            actor_opt=self._actor_opt_init(actor),
+            critic_opt=_adam_init(critic, self.max_grad_norm),
+            cost_critic_opt=_adam_init(cost_critic, self.max_grad_norm) if self.use_cost
+            else None,
             obs_stats=init_stats(self.obs_dim), lagrange=self._lagrange_init(),
             ep_cost=jnp.float32(0.0), ep_cost_seen=jnp.array(False), updates=jnp.int32(0))
 
@@ -238,6 +247,10 @@ class OnPolicy:
 
     def _prepare(self, state: OnPolicyState, rollout: Rollout):
         """Values, GAE and normalised advantages, flattened to ``B = T * N`` samples."""
+        n = rollout.reward.shape[0] * rollout.reward.shape[1]
+        if n % self.minibatch_size:
+            raise ValueError(f"{type(self).__name__}: the rollout's T * N = {n} samples must be "
+                             f"a multiple of minibatch_size = {self.minibatch_size}")
         obs, next_obs = self._norm(state, rollout.obs), self._norm(state, rollout.next_obs)
         v, nv = (self.value_apply(state.critic, o) for o in (obs, next_obs))
         adv_r, ret_r = gae(rollout.reward, v, nv, rollout.terminated, rollout.truncated,
@@ -251,10 +264,6 @@ class OnPolicy:
                                self.cost_gamma, self.cost_lam)
             batch["adv_c"] = normalize_advantage(flat(adv_c), center_only=True)
             batch["ret_c"] = flat(ret_c)
-        n = batch["logp"].shape[0]
-        if n % self.minibatch_size:
-            raise ValueError(f"{type(self).__name__}: the rollout's T * N = {n} samples must be "
-                             f"a multiple of minibatch_size = {self.minibatch_size}")
         return batch
 
     def _critic_loss(self, params, obs, target):
@@ -280,8 +289,9 @@ class OnPolicy:
         return state, vloss, closs
 
     def _minibatches(self, key, n: int):
+        """A random partition of ``range(n)`` into minibatches, ``(n // m, m)`` indices."""
         m = self.minibatch_size
-        return jnp.reshape(jax.random.permutation(key, n), (n // m, m))
+        return jnp.reshape(jnp.argsort(jax.random.uniform(key, (n,))), (n // m, m))
 
     def _kl(self, old_actor, new_actor, obs):
         return jnp.mean(gaussian_kl(self.mean_apply(old_actor, obs), old_actor["log_std"],
