@@ -7,7 +7,8 @@
 - CPO's step against the closed-form solution of its trust-region / linear-constraint problem
   in 2-D (each case, and a random sweep), its recovery step when infeasible, its line search,
   and a full CPO update on a probe: KL within the trust region, surrogate cost within its bound.
-- PPO learns a bandit with a known optimum; PPO-Lag trades reward for cost to respect the limit.
+- PPO learns a bandit with a known optimum; PPO-Lag trades reward for cost to respect the limit
+  (both through the trainer's learner contract).
 """
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,8 @@ import pytest
 from dmps_jax.agents import rollout as R
 from dmps_jax.agents.cpo import CPO, conjugate_gradient, cpo_direction, cpo_line_search
 from dmps_jax.agents.lagrange import Lagrange
-from dmps_jax.agents.ppo import PPO, gaussian_kl, gaussian_logp
+from dmps_jax.agents.learner import StepRecord
+from dmps_jax.agents.ppo import PPO, OnPolicyLearner, gaussian_kl, gaussian_logp
 
 
 # ---- GAE and rollout storage -----------------------------------------------------------------
@@ -63,24 +65,25 @@ def test_gae_matches_numpy_loop_with_truncation_bootstrap():
 def test_rollout_counts_episode_costs_across_clear():
     r = R.init_rollout(3, 2, obs_dim=1, action_dim=1)
     z = jnp.zeros((2, 1))
-    steps = [  # (cost, terminated, truncated) per env
-        ([1.0, 0.0], [False, False], [False, False]),
-        ([1.0, 1.0], [False, True], [False, False]),    # env 1 ends with cost 1
-        ([0.0, 0.0], [False, False], [True, False]),    # env 0 ends with cost 2
+    steps = [  # (cost, episode cost so far, terminated, truncated) per env
+        ([1.0, 0.0], [1.0, 0.0], [False, False], [False, False]),
+        ([1.0, 1.0], [2.0, 1.0], [False, True], [False, False]),   # env 1 ends, cost 1
+        ([0.0, 0.0], [2.0, 0.0], [False, False], [True, False]),   # env 0 ends, cost 2
     ]
     add = jax.jit(R.add)
-    for cost, term, trunc in steps:
+    for cost, ep, term, trunc in steps:
         r = add(r, z, z, jnp.zeros(2), jnp.zeros(2), jnp.array(cost), jnp.array(term),
-                jnp.array(trunc), z)
-    assert bool(R.is_full(r))
+                jnp.array(trunc), z, jnp.array(ep))
+    assert bool(R.is_full(r)) and int(r.t) == 3
+    np.testing.assert_allclose(r.cost, [[1, 0], [1, 1], [0, 0]])
     mean, any_done = R.mean_episode_cost(r)
     assert bool(any_done) and float(mean) == pytest.approx(1.5)
     r = R.clear(r)
-    r = add(r, z, z, jnp.zeros(2), jnp.zeros(2), jnp.array([1.0, 1.0]),
-            jnp.array([False, True]), jnp.array([False, False]), z)
-    mean, any_done = R.mean_episode_cost(r)
-    assert bool(any_done) and float(mean) == pytest.approx(1.0)   # env 1's new episode
-    np.testing.assert_allclose(r.ep_cost, [1.0, 0.0])           # env 0 still running
+    assert not bool(R.mean_episode_cost(r)[1])
+    # a masked write changes nothing
+    r2 = add(r, z + 5, z, jnp.zeros(2), jnp.zeros(2), jnp.ones(2), jnp.ones(2, bool),
+             jnp.zeros(2, bool), z, jnp.ones(2), False)
+    assert int(r2.t) == 0 and int(r2.done_count) == 0 and float(r2.obs[0, 0, 0]) == 0.0
     with pytest.raises(ValueError, match="num_envs"):
         R.init_rollout(3, 0, 1, 1)
 
@@ -214,38 +217,69 @@ def test_cpo_line_search_takes_first_acceptable_fraction():
 # ---- probes with the full learners ---------------------------------------------------------
 # Bandit: every step is a one-step episode from obs 0; reward -(clip(a) - target)^2, cost 1 when
 # clip(a) > cost_above. Rollouts of T x N = 8 x 8, small networks; one compile per learner
-# (module fixtures), the env's numbers traced.
+# (module fixtures), the env's numbers traced. The PPO probes run through the trainer's learner
+# contract (act per env, StepRecord, RolloutStorage, update); the CPO ones call CPO.update.
 T_, N_ = 8, 8
 SMALL = dict(obs_dim=1, action_dim=1, hidden=(16,), update_epochs=4, minibatch_size=32,
              actor_lr=3e-3)
 
 
 def bandit_rollout(agent, state, key, target, cost_above):
+    """A full `Rollout` of the bandit for `CPO.update` (arrays filled at once)."""
     obs = jnp.zeros((T_, N_, 1))
     a, logp = agent.act(state, obs, key)
     ac = jnp.clip(a[..., 0], -1.0, 1.0)
-    reward = -jnp.square(ac - target)
     cost = (ac > cost_above).astype(jnp.float32)
     done = jnp.ones((T_, N_), bool)
-    # every step ends its episode: fill the arrays at once, with the episode sums `add` keeps
     return R.init_rollout(T_, N_, 1, 1).replace(
-        obs=obs, action=a, logp=logp, reward=reward, cost=cost, terminated=done,
-        truncated=jnp.zeros((T_, N_), bool), next_obs=obs, t=jnp.int32(T_),
+        obs=obs, action=a, logp=logp, reward=-jnp.square(ac - target), cost=cost,
+        terminated=done, truncated=jnp.zeros((T_, N_), bool), next_obs=obs, t=jnp.int32(T_),
         done_cost=jnp.sum(cost), done_count=jnp.int32(T_ * N_))
 
 
-def make_train(agent, updates):
-    """``train(keys (S, 2), target, cost_above) -> (states, (info, mean reward, episode cost))``
-    per update, vmapped over seeds."""
+def make_train(algo, updates):
+    """``train(keys (S, 2), target, cost_above) -> (states, (metrics, mean reward, mean
+    episode cost))`` per update, vmapped over seeds, through `OnPolicyLearner`."""
+    learner = OnPolicyLearner(algo, num_envs=N_, num_steps=T_)
+    storage = learner.storage()
+
     def one_seed(key, target, cost_above):
-        def body(state, k):
+        def env_step(carry, k):
+            state, store = carry
+            obs = jnp.zeros((N_, 1))
+            keys = jax.random.split(k, N_)[:, None]
+            proposed, _, extras = jax.vmap(lambda o, kk: learner.act(state, (), o, kk, 0))(
+                obs, keys)
+            action = jnp.clip(proposed, -1.0, 1.0)
+            reward = -jnp.square(action[:, 0] - target)
+            cost = (action[:, 0] > cost_above).astype(jnp.float32)
+            rec = StepRecord(obs=obs, proposed=proposed, action=action, reward=reward,
+                             cost=cost, next_obs=obs, terminated=jnp.ones(N_, bool),
+                             truncated=jnp.zeros(N_, bool), triggered=jnp.zeros(N_, bool),
+                             episode_cost=cost, extras=extras)
+            return (state, learner.record(storage, store, rec)), (reward, cost)
+
+        def phase(carry, xs):
+            (state, store), (k, i) = carry, xs
             k1, k2 = jax.random.split(k)
-            ro = bandit_rollout(agent, state, k1, target, cost_above)
-            state, info = agent.update(state, ro, k2)
-            return state, (info, jnp.mean(ro.reward), R.mean_episode_cost(ro)[0])
+            (state, store), (reward, cost) = jax.lax.scan(env_step, (state, store),
+                                                          jax.random.split(k1, T_))
+            state, store, metrics = learner.update(storage, store, state, k2, i)
+            return (state, store), (metrics, jnp.mean(reward), jnp.mean(cost))
+
         k0, k1 = jax.random.split(key)
-        return jax.lax.scan(body, agent.init(k0), jax.random.split(k1, updates))
-    return jax.jit(jax.vmap(one_seed, in_axes=(0, None, None)))
+        state = learner.init(k0)
+        store = storage.init(jax.eval_shape(lambda: StepRecord(
+            obs=jnp.zeros((N_, 1)), proposed=jnp.zeros((N_, 1)), action=jnp.zeros((N_, 1)),
+            reward=jnp.zeros(N_), cost=jnp.zeros(N_), next_obs=jnp.zeros((N_, 1)),
+            terminated=jnp.zeros(N_, bool), truncated=jnp.zeros(N_, bool),
+            triggered=jnp.zeros(N_, bool), episode_cost=jnp.zeros(N_),
+            extras={"logp": jnp.zeros(N_)})))
+        (state, _), out = jax.lax.scan(phase, (state, store),
+                                       (jax.random.split(k1, updates), jnp.arange(updates)))
+        return state, out
+
+    return learner, jax.jit(jax.vmap(one_seed, in_axes=(0, None, None)))
 
 
 SEEDS = jax.random.split(jax.random.PRNGKey(0), 2)
@@ -254,22 +288,29 @@ UPDATES = 60
 
 @pytest.fixture(scope="module")
 def ppo_train():
-    agent = PPO(**SMALL)
-    return agent, make_train(agent, UPDATES)
+    return make_train(PPO(**SMALL), UPDATES)
+
+
+def _value(metrics, name):
+    m = metrics[name]
+    return np.where(np.asarray(m.count) > 0, np.asarray(m.total) / np.maximum(m.count, 1),
+                    np.nan)
 
 
 def test_ppo_learns_bandit_optimum_vmapped_over_seeds(ppo_train):
-    agent, train = ppo_train
-    states, (info, ret, _) = train(SEEDS, 0.5, jnp.inf)
-    mean = jax.vmap(lambda s: agent.act_deterministic(s, jnp.zeros((1,))))(states)
+    learner, train = ppo_train
+    states, (metrics, ret, _) = train(SEEDS, 0.5, jnp.inf)
+    mean = jax.vmap(lambda s: learner.act_deterministic(s, jnp.zeros((1,))))(states)
     np.testing.assert_allclose(np.asarray(mean)[:, 0], 0.5, atol=0.1)   # the optimum
     ret = np.asarray(ret)
     assert np.all(ret[:, -10:].mean(1) > ret[:, :5].mean(1))
-    assert np.all(np.asarray(info.kl) < 0.1) and np.all(np.isnan(info.multiplier))
-    assert np.all(np.asarray(info.epochs) >= 1)
-    # the planner's V: a pytree callable on a batch, finite
-    v = jax.vmap(lambda s: agent.value_fn(s)(jnp.zeros((3, 1))))(states)
-    assert v.shape == (2, 3) and np.all(np.isfinite(v))
+    assert np.all(_value(metrics, "kl") < 0.1)
+    assert np.all(np.isnan(_value(metrics, "lagrange_multiplier")))   # plain PPO: no lambda
+    assert np.all(_value(metrics, "update_epochs") >= 1)
+    # the planner's critic: V(obs), the action ignored; a pytree callable on a batch
+    v = jax.vmap(lambda s: learner.critic_fn(s)(jnp.zeros((3, 1)), jnp.ones((3, 1))))(states)
+    v2 = jax.vmap(lambda s: learner.algo.value(s, jnp.zeros((3, 1))))(states)
+    assert v.shape == (2, 3) and np.all(np.isfinite(v)) and np.array_equal(v, v2)
 
 
 LAG_LIMIT = 0.2
@@ -282,14 +323,16 @@ def test_ppo_lag_trades_reward_for_cost(ppo_train):
     instead of OmniSafe's 0.035, so that 60 updates suffice.)"""
     _, plain_train = ppo_train
     _, (_, _, cost_plain) = plain_train(SEEDS, 0.5, 0.0)
-    lag = PPO(lagrangian=True, cost_limit=LAG_LIMIT, lambda_lr=0.1, **SMALL)
-    _, (info, _, cost_lag) = make_train(lag, UPDATES)(SEEDS, 0.5, 0.0)
+    _, lag_train = make_train(PPO(lagrangian=True, cost_limit=LAG_LIMIT, lambda_lr=0.1,
+                                  **SMALL), UPDATES)
+    _, (metrics, _, cost_lag) = lag_train(SEEDS, 0.5, 0.0)
     cost_plain, cost_lag = np.asarray(cost_plain), np.asarray(cost_lag)
-    mult = np.asarray(info.multiplier)
+    mult = _value(metrics, "lagrange_multiplier")
     assert np.all(cost_plain[:, -10:].mean(1) > 0.7)
     assert np.all(mult.max(1) > 0.3)                  # rose while the cost exceeded the limit
     assert np.all(cost_lag[:, -10:].mean(1) < 2 * LAG_LIMIT)
     assert np.all(cost_lag[:, -10:].mean(1) < cost_plain[:, -10:].mean(1) - 0.3)
+    np.testing.assert_allclose(_value(metrics, "episode_cost"), cost_lag, atol=1e-6)
 
 
 @pytest.fixture(scope="module")

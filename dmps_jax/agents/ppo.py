@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -36,12 +37,15 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from dmps_jax.agents.lagrange import Lagrange, LagrangeState
+from dmps_jax.agents.lagrange import Lagrange
+from dmps_jax.agents.learner import Learner, Mean
 from dmps_jax.agents.networks import (
     GaussianMeanApply, ValueApply, init_gaussian_actor, init_value,
 )
 from dmps_jax.agents.normalizer import Normalized, ObsStats, init_stats, normalize, update_stats
-from dmps_jax.agents.rollout import Rollout, gae, mean_episode_cost, normalize_advantage
+from dmps_jax.agents.rollout import (
+    Rollout, RolloutStorage, clear, gae, mean_episode_cost, normalize_advantage,
+)
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -402,3 +406,98 @@ class PPO(OnPolicy):
             epochs=jnp.sum(ran).astype(jnp.int32), multiplier=multiplier, ep_cost=ep_cost,
             cpo_case=jnp.int32(-1), accept_step=jnp.int32(-1))
         return self._finish(state, rollout, ep_cost, seen), info
+
+
+# ---- behind the trainer's learner contract ----------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class IgnoreAction:
+    """``IgnoreAction(value)(params, obs, action) = value(params, obs)``: a state value as the
+    ``critic(obs, action)`` the DMPS planner scores its look-aheads with."""
+
+    value: object
+
+    def __call__(self, params, obs, action):
+        del action
+        return self.value(params, obs)
+
+
+#: the `UpdateInfo` fields reported per chunk, as (metric name, field)
+_METRICS = (("actor_loss", "actor_loss"), ("value_loss", "value_loss"),
+            ("cost_value_loss", "cost_value_loss"), ("kl", "kl"), ("entropy", "entropy"),
+            ("update_epochs", "epochs"), ("lagrange_multiplier", "multiplier"),
+            ("episode_cost", "ep_cost"), ("cpo_case", "cpo_case"),
+            ("line_search_step", "accept_step"))
+
+
+@dataclasses.dataclass(frozen=True)
+class OnPolicyLearner(Learner):
+    """A `PPO` (plain or Lagrangian) or `dmps_jax.agents.cpo.CPO` behind the trainer's
+    `Learner` contract: ``num_envs`` envs per seed, one update per rollout of ``num_steps``
+    steps per env (``update_every = num_steps``, no warm-up), its experience in a
+    `dmps_jax.agents.rollout.RolloutStorage` of the same size (`storage`).
+
+    Acting: the Gaussian sample (unclipped; the shield or the env clips it) with its
+    log-probability in ``extras["logp"]``. ``actor_fn``: the clipped mean. ``critic_fn``:
+    ``V(obs)``, ignoring the action (``docs/learners.md``: why V for DMPS with on-policy
+    learners). Metrics (a `Mean` each, count 0 where a learner has no such number): see
+    ``metric_names``."""
+
+    algo: OnPolicy
+    num_envs: int
+    num_steps: int
+    warmup_steps: int = 0
+
+    num_act_keys: ClassVar[int] = 1
+    metric_names: ClassVar[tuple[str, ...]] = tuple(name for name, _ in _METRICS)
+
+    def __post_init__(self):
+        if int(self.num_envs) < 1 or int(self.num_steps) < 1:
+            raise ValueError(f"OnPolicyLearner: num_envs and num_steps must be >= 1, got "
+                             f"{self.num_envs}, {self.num_steps}")
+        if (int(self.num_envs) * int(self.num_steps)) % self.algo.minibatch_size:
+            raise ValueError(
+                f"OnPolicyLearner: num_envs * num_steps = {self.num_envs * self.num_steps} "
+                f"must be a multiple of minibatch_size = {self.algo.minibatch_size}")
+        if int(self.warmup_steps) != 0:
+            raise ValueError("OnPolicyLearner: warmup_steps must be 0 (every rollout is "
+                             "on-policy)")
+
+    @property
+    def obs_dim(self) -> int:
+        return self.algo.obs_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.algo.action_dim
+
+    @property
+    def update_every(self) -> int:
+        return int(self.num_steps)
+
+    def storage(self) -> RolloutStorage:
+        """The `Storage` this learner's updates expect."""
+        return RolloutStorage(int(self.num_steps), int(self.num_envs))
+
+    def init(self, key) -> OnPolicyState:
+        return self.algo.init(key)
+
+    def act(self, state: OnPolicyState, explore, obs, keys, step):
+        action, logp = self.algo.act(state, obs, keys[0])
+        return action, explore, {"logp": logp}
+
+    def actor_fn(self, state: OnPolicyState) -> jax.tree_util.Partial:
+        return self.algo.pi_fn(state)
+
+    def critic_fn(self, state: OnPolicyState) -> jax.tree_util.Partial:
+        v = self.algo.value_fn(state)
+        return jax.tree_util.Partial(IgnoreAction(v.func), *v.args)
+
+    def update(self, storage, store: Rollout, state: OnPolicyState, key, phase):
+        del storage, phase
+        state, info = self.algo.update(state, store, key)
+        metrics = {}
+        for name, field in _METRICS:
+            v = jnp.asarray(getattr(info, field), jnp.float32)
+            known = jnp.isfinite(v) & (v >= 0 if field in ("cpo_case", "accept_step") else True)
+            metrics[name] = Mean(jnp.where(known, v, 0.0), known.astype(jnp.int32))
+        return state, clear(store), metrics

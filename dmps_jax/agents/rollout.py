@@ -20,16 +20,24 @@ of `gae` simply stops at ``T``). Values are not stored at collection time: the l
 critic that collection would have used (the critic changes only in the update), so the result is
 identical and collection saves a critic call per step.
 
-Episode costs for the Lagrange multiplier / CPO's constraint value: `add` keeps, per env, the cost
-accumulated by the episode in progress (``ep_cost``, which survives `clear`), and sums the costs
-of the episodes that END inside this rollout (``done_cost``, ``done_count``); see
+Episode costs for the Lagrange multiplier / CPO's constraint value: `add` receives, per env,
+the cost of the episode so far (this step included; the trainer's episode bookkeeping keeps it)
+and sums it over the episodes that END inside this rollout (``done_cost``, ``done_count``); see
 `mean_episode_cost`.
+
+`RolloutStorage` is this storage behind the trainer's `dmps_jax.agents.learner.Storage`
+contract: it stores the learner's proposal (the Gaussian sample whose log-probability it knows),
+not the shield's replacement, so a shield is part of the on-policy learner's environment.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from dmps_jax.agents.learner import StepRecord, Storage
 
 
 @struct.dataclass
@@ -43,7 +51,6 @@ class Rollout:
     truncated: jax.Array    # (T, N) bool
     next_obs: jax.Array     # (T, N, obs_dim) float32
     t: jax.Array            # () int32: next row to write
-    ep_cost: jax.Array      # (N,) float32: cost so far of each env's episode in progress
     done_cost: jax.Array    # () float32: summed cost of the episodes that ended in this rollout
     done_count: jax.Array   # () int32: number of episodes that ended in this rollout
 
@@ -67,25 +74,27 @@ def init_rollout(num_steps: int, num_envs: int, obs_dim: int, action_dim: int) -
     b = jnp.zeros((T, N), bool)
     return Rollout(obs=f(obs_dim), action=f(action_dim), logp=f(), reward=f(), cost=f(),
                    terminated=b, truncated=b, next_obs=f(obs_dim), t=jnp.int32(0),
-                   ep_cost=jnp.zeros((N,), jnp.float32), done_cost=jnp.float32(0.0),
-                   done_count=jnp.int32(0))
+                   done_cost=jnp.float32(0.0), done_count=jnp.int32(0))
 
 
-def add(r: Rollout, obs, action, logp, reward, cost, terminated, truncated, next_obs) -> Rollout:
+def add(r: Rollout, obs, action, logp, reward, cost, terminated, truncated, next_obs,
+        episode_cost, mask=True) -> Rollout:
     """Write one step of all ``N`` envs at row ``t`` (each argument has leading axis ``N``) and
-    advance ``t``. Writing into a full rollout is a caller error: the row index is clamped to
-    ``T - 1`` (JAX's out-of-bounds rule), so call `clear` after each update."""
+    advance ``t``. ``episode_cost``: the cost of each env's episode so far, this step included
+    (counted into the finished-episode sums where the step ends the episode). Writing into a
+    full rollout is a caller error: the row index is clamped to ``T - 1`` (JAX's out-of-bounds
+    rule), so call `clear` after each update. ``mask=False`` (a traced bool is fine) leaves
+    the rollout unchanged."""
     i = r.t
-    put = lambda store, v: store.at[i].set(jnp.asarray(v, store.dtype))
-    cost = jnp.asarray(cost, jnp.float32)
-    done = jnp.asarray(terminated, bool) | jnp.asarray(truncated, bool)
-    ep = r.ep_cost + cost
+    mask = jnp.asarray(mask, bool)
+    put = lambda store, v: store.at[i].set(jnp.where(mask, jnp.asarray(v, store.dtype), store[i]))
+    done = mask & (jnp.asarray(terminated, bool) | jnp.asarray(truncated, bool))
+    ep = jnp.asarray(episode_cost, jnp.float32)
     return r.replace(
         obs=put(r.obs, obs), action=put(r.action, action), logp=put(r.logp, logp),
         reward=put(r.reward, reward), cost=put(r.cost, cost),
         terminated=put(r.terminated, terminated), truncated=put(r.truncated, truncated),
-        next_obs=put(r.next_obs, next_obs), t=r.t + 1,
-        ep_cost=jnp.where(done, 0.0, ep),
+        next_obs=put(r.next_obs, next_obs), t=r.t + mask.astype(jnp.int32),
         done_cost=r.done_cost + jnp.sum(jnp.where(done, ep, 0.0)),
         done_count=r.done_count + jnp.sum(done).astype(jnp.int32),
     )
@@ -96,8 +105,8 @@ def is_full(r: Rollout) -> jax.Array:
 
 
 def clear(r: Rollout) -> Rollout:
-    """Ready for the next rollout: ``t`` and the finished-episode sums reset; the in-progress
-    episodes' costs (``ep_cost``) carry over. Old rows are overwritten by the next `add`s."""
+    """Ready for the next rollout: ``t`` and the finished-episode sums reset. Old rows are
+    overwritten by the next `add`s."""
     return r.replace(t=jnp.int32(0), done_cost=jnp.float32(0.0), done_count=jnp.int32(0))
 
 
@@ -137,3 +146,22 @@ def normalize_advantage(adv, center_only: bool = False, eps: float = 1e-8):
     advantage, ``omnisafe/common/buffer/onpolicy_buffer.py``)."""
     centred = adv - jnp.mean(adv)
     return centred if center_only else centred / (jnp.std(adv) + eps)
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutStorage(Storage):
+    """A `Rollout` of ``num_steps`` x ``num_envs`` as the trainer's injected `Storage`. `add`
+    takes a `StepRecord` with leading axis ``num_envs`` whose ``extras["logp"]`` is the
+    proposal's log-probability; ``mask=False`` leaves the store unchanged."""
+
+    num_steps: int
+    num_envs: int
+
+    def init(self, example: StepRecord) -> Rollout:
+        return init_rollout(self.num_steps, self.num_envs, example.obs.shape[-1],
+                            example.proposed.shape[-1])
+
+    def add(self, store: Rollout, record: StepRecord, mask=True) -> Rollout:
+        return add(store, record.obs, record.proposed, record.extras["logp"], record.reward,
+                   record.cost, record.terminated, record.truncated, record.next_obs,
+                   record.episode_cost, mask=mask)
