@@ -174,6 +174,18 @@ def test_cpo_step_matches_closed_form(g, b, c, case, kind):
         assert kl == pytest.approx(DELTA, rel=1e-3)
 
 
+def test_cpo_worked_example_of_the_docs():
+    """docs/learners.md: F = I, delta = 0.5, g = (1, 0), b = (1, 1), c = -0.5; the optimum is
+    where x1 + x2 = 0.5 meets the unit circle, with lambda* = sqrt(A / B), nu* = 0.311."""
+    d, info = cpo_direction(lambda v: v, jnp.array([1.0, 0.0]), jnp.array([1.0, 1.0]), -0.5,
+                            0.5, 4)
+    x1 = (0.5 + np.sqrt(1.75)) / 2
+    np.testing.assert_allclose(np.asarray(d), [x1, 0.5 - x1], rtol=1e-5)
+    assert int(info.case) == 2
+    assert float(info.lambda_star) == pytest.approx(np.sqrt(0.5 / 0.875), rel=1e-5)
+    assert float(info.nu_star) == pytest.approx(0.311, abs=1e-3)
+
+
 def test_cpo_step_random_sweep_against_closed_form():
     rng = np.random.default_rng(1)
     n = 300
