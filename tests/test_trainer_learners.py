@@ -52,9 +52,10 @@ def test_learners_implement_the_contract(ppo_lag):
     assert state.seeds.obs.shape[:2] == (2, 2)
     np.testing.assert_array_equal(np.asarray(state.seeds.learner.updates), 4)
     for m in metrics:
-        assert set(m.learner) >= {"actor_loss", "value_loss", "kl", "multiplier", "ep_cost"}
+        assert set(m.learner) >= {"actor_loss", "value_loss", "kl", "lagrange_multiplier",
+                                  "episode_cost"}
         assert np.all(np.isfinite(m.learner["value_loss"]))
-        assert np.all(np.isfinite(m.learner["multiplier"]))       # ppo-lag has a multiplier
+        assert np.all(np.isfinite(m.learner["lagrange_multiplier"]))   # ppo-lag has one
         assert m.episode_return.shape == (2, 40)                    # E = chunk_steps x N
         assert bool(m.eval_ran)
         np.testing.assert_array_equal(m.train_triggers, 0)         # unshielded
@@ -98,7 +99,7 @@ def test_cli_runs_ppo_lag_and_writes_costs(tmp_path):
     assert run_dir.name.startswith("obstacle_ppo-lag_quick_")
     rows = [json.loads(x) for x in (run_dir / "metrics" / "train.jsonl").read_text().splitlines()]
     assert {r["seed"] for r in rows} == {0} and len(rows) == 2
-    assert "multiplier" in rows[0]["learner"]
+    assert "lagrange_multiplier" in rows[0]["learner"]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert "train_cost_per_episode" in summary["per_seed"][0]
 

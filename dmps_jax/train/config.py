@@ -17,7 +17,7 @@ Profiles
   and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5)
   (what it reaches: ``tests/test_train_loop.py::test_dmps_quick_single_gate_point_improves``).
 - on-policy learners (ppo, ppo-lag, cpo) take the profile's benchmark but their own schedule
-  (`_on_policy_schedule`): rollouts of 125 steps of 64 (paper) / 16 (quick) envs per seed.
+  (`_on_policy_schedule`): rollouts of 128 steps of 64 (paper) / 16 (quick) envs per seed.
 
 ``chunk_steps`` (how many env steps one ``run_chunk`` call advances) must be a multiple of
 ``update_every`` and divide ``eval_every`` and ``total_steps``; checkpoints can only be taken at
@@ -414,16 +414,17 @@ def default_seed_mode() -> str:
 
 
 def _on_policy_schedule(bench_total: int, profile: str) -> dict:
-    """The on-policy schedule: rollouts of 125 steps of ``num_envs`` envs (paper: 64 envs,
-    8,000 env steps per update, about the TD3 budget of env steps rounded down to whole
-    evaluation periods of 1,250 steps per env; quick: 16 envs, 80,000 env steps), MLPs 64-64
-    (OmniSafe's), no warm-up."""
+    """The on-policy schedule: rollouts of 128 steps of ``num_envs`` envs (paper: 64 envs,
+    8,192 env steps per update, about the TD3 budget of env steps rounded down to whole
+    evaluation periods of 1,280 steps per env; quick: 16 envs, 2,048 env steps per update,
+    81,920 env steps), MLPs 64-64 (OmniSafe's), no warm-up. A rollout holds a whole number of
+    PPO (64) and CPO (128) minibatches."""
     if profile == "paper":
-        total = max(1, bench_total // (64 * 1_250)) * 1_250
-        return dict(num_envs=64, update_every=125, warmup_steps=0, total_steps=total,
-                    eval_every=1_250, chunk_steps=1_250, hidden=(64, 64))
-    return dict(num_envs=16, update_every=125, warmup_steps=0, total_steps=5_000,
-                eval_every=1_250, chunk_steps=1_250, hidden=(64, 64))
+        total = max(1, bench_total // (64 * 1_280)) * 1_280
+        return dict(num_envs=64, update_every=128, warmup_steps=0, total_steps=total,
+                    eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
+    return dict(num_envs=16, update_every=128, warmup_steps=0, total_steps=5_120,
+                eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
 
 
 def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",

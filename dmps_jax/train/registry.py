@@ -38,8 +38,7 @@ def build_on_policy(config, env):
     import dataclasses
 
     from dmps_jax.agents.cpo import CPO
-    from dmps_jax.agents.on_policy_learner import OnPolicyLearner, RolloutStorage
-    from dmps_jax.agents.ppo import PPO
+    from dmps_jax.agents.ppo import PPO, OnPolicyLearner
     from dmps_jax.train.config import ON_POLICY_FIELDS
 
     cls = CPO if config.learner == "cpo" else PPO
@@ -58,9 +57,8 @@ def build_on_policy(config, env):
     algo = cls(obs_dim=env.obs_dim, action_dim=env.action_dim, hidden=tuple(config.hidden),
                gamma=config.gamma, **kwargs)
     learner = OnPolicyLearner(algo=algo, num_envs=config.num_envs,
-                              update_every=config.update_every,
-                              warmup_steps=config.warmup_steps)
-    return learner, RolloutStorage(config.update_every, config.num_envs)
+                              num_steps=config.update_every, warmup_steps=config.warmup_steps)
+    return learner, learner.storage()
 
 
 LEARNERS = {
