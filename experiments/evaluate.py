@@ -211,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                             "planner, or run the horizon ablation.")
     p.add_argument("run", nargs="?", metavar="RUN", help="a run folder")
     p.add_argument("--shield", choices=SHIELDS, default=None,
-                   help="default: the run's own (td3: none)")
+                   help="default: the run's own")
     p.add_argument("--planner", choices=PLANNERS, default=None)
     p.add_argument("--planner-horizon", type=_positive_int, default=None)
     p.add_argument("--planner-candidates", type=_positive_int, default=None)
@@ -235,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="--ablation: where the table and figure go (default <out>/report)")
     fields = ("planner", "planner_horizon", "planner_candidates", "planner_iters")
     names = add_dataclass_options(
-        p, TrainConfig, skip=("env", "method", "profile", "total_steps", "seed_mode") + fields,
+        p, TrainConfig, skip=("env", "learner", "shield", "profile", "total_steps", "seed_mode") + fields,
         help_map=TrainConfig.field_help(), choices=_field_choices(),
         title="--ablation: TrainConfig overrides of the trainings")
     args = p.parse_args(argv)

@@ -392,7 +392,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
     names = add_dataclass_options(
-        p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode",),
+        p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode", "learner", "shield"),
         help_map=TrainConfig.field_help(), choices=_field_choices(),
         title="TrainConfig overrides for every cell (default: the profile's)")
     return p, names
