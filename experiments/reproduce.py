@@ -379,7 +379,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", default="", help="comma-separated benchmarks (default: all 13)")
     p.add_argument("--methods", default=",".join(METHODS),
-                   help="comma-separated methods (default td3,mps,dmps)")
+                   help="comma-separated methods: presets (td3, mps, dmps, ppo-lag, cpo) or "
+                        "<learner>+<shield>, e.g. ppo+dmps (default td3,mps,dmps)")
     p.add_argument("--seeds", type=_positive_int, default=3,
                    help="seeds per cell, 0..N-1 (default 3)")
     p.add_argument("--profile", default="quick", choices=PROFILES, help="default quick")
