@@ -2,7 +2,9 @@
 envs per seed, shielded PPO, and ``python -m experiments.run`` with the new flags.
 
 Configs are tiny (8-8 nets, 2 envs per seed, rollouts of 10 steps, one epoch); one trainer per
-case, shared through module fixtures. The all-benchmarks run is ``@pytest.mark.slow``.
+case, shared through module fixtures. Shielded PPO runs on `ProbeWall` (a 1-D double integrator
+drifting into a wall, `tests/test_train_loop.py`), where an untrained Gaussian policy triggers
+the shield within a few steps. The all-benchmarks run is ``@pytest.mark.slow``.
 """
 from __future__ import annotations
 
@@ -14,8 +16,9 @@ import pytest
 
 from dmps_jax.agents.learner import Learner
 from dmps_jax.envs.registry import BENCHMARKS
-from dmps_jax.train.config import make_config
+from dmps_jax.train.config import make_config, make_custom_config
 from dmps_jax.train.loop import make_train, seed_keys
+from tests.test_train_loop import ProbeWall
 
 TINY = dict(hidden=(8, 8), num_envs=2, update_every=10, chunk_steps=20, eval_every=20,
             total_steps=40, eval_episodes=1, planner_candidates=4, planner_iters=1,
@@ -23,8 +26,11 @@ TINY = dict(hidden=(8, 8), num_envs=2, update_every=10, chunk_steps=20, eval_eve
 
 
 def _run(method, env="obstacle", **kw):
-    cfg = make_config(env, method, "quick", **dict(TINY, **kw))
-    trainer = make_train(cfg)
+    if env == "probe-wall":
+        cfg = make_custom_config(env, method, "quick", **dict(TINY, **kw))
+        trainer = make_train(cfg, env=ProbeWall())
+    else:
+        trainer = make_train(make_config(env, method, "quick", **dict(TINY, **kw)))
     state = trainer.init(seed_keys([0, 1]))
     out = []
     for _ in range(trainer.num_chunks):
@@ -40,7 +46,7 @@ def ppo_lag():
 
 @pytest.fixture(scope="module")
 def ppo_mps():
-    return _run("ppo+mps")
+    return _run("ppo+mps", env="probe-wall")
 
 
 def test_learners_implement_the_contract(ppo_lag):
@@ -77,7 +83,7 @@ def test_shielded_ppo_has_no_unsafe_steps(ppo_mps):
 
 
 def test_ppo_with_dmps_plans_and_stays_safe():
-    trainer, _, metrics = _run("ppo+dmps", seed_mode="vmap", num_envs=2)
+    trainer, _, metrics = _run("ppo+dmps", env="probe-wall", seed_mode="vmap")
     assert trainer.planner is not None
     assert all(np.all(m.train_unsafe == 0) for m in metrics)
     trig = sum(m.train_triggers for m in metrics)
@@ -119,3 +125,30 @@ def test_every_benchmark_runs_with_the_on_policy_learners(env, method, tmp_path)
     rows = [json.loads(x) for x in (run_dir / "metrics" / "train.jsonl").read_text().splitlines()]
     if method.endswith(("mps", "dmps")):
         assert all(r["unsafe"] == 0 for r in rows)
+
+
+def test_methods_are_learner_and_shield_presets():
+    from dmps_jax.train.config import TrainConfig
+
+    for method, pair in {"td3": ("td3", "none"), "mps": ("td3", "mps"),
+                         "dmps": ("td3", "dmps"), "ppo-lag": ("ppo-lag", "none"),
+                         "cpo": ("cpo", "none"), "ppo+dmps": ("ppo", "dmps")}.items():
+        c = make_config("obstacle", method)
+        assert (c.learner, c.shield) == pair and c.method == method
+    assert make_config("obstacle", "mps", shield="dmps").method == "dmps"
+    assert make_config("obstacle", "ppo-lag").num_envs == 16          # on-policy schedule
+    # a config written when "method" was a field still loads
+    old = make_config("obstacle", "mps").to_dict()
+    old.pop("learner"), old.pop("shield")
+    old["method"] = "mps"
+    assert TrainConfig.from_dict(old).method == "mps"
+    for bad, field in ((dict(method="ppo"), "method"), (dict(method="td3+dmpss"), "method"),
+                       (dict(learner="sac"), "learner"), (dict(shield="cbf"), "shield"),
+                       (dict(planner_slots=2), "planner_slots"),
+                       (dict(method="ppo-lag", warmup_steps=10), "warmup_steps"),
+                       (dict(method="td3", num_envs=4), "num_envs"),
+                       (dict(method="ppo-lag", ppo_update_epochs=0), "ppo_update_epochs")):
+        kw = dict(bad)
+        method = kw.pop("method", "dmps")
+        with pytest.raises(ValueError, match=field):
+            make_config("obstacle", method, **kw)
