@@ -18,8 +18,9 @@ Shapes:
   real branch); at the end, at evaluation boundaries, a deterministic evaluation through the
   shield (``cond`` on the unbatched step again).
 - Seeds are batched with ``lax.map`` (``seed_mode="map"``) or ``vmap`` with ``in_axes=None``
-  for the step and a named axis (``"vmap"``); the DMPS shield psums its trigger over the named
-  seed and env axes (and, in evaluation, the episode axis), so the planner stays behind a real
+  for the step and a named axis (``"vmap"``); the N envs of a seed are shielded as a batch
+  (`Shield.batch`: a named vmap, or DMPS's planner slots); the DMPS shield psums its trigger over
+  the named axes (in evaluation, the episode axis too), so the planner stays behind a real
   ``cond``.
 - ``train(keys)`` = ``init`` + ``lax.scan`` of the same chunk body ``num_chunks`` times; the
   runner and ``--resume`` call ``run_chunk`` repeatedly; both give the same result on CPU.
@@ -55,7 +56,6 @@ from dmps_jax.train.evaluate import episode_batch, summarize
 from dmps_jax.train.registry import make_learner, make_planner, make_shield
 
 SEED_AXIS = "seeds"
-ENV_AXIS = "envs"
 _EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
 
 __all__ = ["ChunkMetrics", "SeedState", "TrainState", "Trainer", "make_planner", "make_train",
