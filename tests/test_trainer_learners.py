@@ -2,15 +2,19 @@
 envs per seed, shielded PPO, and ``python -m experiments.run`` with the new flags.
 
 Configs are tiny (8-8 nets, 2 envs per seed, rollouts of 10 steps, one epoch); one trainer per
-case, shared through module fixtures. Shielded PPO runs on `ProbeWall` (a 1-D double integrator
-drifting into a wall, `tests/test_train_loop.py`), where an untrained Gaussian policy triggers
-the shield within a few steps. The all-benchmarks run is ``@pytest.mark.slow``.
+case, shared through module fixtures. Shielded PPO runs on `NearWall`: `ProbeWall` of
+`tests/test_train_loop.py` (a 1-D double integrator, unsafe at p >= 1, a braking backup) started
+close to the wall and moving towards it, where an untrained Gaussian policy's pushes trigger the
+shield within a few steps. The all-benchmarks run is ``@pytest.mark.slow``.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+from typing import ClassVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -18,17 +22,31 @@ from dmps_jax.agents.learner import Learner
 from dmps_jax.envs.registry import BENCHMARKS
 from dmps_jax.train.config import make_config, make_custom_config
 from dmps_jax.train.loop import make_train, seed_keys
-from tests.test_train_loop import ProbeWall
+from tests.test_train_loop import LineState, ProbeWall
 
 TINY = dict(hidden=(8, 8), num_envs=2, update_every=10, chunk_steps=20, eval_every=20,
             total_steps=40, eval_episodes=1, planner_candidates=4, planner_iters=1,
             planner_horizon=2, ppo_update_epochs=1, ppo_minibatch_size=10)
 
 
+@dataclasses.dataclass(frozen=True)
+class NearWall(ProbeWall):
+    """Starts at p in [0.75, 0.85) moving right at v in [0.3, 0.6): certified (the backup stops
+    it before p = 0.95), one or two pushes from the states the shield must reject."""
+
+    name: ClassVar[str] = "near-wall"
+
+    def initial_state(self, key, params):
+        kp, kv = jax.random.split(key)
+        return LineState(p=jax.random.uniform(kp, (), jnp.float32, 0.75, 0.85),
+                         v=jax.random.uniform(kv, (), jnp.float32, 0.3, 0.6),
+                         steps=jnp.int32(0))
+
+
 def _run(method, env="obstacle", **kw):
-    if env == "probe-wall":
+    if env == "near-wall":
         cfg = make_custom_config(env, method, "quick", **dict(TINY, **kw))
-        trainer = make_train(cfg, env=ProbeWall())
+        trainer = make_train(cfg, env=NearWall())
     else:
         trainer = make_train(make_config(env, method, "quick", **dict(TINY, **kw)))
     state = trainer.init(seed_keys([0, 1]))
@@ -46,7 +64,7 @@ def ppo_lag():
 
 @pytest.fixture(scope="module")
 def ppo_mps():
-    return _run("ppo+mps", env="probe-wall")
+    return _run("ppo+mps", env="near-wall")
 
 
 def test_learners_implement_the_contract(ppo_lag):
@@ -83,7 +101,7 @@ def test_shielded_ppo_has_no_unsafe_steps(ppo_mps):
 
 
 def test_ppo_with_dmps_plans_and_stays_safe():
-    trainer, _, metrics = _run("ppo+dmps", env="probe-wall", seed_mode="vmap")
+    trainer, _, metrics = _run("ppo+dmps", env="near-wall", seed_mode="vmap")
     assert trainer.planner is not None
     assert all(np.all(m.train_unsafe == 0) for m in metrics)
     trig = sum(m.train_triggers for m in metrics)
