@@ -262,12 +262,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                         help="stop after this many steps as if killed (resume later)")
     parser.add_argument("--list-envs", action="store_true",
                         help="print the benchmarks and their aliases, then exit")
-    try:
-        help_map = TrainConfig.field_help()
-    except Exception:
-        help_map = {}
-    names = add_dataclass_options(parser, TrainConfig, skip=tuple(OWN_OPTIONS),
-                                  help_map=help_map, choices=_field_choices())
+    from dmps_jax.train.config import SECTIONS
+
+    every = [f.name for f in dataclasses.fields(TrainConfig)]
+    names = []
+    for section, fields in SECTIONS.items():
+        skip = tuple(OWN_OPTIONS) + tuple(f for f in every if f not in fields)
+        names += add_dataclass_options(parser, TrainConfig, skip=skip,
+                                       help_map=TrainConfig.field_help(),
+                                       choices=_field_choices(),
+                                       title=f"{section} (default: the profile's)")
     return parser, names
 
 

@@ -170,3 +170,12 @@ def test_methods_are_learner_and_shield_presets():
         method = kw.pop("method", "dmps")
         with pytest.raises(ValueError, match=field):
             make_config("obstacle", method, **kw)
+
+
+def test_every_config_field_has_one_section_and_help():
+    from dmps_jax.train.config import SECTIONS, TrainConfig
+
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    listed = [f for names in SECTIONS.values() for f in names]
+    assert sorted(listed) == sorted(fields)
+    assert set(TrainConfig.field_help()) == set(fields)

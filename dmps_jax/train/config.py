@@ -111,6 +111,26 @@ _HELP = {
 }
 
 
+#: the config's sections: which part of the trainer reads each field (the CLI groups its options
+#: so; every field is in exactly one section)
+SECTIONS = {
+    "run": ("env", "learner", "shield", "profile", "seed_mode"),
+    "schedule": ("total_steps", "warmup_steps", "update_every", "chunk_steps", "num_envs"),
+    "learner: shared": ("hidden", "gamma"),
+    "learner: td3": ("batch_size", "actor_lr", "critic_lr", "tau", "policy_delay",
+                     "target_noise", "target_noise_clip", "exploration", "exploration_sigma",
+                     "ou_theta", "ou_dt", "buffer_size", "td3_unsafe_penalty"),
+    "learner: ppo, ppo-lag, cpo": (
+        "ppo_actor_lr", "ppo_critic_lr", "ppo_lam", "ppo_update_epochs", "ppo_minibatch_size",
+        "ppo_clip", "ppo_target_kl", "ppo_entropy_coef", "ppo_max_grad_norm", "cost_limit",
+        "lagrange_multiplier_init", "lagrange_lr", "cpo_cg_iters", "cpo_cg_damping",
+        "cpo_line_search_steps", "cpo_line_search_decay"),
+    "shield and planner": ("trigger_penalty", "planner", "planner_horizon",
+                           "planner_candidates", "planner_iters", "planner_slots"),
+    "evaluation": ("eval_every", "eval_episodes"),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     env: str
