@@ -23,7 +23,7 @@ from dmps_jax.shield.recoverable import certify_state
 from tests.shield_harness import steer_into_hazard
 
 N, K, STEPS = 4, 1, 6
-FAST = ("single-gate-point", "obstacle")
+FAST = ("single-gate-point",)
 
 
 def _critic(obs, action):

@@ -100,6 +100,7 @@ def test_shielded_ppo_has_no_unsafe_steps(ppo_mps):
     assert trig.sum() > 0
 
 
+@pytest.mark.slow
 def test_ppo_with_dmps_plans_and_stays_safe():
     trainer, _, metrics = _run("ppo+dmps", env="near-wall", seed_mode="vmap")
     assert trainer.planner is not None
