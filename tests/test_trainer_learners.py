@@ -87,6 +87,7 @@ def test_learners_implement_the_contract(ppo_lag):
         assert np.all(np.isnan(m.plan_score))
 
 
+@pytest.mark.slow
 def test_shielded_ppo_has_no_unsafe_steps(ppo_mps):
     trainer, _, metrics = ppo_mps
     assert trainer.shield.name == "mps" and trainer.config.method == "ppo+mps"
@@ -112,6 +113,7 @@ def test_ppo_with_dmps_plans_and_stays_safe():
     assert planned and all(p == 1.0 for p in planned)   # reached through the shield: certified
 
 
+@pytest.mark.slow
 def test_cli_runs_ppo_lag_and_writes_costs(tmp_path):
     from experiments import run as cli
 
