@@ -234,8 +234,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default=None,
                         help=f"benchmark (canonical id or alias; default {DEFAULT_ENV})")
-    parser.add_argument("--method", default=None, choices=tuple(METHODS),
-                        help=f"default {DEFAULT_METHOD}")
+    parser.add_argument("--method", default=None, type=_method,
+                        help=f"{', '.join(METHODS)} or <learner>+<shield> "
+                             f"(default {DEFAULT_METHOD})")
     parser.add_argument("--profile", default=None, choices=PROFILES,
                         help=f"default {DEFAULT_PROFILE}")
     parser.add_argument("--seeds", type=_positive_int, default=None,
@@ -286,6 +287,16 @@ def _field_choices() -> dict[str, tuple]:
         if isinstance(values, tuple) and values:
             out[field] = values
     return out
+
+
+def _method(text: str) -> str:
+    """A preset name or ``<learner>+<shield>``, lower-cased."""
+    from dmps_jax.train.config import resolve_method
+    try:
+        resolve_method(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text.strip().lower()
 
 
 def _positive_int(text: str) -> int:
