@@ -235,7 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="--ablation: where the table and figure go (default <out>/report)")
     fields = ("planner", "planner_horizon", "planner_candidates", "planner_iters")
     names = add_dataclass_options(
-        p, TrainConfig, skip=("env", "learner", "shield", "profile", "total_steps", "seed_mode") + fields,
+        p, TrainConfig,
+        skip=("env", "learner", "shield", "profile", "total_steps", "seed_mode") + fields,
         help_map=TrainConfig.field_help(), choices=_field_choices(),
         title="--ablation: TrainConfig overrides of the trainings")
     args = p.parse_args(argv)

@@ -41,6 +41,9 @@ TABLE1_METRIC = {"td3": "unsafe_per_episode", "mps": "triggers_per_episode",
                  "dmps": "triggers_per_episode"}
 
 
+_TABLE1_WORD = {"unsafe_per_episode": "unsafe steps", "triggers_per_episode": "triggers"}
+
+
 def methods_of(cells: dict) -> tuple[str, ...]:
     """The paper's three methods, then the other methods that have a cell, sorted."""
     extra = sorted({m for (_, m) in cells} - set(METHODS))
@@ -223,8 +226,7 @@ def tables_markdown(cells: dict, profile: str) -> str:
              "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
              prov, "",
              "| benchmark | " + " | ".join(
-                 [f"{_label(m)} {'unsafe steps' if _table1_metric(m) == 'unsafe_per_episode' else 'triggers'} / ep"
-                  for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
+                 [f"{_label(m)} {_TABLE1_WORD[_table1_metric(m)]} / ep" for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
                                        for m in methods]) + " |",
              "|" + "---|" * (1 + 2 * len(methods))]
     for env in BENCHMARKS:

@@ -227,7 +227,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
 
     parser = argparse.ArgumentParser(
         prog="python -m experiments.run",
-        description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, DMPS) on a DMPS benchmark over several seeds and write a "
+        description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, "
+                    "DMPS) on a DMPS benchmark over several seeds and write a "
                     "results folder (metrics, summary table, learning curves, checkpoints, "
                     "provenance).",
         epilog=benchmarks_help(),

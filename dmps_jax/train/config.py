@@ -233,7 +233,8 @@ class TrainConfig:
 
 
 # ------------------------------------------------------------------------------ validation
-_INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
+_INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "update_every",
+               "batch_size", "policy_delay",
                "buffer_size", "eval_every", "eval_episodes", "planner_horizon",
                "planner_candidates", "planner_iters", "chunk_steps")
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",

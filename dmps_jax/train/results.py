@@ -21,7 +21,8 @@ the row, so rows can be cut back to a checkpoint on resume):
 - train: ``step, seed, triggers, unsafe, fallback_uncertified, no_slot, episodes, episode_cost,
   reasons, plan_first_certified, plan_score, learner`` (counts in the chunk;
   ``fallback_uncertified``: steps whose shield fallback was not certified, 0 whenever the
-  guarantee holds; ``no_slot``: triggers that found no free planner slot and ran the backup; ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
+  guarantee holds; ``no_slot``: triggers that found no free planner slot and ran the backup;
+  ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
   `dmps_jax.train.loop.ChunkMetrics`; ``learner``: ``{metric: value}``, the learner's own
