@@ -42,7 +42,7 @@ def _planner(config, **changes):
     from dmps_jax.train.loop import make_planner
 
     changes = {k: v for k, v in changes.items() if v is not None}
-    return make_planner(dataclasses.replace(config, method="dmps", **changes))
+    return make_planner(dataclasses.replace(config, shield="dmps", **changes))
 
 
 def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None = None,
@@ -53,7 +53,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
 
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.evaluate import evaluate, shield_for
+    from dmps_jax.train.evaluate import evaluate
 
     run_dir = Path(run_dir)
     config = runner.config_from_run(run_dir)
@@ -62,7 +62,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     bad = sorted(set(seeds) - set(stored))
     if bad:
         raise ValueError(f"seeds {bad} are not in {run_dir} (it has {stored})")
-    shield = shield or shield_for(config.method)
+    shield = shield or config.shield
     planner = _planner(config, **planner_changes) if shield == "dmps" else None
     episodes = int(episodes or config.eval_episodes)
     trainer, state, _, stored, step = runner.load_state(run_dir)
@@ -201,7 +201,7 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
 # ------------------------------------------------------------------------------------------
 def main(argv: Sequence[str] | None = None) -> int:
     from dmps_jax.train.config import PLANNERS, PROFILES, TrainConfig
-    from dmps_jax.train.evaluate import SHIELDS
+    from dmps_jax.train.config import SHIELDS
     from experiments import reproduce
     from experiments.run import _field_choices, _positive_int, add_dataclass_options
     from experiments.run import overrides_from
@@ -211,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                             "planner, or run the horizon ablation.")
     p.add_argument("run", nargs="?", metavar="RUN", help="a run folder")
     p.add_argument("--shield", choices=SHIELDS, default=None,
-                   help="default: the run's own (td3: none)")
+                   help="default: the run's own")
     p.add_argument("--planner", choices=PLANNERS, default=None)
     p.add_argument("--planner-horizon", type=_positive_int, default=None)
     p.add_argument("--planner-candidates", type=_positive_int, default=None)
@@ -235,7 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="--ablation: where the table and figure go (default <out>/report)")
     fields = ("planner", "planner_horizon", "planner_candidates", "planner_iters")
     names = add_dataclass_options(
-        p, TrainConfig, skip=("env", "method", "profile", "total_steps", "seed_mode") + fields,
+        p, TrainConfig,
+        skip=("env", "learner", "shield", "profile", "total_steps", "seed_mode") + fields,
         help_map=TrainConfig.field_help(), choices=_field_choices(),
         title="--ablation: TrainConfig overrides of the trainings")
     args = p.parse_args(argv)

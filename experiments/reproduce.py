@@ -40,6 +40,7 @@ RESULTS = REPO / "experiments" / "results"
 LOG_FILE = "worker.log"
 LOCK_FILE = "grid.lock"
 WORKER_PID_FILE = "worker.pid"
+#: the default rows: the paper's three methods (any preset or ``<learner>+<shield>`` is accepted)
 METHODS = ("td3", "mps", "dmps")
 
 
@@ -105,10 +106,17 @@ def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
         envs = [canonical_name(e) for e in envs] if envs else list(BENCHMARKS)
     except ValueError as e:
         raise GridError(f"--envs: {e}") from None
-    bad = [m for m in methods if m not in METHODS]
+    from dmps_jax.train.config import resolve_method
+
+    bad = []
+    for m in methods:
+        try:
+            resolve_method(m)
+        except ValueError:
+            bad.append(m)
     if bad or not methods:
         raise GridError(f"--methods: unknown method(s) {', '.join(bad) or '(none)'}; "
-                        f"choose from {', '.join(METHODS)}")
+                        f"choose from {', '.join(METHODS)}, ppo-lag, cpo or <learner>+<shield>")
     if len(set(envs)) != len(envs) or len(set(methods)) != len(methods):
         raise GridError("--envs / --methods: a name is given twice")
     seed_list = runner.seed_list(seeds)
@@ -371,7 +379,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", default="", help="comma-separated benchmarks (default: all 13)")
     p.add_argument("--methods", default=",".join(METHODS),
-                   help="comma-separated methods (default td3,mps,dmps)")
+                   help="comma-separated methods: presets (td3, mps, dmps, ppo-lag, cpo) or "
+                        "<learner>+<shield>, e.g. ppo+dmps (default td3,mps,dmps)")
     p.add_argument("--seeds", type=_positive_int, default=3,
                    help="seeds per cell, 0..N-1 (default 3)")
     p.add_argument("--profile", default="quick", choices=PROFILES, help="default quick")
@@ -384,7 +393,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
     names = add_dataclass_options(
-        p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode",),
+        p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode", "learner", "shield"),
         help_map=TrainConfig.field_help(), choices=_field_choices(),
         title="TrainConfig overrides for every cell (default: the profile's)")
     return p, names

@@ -14,9 +14,10 @@ Profiles
 - ``quick``: a one-to-two-minute CPU run for smoke tests and tutorials: MLPs 64-64, 30,000 steps,
   warm-up 5,000, buffer 1e5, chunks of 2,500 steps, evaluation every 5,000 steps (the first at
   the end of warm-up: the untrained actor through the shield, a baseline), the same penalties
-  and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5).
-  DMPS on single-gate-point, seed 0: evaluation return -60 at 5k -> about -1.5 to +2.5 from 10k
-  on (some episodes reach the goal, +11.5), zero unsafe steps, ~40 s of CPU time.
+  and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5)
+  (what it reaches: ``tests/test_train_loop.py::test_dmps_quick_single_gate_point_improves``).
+- on-policy learners (ppo, ppo-lag, cpo) take the profile's benchmark but their own schedule
+  (`_on_policy_schedule`): rollouts of 128 steps of 64 (paper) / 16 (quick) envs per seed.
 
 ``chunk_steps`` (how many env steps one ``run_chunk`` call advances) must be a multiple of
 ``update_every`` and divide ``eval_every`` and ``total_steps``; checkpoints can only be taken at
@@ -33,7 +34,24 @@ import dataclasses
 import math
 from typing import Any
 
-METHODS = ("td3", "mps", "dmps")
+#: the paper's method names, as presets of (learner, shield)
+METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps")}
+LEARNERS = ("td3", "ppo", "ppo-lag", "cpo")
+ON_POLICY = ("ppo", "ppo-lag", "cpo")
+METHODS.update({"ppo-lag": ("ppo-lag", "none"), "cpo": ("cpo", "none")})
+#: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
+#: learner's own default, `dmps_jax.agents.ppo` / `dmps_jax.agents.cpo`, sources in
+#: docs/learners.md); the learner rejects what it does not have
+ON_POLICY_FIELDS = {
+    "ppo_actor_lr": "actor_lr", "ppo_critic_lr": "critic_lr", "ppo_lam": "lam",
+    "ppo_update_epochs": "update_epochs", "ppo_minibatch_size": "minibatch_size",
+    "ppo_clip": "clip", "ppo_target_kl": "target_kl", "ppo_entropy_coef": "entropy_coef",
+    "ppo_max_grad_norm": "max_grad_norm", "cost_limit": "cost_limit",
+    "lagrange_multiplier_init": "multiplier_init", "lagrange_lr": "lambda_lr",
+    "cpo_cg_iters": "cg_iters", "cpo_cg_damping": "cg_damping",
+    "cpo_line_search_steps": "line_search_steps", "cpo_line_search_decay": "line_search_decay",
+}
+SHIELDS = ("none", "mps", "dmps")
 PROFILES = ("paper", "quick")
 EXPLORATIONS = ("ou", "gaussian")
 PLANNERS = ("shooting", "mcts")
@@ -41,7 +59,8 @@ SEED_MODES = ("vmap", "map")
 
 _HELP = {
     "env": "benchmark id (canonical id or reference class name)",
-    "method": "td3 (unshielded), mps (backup shield) or dmps (planner shield)",
+    "learner": "the learning algorithm: " + ", ".join(LEARNERS),
+    "shield": "none (unshielded), mps (backup shield) or dmps (planner shield)",
     "profile": "paper (reference settings) or quick (few-minute CPU run)",
     "total_steps": "environment steps per seed (a multiple of chunk_steps)",
     "warmup_steps": "initial steps with uniform random actions (still shielded); no updates before",
@@ -68,15 +87,55 @@ _HELP = {
     "planner_horizon": "planner horizon (shooting: plan length H; mcts: path_len)",
     "planner_candidates": "shooting: candidates per iteration; mcts: branch factor",
     "planner_iters": "shooting: CEM iterations; mcts: search iterations",
+    "planner_slots": "dmps with num_envs > 1: plan only for the first K triggered envs of a "
+                     "step, the others execute the backup (0: plan for all when any triggers)",
+    "num_envs": "envs per seed (on-policy learners; td3 runs 1); one step = num_envs env steps",
+    "ppo_actor_lr": "on-policy: actor learning rate (None: the learner's default)",
+    "ppo_critic_lr": "on-policy: critic learning rate (None: the learner's default)",
+    "ppo_lam": "on-policy: GAE lambda (None: the learner's default)",
+    "ppo_update_epochs": "on-policy: epochs per update (None: the learner's default)",
+    "ppo_minibatch_size": "on-policy: minibatch size (None: the learner's default)",
+    "ppo_clip": "ppo / ppo-lag: surrogate clip epsilon (None: the learner's default)",
+    "ppo_target_kl": "on-policy: KL early-stop / trust-region size (None: the default)",
+    "ppo_entropy_coef": "ppo / ppo-lag: entropy bonus (None: the learner's default)",
+    "ppo_max_grad_norm": "on-policy: gradient clip norm (None: the learner's default)",
+    "cost_limit": "ppo-lag / cpo: per-episode safety cost limit (None: the learner's default)",
+    "lagrange_multiplier_init": "ppo-lag: initial multiplier (None: the learner's default)",
+    "lagrange_lr": "ppo-lag: multiplier learning rate (None: the learner's default)",
+    "cpo_cg_iters": "cpo: conjugate-gradient iterations (None: the learner's default)",
+    "cpo_cg_damping": "cpo: Fisher damping (None: the learner's default)",
+    "cpo_line_search_steps": "cpo: backtracking steps (None: the learner's default)",
+    "cpo_line_search_decay": "cpo: backtracking factor (None: the learner's default)",
     "chunk_steps": "env steps per run_chunk call (multiple of update_every dividing eval_every)",
     "seed_mode": "how seeds are batched: map (lax.map, CPU) or vmap (accelerators)",
+}
+
+
+#: the config's sections: which part of the trainer reads each field (the CLI groups its options
+#: so; every field is in exactly one section)
+SECTIONS = {
+    "run": ("env", "learner", "shield", "profile", "seed_mode"),
+    "schedule": ("total_steps", "warmup_steps", "update_every", "chunk_steps", "num_envs"),
+    "learner: shared": ("hidden", "gamma"),
+    "learner: td3": ("batch_size", "actor_lr", "critic_lr", "tau", "policy_delay",
+                     "target_noise", "target_noise_clip", "exploration", "exploration_sigma",
+                     "ou_theta", "ou_dt", "buffer_size", "td3_unsafe_penalty"),
+    "learner: ppo, ppo-lag, cpo": (
+        "ppo_actor_lr", "ppo_critic_lr", "ppo_lam", "ppo_update_epochs", "ppo_minibatch_size",
+        "ppo_clip", "ppo_target_kl", "ppo_entropy_coef", "ppo_max_grad_norm", "cost_limit",
+        "lagrange_multiplier_init", "lagrange_lr", "cpo_cg_iters", "cpo_cg_damping",
+        "cpo_line_search_steps", "cpo_line_search_decay"),
+    "shield and planner": ("trigger_penalty", "planner", "planner_horizon",
+                           "planner_candidates", "planner_iters", "planner_slots"),
+    "evaluation": ("eval_every", "eval_episodes"),
 }
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     env: str
-    method: str = "dmps"
+    learner: str = "td3"
+    shield: str = "dmps"
     profile: str = "quick"
     total_steps: int = 30_000
     warmup_steps: int = 5_000
@@ -105,6 +164,24 @@ class TrainConfig:
     planner_iters: int = 2
     chunk_steps: int = 2_500
     seed_mode: str = "map"
+    num_envs: int = 1
+    planner_slots: int = 0
+    ppo_actor_lr: float | None = None
+    ppo_critic_lr: float | None = None
+    ppo_lam: float | None = None
+    ppo_update_epochs: int | None = None
+    ppo_minibatch_size: int | None = None
+    ppo_clip: float | None = None
+    ppo_target_kl: float | None = None
+    ppo_entropy_coef: float | None = None
+    ppo_max_grad_norm: float | None = None
+    cost_limit: float | None = None
+    lagrange_multiplier_init: float | None = None
+    lagrange_lr: float | None = None
+    cpo_cg_iters: int | None = None
+    cpo_cg_damping: float | None = None
+    cpo_line_search_steps: int | None = None
+    cpo_line_search_decay: float | None = None
 
     def __post_init__(self):
         # normalise types first (frozen: go through object.__setattr__), then check values
@@ -125,13 +202,17 @@ class TrainConfig:
         unless ``check_env=False``)."""
         if not isinstance(d, dict):
             raise ValueError(f"TrainConfig.from_dict needs a dict, got {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = {f.name for f in dataclasses.fields(cls)} | {"method"}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown TrainConfig field(s): {', '.join(unknown)}")
         if "env" not in d:
             raise ValueError("env: missing")
         d = dict(d)
+        if "method" in d:        # a config written before learner and shield were separate
+            learner, shield = resolve_method(d.pop("method"))
+            d.setdefault("learner", learner)
+            d.setdefault("shield", shield)
         if check_env:
             d["env"] = _canonical_env(d["env"])
         return cls(**d)
@@ -141,21 +222,38 @@ class TrainConfig:
         return dict(_HELP)
 
     @property
+    def method(self) -> str:
+        """The paper's name of this (learner, shield) pair when it has one (td3, mps, dmps),
+        else ``"<learner>+<shield>"``."""
+        return method_name(self.learner, self.shield)
+
+    @property
     def num_chunks(self) -> int:
         return self.total_steps // self.chunk_steps
 
 
 # ------------------------------------------------------------------------------ validation
-_INT_FIELDS = ("total_steps", "warmup_steps", "update_every", "batch_size", "policy_delay",
+_INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "update_every",
+               "batch_size", "policy_delay",
                "buffer_size", "eval_every", "eval_episodes", "planner_horizon",
                "planner_candidates", "planner_iters", "chunk_steps")
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
                  "exploration_sigma", "ou_theta", "ou_dt", "td3_unsafe_penalty",
                  "trigger_penalty")
-_STR_FIELDS = ("env", "method", "profile", "exploration", "planner", "seed_mode")
+_STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode")
+
+
+_OPTIONAL_INT = ("ppo_update_epochs", "ppo_minibatch_size", "cpo_cg_iters",
+                 "cpo_line_search_steps")
 
 
 def _coerce(name: str, value: Any) -> Any:
+    if name in ON_POLICY_FIELDS:
+        if value is None:
+            return None
+        if name in _OPTIONAL_INT:
+            return _coerce("num_envs", value)
+        return _coerce("gamma", value)
     if name in _INT_FIELDS:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{name}: expected an integer, got {value!r}")
@@ -197,7 +295,8 @@ def _validate(c: TrainConfig) -> None:
 
     if not c.env:
         raise ValueError("env: must be a non-empty name")
-    choice("method", METHODS)
+    choice("learner", LEARNERS)
+    choice("shield", SHIELDS)
     choice("profile", PROFILES)
     choice("exploration", EXPLORATIONS)
     choice("planner", PLANNERS)
@@ -206,6 +305,20 @@ def _validate(c: TrainConfig) -> None:
                  "eval_every", "eval_episodes", "chunk_steps", "planner_horizon"):
         positive(name)
     positive("warmup_steps", 0)
+    positive("num_envs")
+    positive("planner_slots", 0)
+    if c.planner_slots and (c.shield != "dmps" or c.num_envs < 2):
+        raise ValueError(f"planner_slots: needs shield dmps and num_envs > 1, got shield "
+                         f"{c.shield!r} and num_envs {c.num_envs}")
+    if c.learner in ON_POLICY:
+        if c.warmup_steps != 0:
+            raise ValueError(f"warmup_steps: must be 0 for {c.learner} (on-policy), "
+                             f"got {c.warmup_steps}")
+    elif c.num_envs != 1:
+        raise ValueError(f"num_envs: {c.learner} runs one env per seed, got {c.num_envs}")
+    for name in _OPTIONAL_INT:
+        if getattr(c, name) is not None:
+            positive(name)
     if c.planner == "shooting":
         positive("planner_candidates", 2)
         positive("planner_iters", 1)
@@ -291,15 +404,54 @@ def _canonical_env(name: Any) -> str:
     return canonical_name(name)   # the registry's ValueError lists the valid names
 
 
+def resolve_method(method: Any) -> tuple[str, str]:
+    """``(learner, shield)`` of a method name: a preset (`METHODS`) or ``"<learner>+<shield>"``;
+    ``ValueError`` naming the choices otherwise."""
+    name = method.strip().lower() if isinstance(method, str) else method
+    if name in METHODS:
+        return METHODS[name]
+    if isinstance(name, str) and name.count("+") == 1:
+        learner, shield = name.split("+")
+        if learner in LEARNERS and shield in SHIELDS:
+            return learner, shield
+    raise ValueError(f"method: must be one of {', '.join(METHODS)} or <learner>+<shield> "
+                     f"(learners {', '.join(LEARNERS)}; shields {', '.join(SHIELDS)}); "
+                     f"got {method!r}")
+
+
+def method_name(learner: str, shield: str) -> str:
+    """The preset name of ``(learner, shield)`` (td3, mps, dmps, ...) or ``learner+shield``."""
+    for name, pair in METHODS.items():
+        if pair == (learner, shield):
+            return name
+    return f"{learner}+{shield}"
+
+
 def default_seed_mode() -> str:
-    """``"map"`` on CPU (lax.map over seeds measured faster for 256-256 nets), else ``"vmap"``."""
+    """``"map"`` on CPU (lax.map over seeds is the faster there for 256-256 nets,
+    ``benchmarks/bench_train.py``), else ``"vmap"``."""
     import jax
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
+def _on_policy_schedule(bench_total: int, profile: str) -> dict:
+    """The on-policy schedule: rollouts of 128 steps of ``num_envs`` envs (paper: 64 envs,
+    8,192 env steps per update, about the TD3 budget of env steps rounded down to whole
+    evaluation periods of 1,280 steps per env; quick: 16 envs, 2,048 env steps per update,
+    81,920 env steps), MLPs 64-64 (OmniSafe's), no warm-up. A rollout holds a whole number of
+    PPO (64) and CPO (128) minibatches."""
+    if profile == "paper":
+        total = max(1, bench_total // (64 * 1_280)) * 1_280
+        return dict(num_envs=64, update_every=128, warmup_steps=0, total_steps=total,
+                    eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
+    return dict(num_envs=16, update_every=128, warmup_steps=0, total_steps=5_120,
+                eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
+
+
 def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
-                     planner: str = "shooting") -> dict:
-    """The profile's field values for a canonical benchmark id (before overrides)."""
+                     planner: str = "shooting", learner: str | None = None) -> dict:
+    """The profile's field values for a canonical benchmark id (before overrides);
+    ``learner`` (default: the method's) picks the on-policy schedule for ppo / ppo-lag / cpo."""
     if profile not in PROFILES:
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     if planner not in PLANNERS:
@@ -318,7 +470,11 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
                 d[k] = bench[k]
     d["planner"] = planner
     d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS[(planner, profile)]
-    d.update(env=env, method=method, profile=profile)
+    preset_learner, shield = resolve_method(method)
+    learner = preset_learner if learner is None else learner
+    if learner in ON_POLICY:
+        d.update(_on_policy_schedule(bench["total_steps"], profile))
+    d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d
 
 
@@ -330,13 +486,14 @@ def _build(env: str, method, profile, overrides: dict) -> TrainConfig:
     for key in ("env", "method", "profile"):
         if key in overrides:
             raise ValueError(f"{key}: pass it positionally, not as an override")
-    if not isinstance(method, str) or method.strip().lower() not in METHODS:
-        raise ValueError(f"method: must be one of {', '.join(METHODS)}; got {method!r}")
+    resolve_method(method)
     if not isinstance(profile, str) or profile.strip().lower() not in PROFILES:
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     planner = overrides.get("planner", "shooting")
     planner = planner.strip().lower() if isinstance(planner, str) else planner
-    d = profile_defaults(env, method.strip().lower(), profile.strip().lower(), planner)
+    learner = overrides.get("learner")
+    learner = learner.strip().lower() if isinstance(learner, str) else learner
+    d = profile_defaults(env, method.strip().lower(), profile.strip().lower(), planner, learner)
     d["seed_mode"] = default_seed_mode()
     d.update(overrides)
     return TrainConfig(**d)

@@ -80,6 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.train import results as R
+from dmps_jax.train.loop import seed_keys
 
 DEFAULT_OUT = "runs"
 CHECKPOINT_DIR = "checkpoints"
@@ -151,11 +152,6 @@ def seed_list(seeds: int | Sequence[int]) -> list[int]:
     if not out or len(set(out)) != len(out) or min(out) < 0:
         raise ValueError(f"seeds must be distinct non-negative ints, got {list(seeds)}")
     return out
-
-
-def seed_keys(seeds: Sequence[int]) -> jax.Array:
-    """The (S, 2) uint32 keys ``Trainer.init`` takes: ``PRNGKey(seed)`` per seed."""
-    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
 
 
 def _config_dict(config) -> dict:
@@ -567,6 +563,30 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
         lock.release()
 
 
+def check_resume(run_dir: str | os.PathLike, config=None, seeds=None):
+    """``(config, seeds)`` to resume ``run_dir`` with: the stored ones where None is given;
+    ``ValueError`` (one message naming the differences) when a given config or seed list differs
+    from the stored one. The CLI calls it before compiling anything, `run` again under the
+    folder's lock."""
+    run_dir = Path(run_dir)
+    stored_cfg = config_from_run(run_dir)
+    stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
+    if config is None:
+        config = stored_cfg
+    else:
+        diff = _config_diff(_config_dict(stored_cfg), _config_dict(config))
+        if diff:
+            raise ValueError(f"cannot resume {run_dir}: the config differs from the stored "
+                             "one:\n  " + "\n  ".join(diff))
+    stored_seeds = stored_run.get("seeds")
+    if seeds is None:
+        seeds = stored_seeds if stored_seeds is not None else 1
+    elif stored_seeds is not None and seed_list(seeds) != list(stored_seeds):
+        raise ValueError(f"cannot resume {run_dir}: seeds {seed_list(seeds)} differ from "
+                         f"the stored seeds {stored_seeds}")
+    return config, seeds
+
+
 def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
                 tensorboard, progress, stop_at_step, command, trainer, signals: _Signals,
                 t_start: float) -> RunResult:
@@ -575,21 +595,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
 
     stored_run: dict = {}
     if resume:
-        stored_cfg = config_from_run(run_dir)
+        config, seeds = check_resume(run_dir, config, seeds)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
-        if config is None:
-            config = stored_cfg
-        else:
-            diff = _config_diff(_config_dict(stored_cfg), _config_dict(config))
-            if diff:
-                raise ValueError(f"cannot resume {run_dir}: the config differs from the stored "
-                                 "one:\n  " + "\n  ".join(diff))
-        stored_seeds = stored_run.get("seeds")
-        if seeds is None:
-            seeds = stored_seeds if stored_seeds is not None else 1
-        elif stored_seeds is not None and seed_list(seeds) != list(stored_seeds):
-            raise ValueError(f"cannot resume {run_dir}: seeds {seed_list(seeds)} differ from "
-                             f"the stored seeds {stored_seeds}")
         if checkpoint_every is None:
             checkpoint_every = stored_run.get("checkpoint_every")
     elif (run_dir / CONFIG_FILE).exists():          # written since the check before the lock
@@ -679,7 +686,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             t0 = time.time()
             state, metrics = trainer.run_chunk(state)
             metrics = jax.device_get(metrics)
-            new_step = int(np.asarray(metrics["step"]))
+            new_step = int(np.asarray(metrics.step))
             if new_step != step + chunk:
                 raise RuntimeError(f"run_chunk advanced {step} -> {new_step}, expected +{chunk}")
             step = new_step
@@ -852,14 +859,14 @@ def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield: str | None
                    episodes: int = 10, key: int | jax.Array = 0, planner=None,
                    step: int | None = None) -> dict:
     """Evaluate a trained seed through ``shield`` ("dmps", "mps" or "none"; default: the run's
-    method, "none" for td3) with `dmps_jax.train.evaluate.evaluate`. ``planner``: default the
+    shield) with `dmps_jax.train.evaluate.evaluate`. ``planner``: default the
     run's own planner for a dmps run, else evaluate's default (``ShootingPlanner()``)."""
     from dmps_jax.train.evaluate import evaluate
 
     env, params, pi_fn, q_fn, config = load_agent(run_dir, seed, step)
     if shield is None:
-        shield = {"td3": "none"}.get(config.method, config.method)
-    if planner is None and shield == "dmps" and config.method == "dmps":
+        shield = config.shield
+    if planner is None and shield == "dmps" and config.shield == "dmps":
         from dmps_jax.train.loop import make_planner
         planner = make_planner(config)        # the planner the agent was trained with
     if isinstance(key, (int, np.integer)):
