@@ -208,22 +208,29 @@ def test_conjugate_gradient_solves_spd_system():
     M = rng.normal(size=(6, 6))
     A = (M @ M.T + np.eye(6)).astype(np.float32)
     b = rng.normal(size=6).astype(np.float32)
-    x = conjugate_gradient(lambda v: jnp.asarray(A) @ v, jnp.asarray(b), 12)
+    x, ax = conjugate_gradient(lambda v: jnp.asarray(A) @ v, jnp.asarray(b), 12)
     np.testing.assert_allclose(np.asarray(x), np.linalg.solve(A, b), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(ax), A @ np.asarray(x), rtol=1e-4, atol=1e-4)
+    # a stack of right-hand sides at once
+    b2 = np.stack([b, -2 * b + 1])
+    X, _ = conjugate_gradient(lambda v: jnp.asarray(A) @ v, jnp.asarray(b2), 12)
+    np.testing.assert_allclose(np.asarray(X), np.linalg.solve(A, b2.T).T, rtol=1e-3, atol=1e-4)
 
 
 def test_cpo_line_search_takes_first_acceptable_fraction():
     direction = jnp.array([1.0, 0.0])
     # kl = |d|^2, cost change = d_0, improvement = d_0: accepted once kl <= 0.01 -> |d| <= 0.1
     ev = lambda d: (d[0], d[0], jnp.sum(d ** 2))
-    step, j = cpo_line_search(ev, direction, c=-1.0, case=3, target_kl=0.01, steps=15,
-                              decay=0.8)
+    step, j, (improve, dcost, kl) = cpo_line_search(ev, direction, c=-1.0, case=3,
+                                                    target_kl=0.01, steps=15, decay=0.8)
     k = int(np.ceil(np.log(0.1) / np.log(0.8)))           # first 0.8^k <= 0.1
     assert int(j) == k + 1 and float(step[0]) == pytest.approx(0.8 ** k, rel=1e-5)
+    assert float(kl) == pytest.approx(0.8 ** (2 * k), rel=1e-4)
+    assert float(improve) == float(dcost) == pytest.approx(0.8 ** k, rel=1e-5)
     # cost change must be <= max(-c, 0) = 0 when infeasible (c > 0): never here -> no step
-    step, j = cpo_line_search(ev, direction, c=0.5, case=1, target_kl=0.01, steps=15,
-                              decay=0.8)
-    assert int(j) == 0 and float(jnp.abs(step).sum()) == 0.0
+    step, j, taken = cpo_line_search(ev, direction, c=0.5, case=1, target_kl=0.01, steps=15,
+                                     decay=0.8)
+    assert int(j) == 0 and float(jnp.abs(step).sum()) == 0.0 and float(taken[2]) == 0.0
 
 
 # ---- probes with the full learners ---------------------------------------------------------
@@ -234,6 +241,7 @@ def test_cpo_line_search_takes_first_acceptable_fraction():
 T_, N_ = 8, 8
 SMALL = dict(obs_dim=1, action_dim=1, hidden=(16,), update_epochs=4, minibatch_size=32,
              actor_lr=3e-3)
+LAG_LIMIT = 0.2
 
 
 def bandit_rollout(agent, state, key, target, cost_above):
@@ -303,12 +311,81 @@ def ppo_train():
     return make_train(PPO(**SMALL), UPDATES)
 
 
+# short versions (default run): one update of each learner on a fixed bandit rollout
+@pytest.fixture(scope="module")
+def ppo_lag_one_update():
+    """PPO-Lag's update through `OnPolicyLearner`, compiled once; the multiplier it starts
+    from is part of the (traced) state."""
+    learner = OnPolicyLearner(PPO(lagrangian=True, cost_limit=LAG_LIMIT, **SMALL),
+                              num_envs=N_, num_steps=T_)
+
+    @jax.jit
+    def one(state, key):
+        ro = bandit_rollout(learner.algo, state, key, 0.5, 0.0)
+        new, store, metrics = learner.update(learner.storage(), ro, state, key, 0)
+        obs = jnp.zeros((1,))
+        move = learner.act_deterministic(new, obs) - learner.act_deterministic(state, obs)
+        return new, store, metrics, move[0]
+
+    return learner, one
+
+
+def test_ppo_short_ten_updates_approach_the_optimum():
+    """Plain PPO, 10 updates of 64 one-step episodes (reward -(a - 0.5)^2): the mean moves up
+    from its start below 0.5 and the reward improves. (It overshoots at first: with sigma ~ 1
+    and the env's clipping the stochastic policy's best mean lies above 0.5 until sigma
+    shrinks; the full probe, 60 updates on 2 seeds through the whole learner contract, which
+    asserts the optimum, is marked slow.)"""
+    learner = OnPolicyLearner(PPO(**SMALL), num_envs=N_, num_steps=T_)
+
+    @jax.jit
+    def run(key):
+        def body(state, k):
+            ro = bandit_rollout(learner.algo, state, k, 0.5, jnp.inf)
+            state, _, metrics = learner.update(learner.storage(), ro, state, k, 0)
+            return state, (jnp.mean(ro.reward), metrics["kl"].total)
+        return jax.lax.scan(body, learner.init(key), jax.random.split(key, 10))
+
+    key = jax.random.PRNGKey(9)
+    start = float(learner.act_deterministic(learner.init(key), jnp.zeros((1,)))[0])
+    state, (reward, kl) = run(key)
+    mean = float(learner.act_deterministic(state, jnp.zeros((1,)))[0])
+    assert start < 0.3 and mean > start + 0.2
+    assert np.mean(reward[-3:]) > np.mean(reward[:3])
+    assert np.all(np.asarray(kl) < 0.1)
+
+
+def test_ppo_lag_short_one_update_moves_against_cost_when_lambda_is_large(ppo_lag_one_update):
+    """The reward peaks at 0.5, every action above 0 costs 1, the policy starts at mean ~0:
+    with lambda ~ 0 one update moves the mean up (toward the reward, like plain PPO); with a
+    large lambda it moves down (away from the cost); lambda rises (cost 0.5 > limit 0.2)."""
+    learner, one = ppo_lag_one_update
+    state = learner.init(jax.random.PRNGKey(7))
+    assert float(learner.act_deterministic(state, jnp.zeros((1,)))[0]) < 0.5   # below the peak
+    key = jax.random.PRNGKey(8)
+    new, store, metrics, up = one(state, key)
+    assert float(up) > 0
+    assert float(new.lagrange.multiplier) > float(state.lagrange.multiplier)
+    assert int(store.t) == 0 and int(store.done_count) == 0           # cleared for the next
+    for name in learner.metric_names:
+        m = metrics[name]
+        assert int(m.count) in (0, 1) and np.isfinite(float(m.total)), name
+    assert int(metrics["cpo_case"].count) == 0                     # not CPO: no such number
+    heavy = state.replace(lagrange=state.lagrange.replace(multiplier=jnp.float32(20.0)))
+    _, _, _, down = one(heavy, key)
+    assert float(down) < 0
+    # the planner's critic: V(obs), the action ignored
+    v = learner.critic_fn(new)(jnp.zeros((3, 1)), jnp.ones((3, 1)))
+    assert v.shape == (3,) and np.array_equal(v, learner.algo.value(new, jnp.zeros((3, 1))))
+
+
 def _value(metrics, name):
     m = metrics[name]
     return np.where(np.asarray(m.count) > 0, np.asarray(m.total) / np.maximum(m.count, 1),
                     np.nan)
 
 
+@pytest.mark.slow
 def test_ppo_learns_bandit_optimum_vmapped_over_seeds(ppo_train):
     learner, train = ppo_train
     states, (metrics, ret, _) = train(SEEDS, 0.5, jnp.inf)
@@ -325,9 +402,8 @@ def test_ppo_learns_bandit_optimum_vmapped_over_seeds(ppo_train):
     assert v.shape == (2, 3) and np.all(np.isfinite(v)) and np.array_equal(v, v2)
 
 
-LAG_LIMIT = 0.2
 
-
+@pytest.mark.slow
 def test_ppo_lag_trades_reward_for_cost(ppo_train):
     """The reward peaks at 0.5 and every action above 0 costs 1: plain PPO ends up paying on
     almost every step; PPO-Lag with a per-episode limit of 0.2 (episodes are one step) raises

@@ -48,25 +48,34 @@ _EPS = 1e-8   # OmniSafe's guard in every division of the dual
 
 def conjugate_gradient(fvp, b, iters: int, residual_tol: float = 1e-10):
     """Approximate ``F^-1 b`` by ``iters`` conjugate-gradient steps (``fvp(v) = F v``, ``F``
-    symmetric positive definite); steps after the residual norm falls below ``residual_tol``
-    leave ``x`` unchanged (fixed shapes; OmniSafe's ``conjugate_gradients`` breaks there)."""
+    symmetric positive definite). ``b`` is one vector ``(n,)`` or a stack ``(k, n)`` solved at
+    once (``fvp`` vmapped: one Fisher-product graph for all, which halves CPO's compile time).
+    Returns ``(x, F x)`` (``F x`` tracked along the iterations, no extra product). Steps after a
+    residual norm falls below ``residual_tol`` leave that solution unchanged (fixed shapes;
+    OmniSafe's ``conjugate_gradients`` breaks there)."""
+    single = b.ndim == 1
+    B = b[None] if single else b
+    apply = jax.vmap(fvp)
+    dot = lambda u, v: jnp.sum(u * v, axis=-1)
+
     def body(_, carry):
-        x, r, p, rr, done = carry
-        z = fvp(p)
-        pz = jnp.dot(p, z)
-        alpha = rr / jnp.where(done, 1.0, pz)
-        x_n, r_n = x + alpha * p, r - alpha * z
-        rr_n = jnp.dot(r_n, r_n)
-        p_n = r_n + rr_n / jnp.where(done, 1.0, rr) * p
-        upd = lambda new, old: jnp.where(done, old, new)
-        return (upd(x_n, x), upd(r_n, r), upd(p_n, p), upd(rr_n, rr),
+        x, fx, r, p, rr, done = carry
+        z = apply(p)
+        alpha = (rr / jnp.where(done, 1.0, dot(p, z)))[:, None]
+        rr_n = dot(r - alpha * z, r - alpha * z)
+        beta = (rr_n / jnp.where(done, 1.0, rr))[:, None]
+        keep = done[:, None]
+        upd = lambda new, old: jnp.where(keep, old, new)
+        r_n = r - alpha * z
+        return (upd(x + alpha * p, x), upd(fx + alpha * z, fx), upd(r_n, r),
+                upd(r_n + beta * p, p), jnp.where(done, rr, rr_n),
                 done | (jnp.sqrt(rr_n) < residual_tol))
 
-    x0 = jnp.zeros_like(b)
-    rr0 = jnp.dot(b, b)
-    x, *_ = jax.lax.fori_loop(0, int(iters), body,
-                              (x0, b, b, rr0, jnp.sqrt(rr0) < residual_tol))
-    return x
+    rr0 = dot(B, B)
+    x, fx, *_ = jax.lax.fori_loop(
+        0, int(iters), body,
+        (jnp.zeros_like(B), jnp.zeros_like(B), B, B, rr0, jnp.sqrt(rr0) < residual_tol))
+    return (x[0], fx[0]) if single else (x, fx)
 
 
 @struct.dataclass
@@ -89,9 +98,8 @@ def cpo_direction(fvp, g, b, c, target_kl: float, cg_iters: int):
     ``d`` satisfies both). See the module docstring for the cases."""
     delta = jnp.float32(target_kl)
     c = jnp.asarray(c, jnp.float32)
-    x = conjugate_gradient(fvp, g, cg_iters)
-    p = conjugate_gradient(fvp, b, cg_iters)
-    q = jnp.dot(x, fvp(x))
+    (x, p), (fx, _) = conjugate_gradient(fvp, jnp.stack([g, b]), cg_iters)
+    q = jnp.dot(x, fx)
     r = jnp.dot(g, p)
     s = jnp.dot(b, p)
     A = q - r ** 2 / (s + _EPS)
@@ -138,7 +146,8 @@ def cpo_line_search(evaluate, direction, c, case, target_kl: float, steps: int, 
     evaluated at once (fixed shapes). ``evaluate(step) -> (reward_improvement, cost_change,
     kl)`` of the surrogate losses at ``theta_old + step``. Accepts the first candidate with a
     finite ``kl <= target_kl``, ``cost_change <= max(-c, 0)`` and, in cases 2-4,
-    ``reward_improvement >= 0``. Returns ``(step, accepted j + 1 or 0 when none)``."""
+    ``reward_improvement >= 0``. Returns ``(step, accepted j + 1 or 0 when none, (improvement,
+    cost change, kl) of the accepted candidate, zeros when none)``."""
     fracs = jnp.float32(decay) ** jnp.arange(int(steps), dtype=jnp.float32)
     improve, cost_change, kl = jax.vmap(lambda f: evaluate(f * direction))(fracs)
     ok = (jnp.isfinite(kl) & jnp.isfinite(improve) & jnp.isfinite(cost_change)
@@ -147,7 +156,8 @@ def cpo_line_search(evaluate, direction, c, case, target_kl: float, steps: int, 
     any_ok = jnp.any(ok)
     first = jnp.argmax(ok)
     frac = jnp.where(any_ok, fracs[first], 0.0)
-    return frac * direction, jnp.where(any_ok, first + 1, 0).astype(jnp.int32)
+    taken = tuple(jnp.where(any_ok, v[first], 0.0) for v in (improve, cost_change, kl))
+    return frac * direction, jnp.where(any_ok, first + 1, 0).astype(jnp.int32), taken
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,8 +226,9 @@ class CPO(OnPolicy):
             th = theta0 + d
             return lr0 - loss_r(th), loss_c(th) - lc0, kl(th)
 
-        d, accept = cpo_line_search(evaluate, direction, c, step.case, self.target_kl,
-                                    self.line_search_steps, self.line_search_decay)
+        d, accept, (improve, _, kl_new) = cpo_line_search(
+            evaluate, direction, c, step.case, self.target_kl, self.line_search_steps,
+            self.line_search_decay)
         actor = unravel(theta0 + d)
         state = state.replace(actor=actor)
         n = obs.shape[0]
@@ -234,8 +245,8 @@ class CPO(OnPolicy):
         state, (vloss, closs) = jax.lax.scan(epoch, state,
                                              jax.random.split(key, self.update_epochs))
         info = UpdateInfo(
-            actor_loss=loss_r(theta0 + d), value_loss=jnp.mean(vloss),
-            cost_value_loss=jnp.mean(closs), kl=kl(theta0 + d),
+            actor_loss=lr0 - improve, value_loss=jnp.mean(vloss),
+            cost_value_loss=jnp.mean(closs), kl=kl_new,
             entropy=gaussian_entropy(actor["log_std"]),
             epochs=jnp.int32(self.update_epochs), multiplier=jnp.float32(jnp.nan),
             ep_cost=ep_cost, cpo_case=step.case, accept_step=accept)

@@ -297,10 +297,6 @@ class OnPolicy:
         m = self.minibatch_size
         return jnp.reshape(jnp.argsort(jax.random.uniform(key, (n,))), (n // m, m))
 
-    def _kl(self, old_actor, new_actor, obs):
-        return jnp.mean(gaussian_kl(self.mean_apply(old_actor, obs), old_actor["log_std"],
-                                    self.mean_apply(new_actor, obs), new_actor["log_std"]))
-
     def _finish(self, state: OnPolicyState, rollout: Rollout, ep_cost, seen) -> OnPolicyState:
         stats = update_stats(state.obs_stats, rollout.obs) if self.obs_normalize \
             else state.obs_stats
@@ -377,7 +373,11 @@ class PPO(OnPolicy):
         batch = dict(batch, adv=adv)
         n = batch["logp"].shape[0]
         lr = self.actor_lr_at(state.updates)
-        old_actor = state.actor
+        old_mean, old_log_std = self.mean_apply(state.actor, batch["obs"]), state.actor["log_std"]
+
+        def kl_to_old(actor):
+            return jnp.mean(gaussian_kl(old_mean, old_log_std,
+                                        self.mean_apply(actor, batch["obs"]), actor["log_std"]))
 
         def minibatch(s, idx):
             mb = jax.tree_util.tree_map(lambda x: x[idx], batch)
@@ -387,21 +387,20 @@ class PPO(OnPolicy):
             return s.replace(actor=actor, actor_opt=aopt), (aloss, vloss, closs)
 
         def epoch(carry, k):
-            s, active = carry
+            s, active, kl = carry
             new, losses = jax.lax.scan(minibatch, s, self._minibatches(k, n))
-            s = _select(active, new, s)
-            kl = self._kl(old_actor, s.actor, batch["obs"])
-            stop = self.kl_early_stop & (kl > self.target_kl)
-            return (s, active & ~stop), (jax.tree_util.tree_map(jnp.mean, losses), active)
+            new_kl = kl_to_old(new.actor)
+            s, kl = _select(active, new, s), jnp.where(active, new_kl, kl)
+            stop = self.kl_early_stop & (new_kl > self.target_kl)
+            return (s, active & ~stop, kl), (jax.tree_util.tree_map(jnp.mean, losses), active)
 
         keys = jax.random.split(key, self.update_epochs)
-        (state, _), ((aloss, vloss, closs), ran) = jax.lax.scan(
-            epoch, (state, jnp.array(True)), keys)
+        (state, _, kl), ((aloss, vloss, closs), ran) = jax.lax.scan(
+            epoch, (state, jnp.array(True), jnp.float32(0.0)), keys)
         w = ran.astype(jnp.float32) / jnp.sum(ran)
         info = UpdateInfo(
             actor_loss=jnp.sum(w * aloss), value_loss=jnp.sum(w * vloss),
-            cost_value_loss=jnp.sum(w * closs),
-            kl=self._kl(old_actor, state.actor, batch["obs"]),
+            cost_value_loss=jnp.sum(w * closs), kl=kl,
             entropy=gaussian_entropy(state.actor["log_std"]),
             epochs=jnp.sum(ran).astype(jnp.int32), multiplier=multiplier, ep_cost=ep_cost,
             cpo_case=jnp.int32(-1), accept_step=jnp.int32(-1))
