@@ -207,6 +207,8 @@ def init_gaussian_actor(key, hidden, obs_dim: int, action_dim: int):
     return {"mean": mean, "log_std": jnp.zeros((action_dim,), jnp.float32)}
 
 
-def init_value(key, hidden, obs_dim: int):
-    """Parameters of a state-value network ``obs -> scalar`` (torch init)."""
-    return torch_init(key, TanhMLP(tuple(hidden), 1), jnp.zeros((obs_dim,), jnp.float32))
+def init_value(key, hidden, obs_dim: int, stack: int | None = None):
+    """Parameters of a state-value network ``obs -> scalar`` (torch init); ``stack``: that many
+    independent networks stacked on a leading axis."""
+    return torch_init(key, TanhMLP(tuple(hidden), 1), jnp.zeros((obs_dim,), jnp.float32),
+                      stack=stack)

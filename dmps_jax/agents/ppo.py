@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
-from jax.flatten_util import ravel_pytree
 
 from dmps_jax.agents.lagrange import Lagrange
 from dmps_jax.agents.learner import Learner, Mean
@@ -84,11 +83,10 @@ class DeterministicPolicy:
 @struct.dataclass
 class OnPolicyState:
     actor: dict              # {"mean": MLP params, "log_std": (action_dim,)}
-    critic: object           # reward value V(obs)
-    cost_critic: object      # cost value V_C(obs) (None for plain PPO)
+    critics: object          # value networks stacked on a leading axis K: [V] (plain PPO) or
+                             # [V, V_C] (reward, cost): one batched network, two critics
     actor_opt: object        # Adam state (None for CPO, whose actor step is not gradient descent)
-    critic_opt: object
-    cost_critic_opt: object
+    critics_opt: object      # Adam state of the critics (rows of the raveled stack)
     obs_stats: ObsStats
     lagrange: object         # LagrangeState (PPO-Lag) or None
     ep_cost: jax.Array       # () latest mean episode cost measured (0 before any episode ended)
@@ -113,22 +111,48 @@ class UpdateInfo:
     accept_step: jax.Array      # CPO's accepted line-search step (1-based, 0: none; -1 otherwise)
 
 
-def _adam(max_grad_norm: float):
-    """Gradient clipping by global norm, then Adam's scaling; the learning rate is applied by the
-    caller (so that it can decay without re-building the optimiser). It runs on the parameters
-    raveled into one vector (`_adam_init`, `_descend`): the same numbers as leaf by leaf (both
-    steps are element-wise or global), in far fewer XLA ops (compile time)."""
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam())
+def _ravel_rows(tree):
+    """``(flat (K, P), unravel)`` for a pytree whose leaves share a leading axis ``K``."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    k = leaves[0].shape[0]
+    sizes = [math.prod(x.shape[1:]) for x in leaves]
+    flat = jnp.concatenate([x.reshape(k, -1) for x in leaves], axis=1)
+
+    def unravel(f):
+        out, start = [], 0
+        for x, n in zip(leaves, sizes):
+            out.append(f[:, start:start + n].reshape(x.shape))
+            start += n
+        return jax.tree_util.tree_unflatten(treedef, out)
+
+    return flat, unravel
 
 
-def _adam_init(params, max_grad_norm: float):
-    return _adam(max_grad_norm).init(ravel_pytree(params)[0])
+def _adam_init(rows_tree):
+    """Adam state of a stack of networks (`_descend`)."""
+    return optax.scale_by_adam().init(_ravel_rows(rows_tree)[0])
 
 
-def _descend(params, opt_state, grads, lr, max_grad_norm):
-    flat, unravel = ravel_pytree(params)
-    upd, opt_state = _adam(max_grad_norm).update(ravel_pytree(grads)[0], opt_state, flat)
+def _descend(rows_tree, opt_state, grads, lr, max_grad_norm):
+    """One step for each network of a stack (leading axis ``K``): its gradient clipped to a
+    global norm of ``max_grad_norm`` (per network, as ``clip_grad_norm_`` per optimiser in
+    OmniSafe), then Adam, then ``- lr * update``. Raveled into one ``(K, P)`` array: the same
+    numbers as leaf by leaf and network by network (Adam is element-wise), in far fewer XLA
+    ops."""
+    flat, unravel = _ravel_rows(rows_tree)
+    g = _ravel_rows(grads)[0]
+    norm = jnp.sqrt(jnp.sum(jnp.square(g), axis=1, keepdims=True))
+    g = jnp.where(norm < max_grad_norm, g, g * (max_grad_norm / norm))
+    upd, opt_state = optax.scale_by_adam().update(g, opt_state, flat)
     return unravel(flat - lr * upd), opt_state
+
+
+def _stack1(tree):
+    return jax.tree_util.tree_map(lambda x: x[None], tree)
+
+
+def _unstack1(tree):
+    return jax.tree_util.tree_map(lambda x: x[0], tree)
 
 
 def _select(pred, a, b):
@@ -179,8 +203,12 @@ class OnPolicy:
         """Whether the learner trains a cost critic and reads episode costs."""
         return True
 
+    @property
+    def num_critics(self) -> int:
+        return 2 if self.use_cost else 1
+
     def _actor_opt_init(self, actor):
-        return _adam_init(actor, self.max_grad_norm)
+        return _adam_init(_stack1(actor))
 
     def _lagrange_init(self):
         return None
@@ -195,16 +223,12 @@ class OnPolicy:
         return ValueApply(self.hidden)
 
     def init(self, key) -> OnPolicyState:
-        ka, kv, kc = jax.random.split(key, 3)
+        ka, kv = jax.random.split(key)
         actor = init_gaussian_actor(ka, self.hidden, self.obs_dim, self.action_dim)
-        critic = init_value(kv, self.hidden, self.obs_dim)
-        cost_critic = init_value(kc, self.hidden, self.obs_dim) if self.use_cost else None
+        critics = init_value(kv, self.hidden, self.obs_dim, stack=self.num_critics)
         return OnPolicyState(
-            actor=actor, critic=critic, cost_critic=cost_critic,
-            actor_opt=self._actor_opt_init(actor),
-            critic_opt=_adam_init(critic, self.max_grad_norm),
-            cost_critic_opt=_adam_init(cost_critic, self.max_grad_norm) if self.use_cost
-            else None,
+            actor=actor, critics=critics, actor_opt=self._actor_opt_init(actor),
+            critics_opt=_adam_init(critics),
             obs_stats=init_stats(self.obs_dim), lagrange=self._lagrange_init(),
             ep_cost=jnp.float32(0.0), ep_cost_seen=jnp.array(False), updates=jnp.int32(0))
 
@@ -230,7 +254,13 @@ class OnPolicy:
         return self.value_fn(state)(obs)
 
     def cost_value(self, state: OnPolicyState, obs):
-        return self.value_apply(state.cost_critic, self._norm(state, obs))
+        """``V_C(obs)`` (learners with a cost critic)."""
+        cost = jax.tree_util.tree_map(lambda x: x[1], state.critics)
+        return self.value_apply(cost, self._norm(state, obs))
+
+    def _values(self, critics, obs):
+        """All critics at once: shape ``(K,) + obs.shape[:-1]``."""
+        return jax.vmap(self.value_apply, in_axes=(0, None))(critics, obs)
 
     def pi_fn(self, state: OnPolicyState) -> jax.tree_util.Partial:
         """``pi_fn(obs) -> clip(mean, -1, 1)`` as a pytree (weights and obs stats are leaves)."""
@@ -242,7 +272,7 @@ class OnPolicy:
         """``value_fn(obs) -> V(obs)`` as a pytree: what the DMPS planner scores look-aheads with
         (the trainer wraps it as a critic that ignores the action)."""
         return jax.tree_util.Partial(Normalized(self.value_apply),
-                                     (state.critic, self._stats(state)))
+                                     (_unstack1(state.critics), self._stats(state)))
 
     # -- the update's shared parts ----------------------------------------------------------
     def _episode_cost(self, state: OnPolicyState, rollout: Rollout):
@@ -256,41 +286,37 @@ class OnPolicy:
             raise ValueError(f"{type(self).__name__}: the rollout's T * N = {n} samples must be "
                              f"a multiple of minibatch_size = {self.minibatch_size}")
         obs, next_obs = self._norm(state, rollout.obs), self._norm(state, rollout.next_obs)
-        v, nv = (self.value_apply(state.critic, o) for o in (obs, next_obs))
-        adv_r, ret_r = gae(rollout.reward, v, nv, rollout.terminated, rollout.truncated,
+        vals = self._values(state.critics, jnp.stack([obs, next_obs]))   # (K, 2, T, N)
+        v, nv = vals[:, 0], vals[:, 1]                                    # V(s), V(s') per critic
+        adv_r, ret_r = gae(rollout.reward, v[0], nv[0], rollout.terminated, rollout.truncated,
                            self.gamma, self.lam)
         flat = lambda x: jnp.reshape(x, (-1,) + x.shape[2:])
         batch = {"obs": flat(obs), "action": flat(rollout.action), "logp": flat(rollout.logp),
                  "adv_r": normalize_advantage(flat(adv_r)), "ret_r": flat(ret_r)}
         if self.use_cost:
-            vc, nvc = (self.value_apply(state.cost_critic, o) for o in (obs, next_obs))
-            adv_c, ret_c = gae(rollout.cost, vc, nvc, rollout.terminated, rollout.truncated,
-                               self.cost_gamma, self.cost_lam)
+            adv_c, ret_c = gae(rollout.cost, v[1], nv[1], rollout.terminated,
+                               rollout.truncated, self.cost_gamma, self.cost_lam)
             batch["adv_c"] = normalize_advantage(flat(adv_c), center_only=True)
             batch["ret_c"] = flat(ret_c)
         return batch
 
-    def _critic_loss(self, params, obs, target):
-        sq = sum(jnp.sum(jnp.square(p)) for p in jax.tree_util.tree_leaves(params))
-        return jnp.mean(jnp.square(self.value_apply(params, obs) - target)) + \
-            self.critic_norm_coef * sq
-
-    def _critic_step(self, params, opt, obs, target):
-        loss, grads = jax.value_and_grad(self._critic_loss)(params, obs, target)
-        params, opt = _descend(params, opt, grads, self.critic_lr, self.max_grad_norm)
-        return params, opt, loss
+    def _critics_loss(self, critics, obs, targets):
+        """``sum_k (MSE_k + critic_norm_coef * |params_k|^2)`` and the MSEs ``(K,)``; the
+        critics' parameters are disjoint, so each gets the gradient of its own loss."""
+        mse = jnp.mean(jnp.square(self._values(critics, obs) - targets), axis=1)
+        sq = sum(jnp.sum(jnp.square(x).reshape(x.shape[0], -1), axis=1)
+                 for x in jax.tree_util.tree_leaves(critics))
+        return jnp.sum(mse + self.critic_norm_coef * sq), mse
 
     def _critics_step(self, state: OnPolicyState, mb):
-        """One step of the reward critic and (if used) the cost critic on a minibatch."""
-        critic, copt, vloss = self._critic_step(state.critic, state.critic_opt, mb["obs"],
-                                                mb["ret_r"])
-        state = state.replace(critic=critic, critic_opt=copt)
-        closs = jnp.float32(jnp.nan)
-        if self.use_cost:
-            cc, ccopt, closs = self._critic_step(state.cost_critic, state.cost_critic_opt,
-                                                 mb["obs"], mb["ret_c"])
-            state = state.replace(cost_critic=cc, cost_critic_opt=ccopt)
-        return state, vloss, closs
+        """One step of every critic on a minibatch: ``(state, reward MSE, cost MSE or NaN)``."""
+        targets = jnp.stack([mb["ret_r"], mb["ret_c"]]) if self.use_cost else mb["ret_r"][None]
+        (_, mse), grads = jax.value_and_grad(self._critics_loss, has_aux=True)(
+            state.critics, mb["obs"], targets)
+        critics, opt = _descend(state.critics, state.critics_opt, grads, self.critic_lr,
+                                self.max_grad_norm)
+        closs = mse[1] if self.use_cost else jnp.float32(jnp.nan)
+        return state.replace(critics=critics, critics_opt=opt), mse[0], closs
 
     def _minibatches(self, key, n: int):
         """A random partition of ``range(n)`` into minibatches, ``(n // m, m)`` indices."""
@@ -383,8 +409,9 @@ class PPO(OnPolicy):
             mb = jax.tree_util.tree_map(lambda x: x[idx], batch)
             s, vloss, closs = self._critics_step(s, mb)
             aloss, grads = jax.value_and_grad(self.actor_loss)(s.actor, mb, mb["adv"])
-            actor, aopt = _descend(s.actor, s.actor_opt, grads, lr, self.max_grad_norm)
-            return s.replace(actor=actor, actor_opt=aopt), (aloss, vloss, closs)
+            actor, aopt = _descend(_stack1(s.actor), s.actor_opt, _stack1(grads), lr,
+                                   self.max_grad_norm)
+            return s.replace(actor=_unstack1(actor), actor_opt=aopt), (aloss, vloss, closs)
 
         def epoch(carry, k):
             s, active, kl = carry
