@@ -479,3 +479,19 @@ def test_bad_configs_raise():
     ro = jax.eval_shape(lambda: R.init_rollout(8, 8, 1, 1))
     with pytest.raises(ValueError, match="multiple of minibatch_size"):
         jax.eval_shape(agent.update, state, ro, jax.random.PRNGKey(1))
+
+
+@pytest.mark.parametrize("algo", [PPO(**SMALL), PPO(lagrangian=True, **SMALL),
+                                  CPO(obs_dim=1, action_dim=1, hidden=(16,), minibatch_size=32)],
+                         ids=["ppo", "ppo-lag", "cpo"])
+def test_update_vmaps_over_seeds(algo):
+    """``init`` and ``update`` vmap over a seed axis (traced only: shapes, no compile)."""
+    seeds = jax.random.split(jax.random.PRNGKey(0), 3)
+    states = jax.eval_shape(jax.vmap(algo.init), seeds)
+    ro = jax.eval_shape(jax.vmap(lambda s, k: bandit_rollout(algo, s, k, 0.5, 0.0)), states,
+                        seeds)
+    new, info = jax.eval_shape(jax.vmap(algo.update), states, ro, seeds)
+    assert jax.tree_util.tree_structure(new) == jax.tree_util.tree_structure(states)
+    assert all(a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(new),
+                                                  jax.tree_util.tree_leaves(states)))
+    assert info.kl.shape == (3,) and info.ep_cost.shape == (3,)
