@@ -396,7 +396,8 @@ class PPO(OnPolicy):
             state = state.replace(lagrange=lag)
             multiplier = lag.multiplier
             adv = (adv - multiplier * batch["adv_c"]) / (1.0 + multiplier)
-        batch = dict(batch, adv=adv)
+        keep = ("obs", "action", "logp", "ret_r") + (("ret_c",) if self.use_cost else ())
+        batch = dict({k: batch[k] for k in keep}, adv=adv)    # what the minibatches read
         n = batch["logp"].shape[0]
         lr = self.actor_lr_at(state.updates)
         old_mean, old_log_std = self.mean_apply(state.actor, batch["obs"]), state.actor["log_std"]
