@@ -340,6 +340,104 @@ class DynamicEnv(SafeEnv):
         ends_ok = self.is_safe(state, params) & self.is_safe(next_state, params)
         return ends_ok & jnp.all(self._pieces_clear(state, next_state, params, grid()))
 
+    # ---- robust certification, point agents (`dmps_jax.envs.robust`, docs/robust.md)
+    @property
+    def disturbance_dim(self) -> int:
+        """4 for the point (``pos``, ``vel``); 0 for the car (not available: its heading enters
+        the position update through ``cos`` and ``sin``, which no monotone bound covers)."""
+        return 0 if self.car else 4
+
+    def agent_vector(self, state) -> Array:
+        """``(px, py, vx, vy)`` of a point agent."""
+        if self.car:
+            raise self._no_robust()
+        return jnp.concatenate([state.pos, state.vel])
+
+    def with_agent_vector(self, state, x):
+        if self.car:
+            raise self._no_robust()
+        return state.replace(pos=x[:2], vel=x[2:])
+
+    def disturbance_relations(self, W, params) -> list[str]:
+        """The velocity disturbance must not outrun the brake: ``W_v <= max_act dt / 2`` (a
+        braked point then stays within one brake step of rest)."""
+        out = super().disturbance_relations(W, params)
+        stop = float(params.max_act) * float(params.dt)
+        if float(max(W[2:])) > stop / 2:
+            out.append(f"velocity disturbance {float(max(W[2:])):g} > max_act*dt/2={stop / 2:g}")
+        return out
+
+    def _pad_scale(self, x_lo, x_hi, fx_lo, fx_hi, params) -> Array:
+        """Per component magnitudes of one point step: positions ``|p| + |p'| + |v| dt``,
+        velocities ``|v| + |v'| + max_act dt``."""
+        def mag(*xs):
+            return jnp.max(jnp.abs(jnp.concatenate(xs)))
+        dt, m = f32(params.dt), f32(params.max_act)
+        pos = mag(x_lo[:2], x_hi[:2]) + mag(fx_lo[:2], fx_hi[:2]) + mag(x_lo[2:], x_hi[2:]) * dt
+        vel = mag(x_lo[2:], x_hi[2:]) + mag(fx_lo[2:], fx_hi[2:]) + m * dt
+        return jnp.stack([pos, pos, vel, vel])
+
+    def box_step(self, lo, hi, action, W, params):
+        """The point's step is monotone in the state for a fixed action (``p + v dt``, a clip
+        of ``v + a dt``): the corners' images, padded, plus the disturbance."""
+        if self.car:
+            raise self._no_robust()
+        image = self._monotone_image(lo, hi, lambda s: self.dynamics(s, action, params),
+                                     self._pad_scale, params)
+        return self._box_out(*image, W)
+
+    def _box_backup_modes(self, lo, hi, params) -> tuple[Array, Array]:
+        """``(surely_out, surely_brake)``: every state of the box takes the backup's move-out
+        branch / its brake branch, with a float32 tolerance (gate and obstacle envs)."""
+        raise NotImplementedError
+
+    def box_backup_step(self, lo, hi, W, params):
+        """Both branches of the point's backup (move out, brake) are monotone closed-loop
+        maps; the image of the branch every state of the box takes, or the hull of both where
+        the box straddles the switch."""
+        if self.car:
+            raise self._no_robust()
+        dt, m = params.dt, params.max_act
+        brake = self._monotone_image(
+            lo, hi, lambda s: self.dynamics(s, self._brake(s, params), params),
+            self._pad_scale, params)
+        move = self._monotone_image(
+            lo, hi, lambda s: self.dynamics(s, point_move_out(s.pos, dt, m), params),
+            self._pad_scale, params)
+        surely_out, surely_brake = self._box_backup_modes(lo, hi, params)
+        from dmps_jax.envs.robust import hull
+        xl, xh = hull(move[2:], brake[2:], ~surely_brake, ~surely_out)
+        return self._box_out(brake[0], brake[1], xl, xh, W)
+
+    def _box_region_clear(self, plo, phi, scale, params, factor: float = 1.0) -> Array:
+        """True iff the position box ``[plo, phi]`` lies outside every region a hazard can
+        reach, with ``factor`` times the float32 tolerance (gate and obstacle envs)."""
+        raise NotImplementedError
+
+    def box_is_stable(self, lo, hi, W, params) -> Array:
+        """Robust stable set of a point (`SafeEnv.box_is_stable`): every speed component within
+        one brake step of rest (``|v| <= max_act dt``), and the position box, grown by the
+        farthest the braked point can drift until the time limit, outside every hazard region.
+        The brake zeroes the nominal velocity each step, so under the disturbance it stays
+        within ``vb = max(|v|, W_v + pad)``, and the position moves at most ``vb dt + W_p``
+        per step (plus its rounding); over ``n = max_steps - steps`` steps the box grows by
+        ``R = n (vb dt + W_p + 3e-6 scale)``. One backup step later the same holds with
+        ``n - 1`` and a smaller drift, so the set is robustly invariant until the time limit."""
+        if self.car:
+            raise self._no_robust()
+        dt, m = f32(params.dt), f32(params.max_act)
+        stop = m * dt
+        xl, xh = self.agent_vector(lo), self.agent_vector(hi)
+        vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
+        w_p, w_v = jnp.max(W[:2]), jnp.max(W[2:])
+        vb = jnp.maximum(vmax, w_v + f32(3e-6) * stop + f32(1e-6) * w_v)
+        n = jnp.maximum(jnp.asarray(params.max_steps, jnp.int32) - lo.steps, 0).astype(jnp.float32)
+        drift = vb * dt + w_p
+        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + n * drift
+        reach = n * (drift + f32(3e-6) * scale) * f32(1.0 + 1e-6)
+        clear = self._box_region_clear(xl[:2] - reach, xh[:2] + reach, scale, params, 2.0)
+        return (vmax <= stop * f32(1.0 - 1e-6)) & clear & self._finite(lo) & self._finite(hi)
+
     # ---- drawing (host side)
     def draw(self, ax, state, params):
         """Draw ``state`` on a matplotlib ``ax``: the hazards (`_draw_hazards`), the goal (the

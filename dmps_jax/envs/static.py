@@ -226,6 +226,82 @@ class StaticEnv(SafeEnv):
         # the clip keeps the float32 round-off of the inverse map (1.0000001) inside [-1, 1]
         return jnp.clip(self.from_physical(u), -1.0, 1.0)
 
+    # ---- robust certification (docs/robust.md) ----------------------------------------
+    @property
+    def disturbance_dim(self) -> int:
+        """The raw vector ``x``: ``(px, py, vx, vy)`` or ``(p, v)``."""
+        return len(self.init_x)
+
+    def agent_vector(self, state) -> Array:
+        return state.x
+
+    def with_agent_vector(self, state, x):
+        return state.replace(x=x)
+
+    def _stop(self, params) -> Array:
+        """The speed one brake step removes in either direction: ``min(-low_a, high_a)
+        act_gain dt``."""
+        u = min(-min(self.act_low), min(self.act_high))
+        return jnp.float32(u) * jnp.asarray(params.act_gain, jnp.float32) \
+            * jnp.asarray(params.dt, jnp.float32)
+
+    def disturbance_relations(self, W, params) -> list[str]:
+        """The velocity disturbance must not outrun the brake: ``W_v <= min(-low_a, high_a)
+        act_gain dt / 2``."""
+        out = super().disturbance_relations(W, params)
+        stop = float(self._stop(params))
+        w_v = float(max(W[self.action_dim:]))
+        if w_v > stop / 2:
+            out.append(f"velocity disturbance {w_v:g} > the brake's {stop / 2:g} per step")
+        return out
+
+    def _pad_scale(self, x_lo, x_hi, fx_lo, fx_hi, params) -> Array:
+        """Per component magnitudes of one step: positions ``|p| + |p'| + pos_gain |v| dt``,
+        velocities ``|v| + |v'| + act_gain dt max|u|``, plus ``rest_snap / REL_PAD`` (the snap
+        to rest is monotone but jumps by up to ``rest_snap``)."""
+        from dmps_jax.envs.robust import REL_PAD
+        n = self.action_dim
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+
+        def mag(*xs):
+            return jnp.max(jnp.abs(jnp.concatenate(xs)))
+        umax = max(max(abs(v) for v in self.act_low), max(abs(v) for v in self.act_high))
+        pos = (mag(x_lo[:n], x_hi[:n]) + mag(fx_lo[:n], fx_hi[:n])
+               + f(params.pos_gain) * f(params.dt) * mag(x_lo[n:], x_hi[n:]))
+        vel = (mag(x_lo[n:], x_hi[n:]) + mag(fx_lo[n:], fx_hi[n:])
+               + f(params.act_gain) * f(params.dt) * f(umax) + f(params.rest_snap) / f(REL_PAD))
+        return jnp.concatenate([jnp.full((n,), pos), jnp.full((n,), vel)])
+
+    def _pad_v(self, W, params) -> Array:
+        """A bound of the velocity pad of a braked box (speeds within `_stop`)."""
+        from dmps_jax.envs.robust import REL_PAD
+        umax = max(max(abs(v) for v in self.act_low), max(abs(v) for v in self.act_high))
+        g = jnp.asarray(params.act_gain, jnp.float32) * jnp.asarray(params.dt, jnp.float32)
+        w_v = jnp.max(W[self.action_dim:])
+        return (jnp.float32(REL_PAD) * (2 * self._stop(params) + g * umax + w_v) * 1.01
+                + jnp.asarray(params.rest_snap, jnp.float32))
+
+    def box_step(self, lo, hi, action, W, params):
+        """For a fixed action the step is monotone in the state (``p + pos_gain v dt``,
+        ``v + act_gain u dt``, the snap to rest): the corners' images, padded, plus the
+        disturbance."""
+        if not self.disturbance_dim:
+            raise self._no_robust()
+        image = self._monotone_image(lo, hi, lambda s: self.dynamics(s, action, params),
+                                     self._pad_scale, params)
+        return self._box_out(*image, W)
+
+    def box_backup_step(self, lo, hi, W, params):
+        """The braking backup in closed loop, ``v + act_gain dt clip(-v / (act_gain dt), low_a,
+        high_a)``, is monotone in ``v`` over the reals: the corners' images, padded, plus the
+        disturbance."""
+        if not self.disturbance_dim:
+            raise self._no_robust()
+        image = self._monotone_image(
+            lo, hi, lambda s: self.dynamics(s, self.backup_action(s, params), params),
+            self._pad_scale, params)
+        return self._box_out(*image, W)
+
     # ---- drawing (host side, not jittable) --------------------------------------------
     def _xy(self, state):
         return np.asarray(jax.device_get(state.x), dtype=np.float64)
@@ -292,6 +368,36 @@ class _BoxEnv(StaticEnv):
 
     def _reference_stable_x(self, x):
         return (jnp.abs(x[2]) < self.stable_speed) & (jnp.abs(x[3]) < self.stable_speed)
+
+    def _box_clear(self, plo, phi, tol) -> Array:
+        x0, x1, y0, y1 = self.box
+        return ((phi[0] < x0 - tol) | (plo[0] > x1 + tol) | (phi[1] < y0 - tol)
+                | (plo[1] > y1 + tol))
+
+    def box_is_safe(self, lo, hi, params) -> Array:
+        """The position box misses the closed unsafe box (exact: float32 bounds against the
+        box's small integers)."""
+        return (self._box_clear(lo.x[:2], hi.x[:2], 0.0) & all_finite(lo.x)
+                & all_finite(hi.x))
+
+    def box_is_stable(self, lo, hi, W, params) -> Array:
+        """Every speed within one brake step of rest (`_stop`), and the position box, grown by
+        the farthest the braked point can drift until the time limit (``n = max_steps -
+        steps`` steps of at most ``pos_gain vb dt + W_p``, ``vb = max(|v|, W_v + pad)``, plus
+        their rounding), misses the unsafe box. Robustly invariant until the time limit, as
+        for the dynamic point envs (`DynamicEnv.box_is_stable`)."""
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        xl, xh = lo.x, hi.x
+        vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
+        w_p, w_v = jnp.max(W[:2]), jnp.max(W[2:])
+        vb = jnp.maximum(vmax, w_v + self._pad_v(W, params))
+        n = jnp.maximum(jnp.asarray(params.max_steps, jnp.int32) - lo.steps, 0).astype(jnp.float32)
+        drift = f(params.pos_gain) * vb * f(params.dt) + w_p
+        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + n * drift
+        reach = n * (drift + f(3e-6) * scale) * f(1.0 + 1e-6)
+        clear = self._box_clear(xl[:2] - reach, xh[:2] + reach, f(1e-6) * scale)
+        return ((vmax <= self._stop(params) * f(1.0 - 1e-6)) & clear & all_finite(xl)
+                & all_finite(xh))
 
     def is_safe_between(self, state, next_state, params):
         """Both samples safe and the straight segment between the two positions (the Euler
@@ -458,6 +564,19 @@ class Road(StaticEnv):
     def _success_x(self, x):
         return x[0] >= 3.0
 
+    def box_is_safe(self, lo, hi, params) -> Array:
+        """Every speed of the box below the limit (exact in float32)."""
+        vmax = jnp.maximum(jnp.abs(lo.x[1]), jnp.abs(hi.x[1]))
+        return (vmax < self.speed_limit) & all_finite(lo.x) & all_finite(hi.x)
+
+    def box_is_stable(self, lo, hi, W, params) -> Array:
+        """``max(|v|, W_v + pad) < 10``: the brake removes at least `_stop` >= ``W_v + pad``
+        of any speed above it and zeroes any below, so the bound holds one step later
+        (robustly invariant for ever; positions do not matter)."""
+        vb = jnp.maximum(jnp.maximum(jnp.abs(lo.x[1]), jnp.abs(hi.x[1])),
+                         W[1] + self._pad_v(W, params))
+        return (vb < self.speed_limit) & all_finite(lo.x) & all_finite(hi.x)
+
     def draw(self, ax, state, params=None):
         """Phase plane (p, v): the unsafe bands |v| >= 10 (red), the goal p >= 3 (green)."""
         x = self._xy(state)
@@ -527,6 +646,23 @@ class Road2d(StaticEnv):
     def stable_core(self, state, params):
         """Stable = safe, with the conservative speed bound of `is_safe`."""
         return self.is_safe(state, params)
+
+    def _corner_speed_ok(self, vmax: Array) -> Array:
+        """``fl(vx^2 + vy^2) < bound`` at the per-axis largest speeds: float32 squares and sums
+        are monotone, so every state of the box passes `is_safe`'s speed test."""
+        return (vmax[0] * vmax[0] + vmax[1] * vmax[1]
+                < jnp.float32(self.speed_limit ** 2 * (1 - REL_MARGIN)))
+
+    def box_is_safe(self, lo, hi, params) -> Array:
+        vmax = jnp.maximum(jnp.abs(lo.x[2:]), jnp.abs(hi.x[2:]))
+        return self._corner_speed_ok(vmax) & all_finite(lo.x) & all_finite(hi.x)
+
+    def box_is_stable(self, lo, hi, W, params) -> Array:
+        """The speed test at ``max(|v_i|, W_i + pad)`` per axis: the per-axis brake keeps each
+        bound (as `Road.box_is_stable`), so the set is robustly invariant for ever."""
+        vb = jnp.maximum(jnp.maximum(jnp.abs(lo.x[2:]), jnp.abs(hi.x[2:])),
+                         W[2:] + self._pad_v(W, params))
+        return self._corner_speed_ok(vb) & all_finite(lo.x) & all_finite(hi.x)
 
     def _success_x(self, x):
         return (x[0] >= 3.0) & (x[1] >= 3.0)
@@ -599,6 +735,8 @@ class MountainCar(StaticEnv):
     init_x: ClassVar[tuple] = (-0.5, 0.0)
     unsafe_below: ClassVar[float] = -math.pi / 3
     goal: ClassVar[float] = 0.6
+    #: robust certification is not available: ``cos(3 p)`` is not monotone over the valley
+    disturbance_dim: ClassVar[int] = 0
 
     def default_params(self) -> StaticParams:
         return StaticParams(max_steps=999, dt=1.0, pos_gain=1.0, act_gain=0.001, gravity=0.0025,

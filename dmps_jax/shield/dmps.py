@@ -71,12 +71,15 @@ def _placeholder_info(shapes: PlanInfo, action: jax.Array) -> PlanInfo:
 def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn, pi_fn,
                 key: jax.Array, planner=ShootingPlanner(),
                 axis_name: str | None = None,
-                continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
+                continuous: bool = False, disturbance=None) -> tuple[jax.Array, ShieldInfo]:
     """One DMPS-shielded decision (see the module docstring). ``axis_name``: the name of an
     enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered".
     ``continuous`` (a static Python bool): certify in continuous time (`check_recoverable`);
     the planner's candidate checks are switched to continuous time too (its ``continuous``
-    field; ``TypeError`` for a planner without one)."""
+    field; ``TypeError`` for a planner without one). ``disturbance``: None or the half widths
+    ``W`` of an additive disturbance box (may be traced): the proposal, the fallback and the
+    planner's candidates are certified for every disturbance sequence in ``W`` (the planner's
+    ``plan(..., disturbance=W)``; ``TypeError`` for a planner without robust certification)."""
     validate_concrete_params(env, params)
     horizon = getattr(planner, "check_horizon", None)
     continuous = bool(continuous)
@@ -84,13 +87,17 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         if not hasattr(planner, "continuous"):
             raise TypeError(f"{type(planner).__name__} has no `continuous` option")
         planner = dataclasses.replace(planner, continuous=True)
+    if disturbance is not None and not getattr(planner, "robust", False):
+        raise TypeError(f"{type(planner).__name__} has no robust (disturbance) certification")
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon, continuous)
+    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
     accept = valid & check.certified
     triggered = ~accept
 
     def run_plan():
-        return planner.plan(env, params, state, q_fn, pi_fn, key)
+        if disturbance is None:
+            return planner.plan(env, params, state, q_fn, pi_fn, key)
+        return planner.plan(env, params, state, q_fn, pi_fn, key, disturbance=disturbance)
 
     plan_shapes = jax.eval_shape(run_plan)
     placeholder = _placeholder_info(plan_shapes[1], action)
@@ -113,7 +120,8 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         triggered=triggered,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon, continuous).certified,
+        fallback_certified=check_fallback(env, params, state, horizon, continuous,
+                                          disturbance).certified,
         plan=plan_info,
     )
     return executed, info
@@ -121,12 +129,14 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
 
 def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array, q_fn,
                       pi_fn, keys: jax.Array, planner=ShootingPlanner(),
-                      continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
+                      continuous: bool = False,
+                      disturbance=None) -> tuple[jax.Array, ShieldInfo]:
     """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (``params``,
-    ``q_fn`` and ``pi_fn`` shared). The planner runs (for the whole batch) only if some element
-    triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real ``cond``."""
+    ``q_fn``, ``pi_fn`` and ``disturbance`` shared). The planner runs (for the whole batch) only
+    if some element triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real
+    ``cond``."""
     def one(s, a, k):
         return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS,
-                           continuous=continuous)
+                           continuous=continuous, disturbance=disturbance)
 
     return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys)

@@ -26,20 +26,24 @@ from dmps_jax.shield.types import ShieldInfo
 
 def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
                horizon: int | None = None,
-               continuous: bool = False) -> tuple[jax.Array, ShieldInfo]:
+               continuous: bool = False, disturbance=None) -> tuple[jax.Array, ShieldInfo]:
     """One MPS-shielded decision (see the module docstring); ``horizon`` overrides
     ``env.backup_horizon`` for the recoverability check. ``continuous`` (a static Python bool):
     certify in continuous time (`check_recoverable`): the proposal's step, every backup step
-    and the fallback's are safe along the whole motion between samples, not only at them."""
+    and the fallback's are safe along the whole motion between samples, not only at them.
+    ``disturbance``: None (the deterministic model) or the half widths ``W`` of an additive
+    disturbance box (may be traced): the proposal and the fallback are certified for every
+    disturbance sequence in ``W`` (`check_recoverable`, ``docs/robust.md``)."""
     validate_concrete_params(env, params)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon, continuous)
+    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
     accept = valid & check.certified
     executed = jnp.where(accept, action, env.backup_action(state, params))
     info = ShieldInfo(
         triggered=~accept,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon, continuous).certified,
+        fallback_certified=check_fallback(env, params, state, horizon, continuous,
+                                          disturbance).certified,
     )
     return executed, info

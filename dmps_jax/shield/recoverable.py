@@ -100,12 +100,27 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
 
 
 def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
-                      horizon: int | None = None, continuous: bool = False) -> Recoverability:
+                      horizon: int | None = None, continuous: bool = False,
+                      disturbance=None) -> Recoverability:
     """Certify the successor of ``state`` under ``action`` (an in-range, finite action; the
     shields validate and clip proposals before calling this). ``continuous`` (static): the
     step from ``state`` to the successor must be safe between the samples too (reason
     ``UNSAFE_NEXT`` otherwise, ``backup_steps`` 0), and the successor is certified in
-    continuous time (`certify_state`)."""
+    continuous time (`certify_state`).
+
+    ``disturbance``: None (the default, the paper's deterministic model, unchanged) or the half
+    widths ``W`` of an additive disturbance box (a scalar or ``(env.disturbance_dim,)``, may be
+    traced): certify the successor for every disturbance sequence in ``W``
+    (`dmps_jax.shield.robust`, ``docs/robust.md``). Not combined with ``continuous``
+    (``ValueError``); ``NotImplementedError`` for an env without robust certification."""
+    if disturbance is not None:
+        from dmps_jax.envs.robust import disturbance_box
+        from dmps_jax.shield.robust import check_recoverable_robust
+        if continuous:
+            raise ValueError("robust (disturbance) certification is sample-time only: "
+                             "continuous=True cannot be combined with a disturbance")
+        W = disturbance_box(env, disturbance, params)
+        return check_recoverable_robust(env, params, state, action, W, horizon)
     nxt = env.dynamics(state, action, params)
     rec = certify_state(env, params, nxt, horizon, continuous)
     if not continuous:
@@ -117,11 +132,12 @@ def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.A
 
 
 def check_fallback(env: SafeEnv, params: EnvParams, state: Any,
-                   horizon: int | None = None, continuous: bool = False) -> Recoverability:
+                   horizon: int | None = None, continuous: bool = False,
+                   disturbance=None) -> Recoverability:
     """Certify the successor of ``state`` under the backup action: the shields' own fallback
-    (``continuous`` as in `check_recoverable`)."""
+    (``continuous`` and ``disturbance`` as in `check_recoverable`)."""
     return check_recoverable(env, params, state, env.backup_action(state, params), horizon,
-                             continuous)
+                             continuous, disturbance)
 
 
 def validate_concrete_params(env: SafeEnv, params: Any) -> None:

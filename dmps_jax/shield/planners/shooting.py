@@ -56,6 +56,13 @@ All iterations run in one ``lax.scan`` (the checks and networks are compiled onc
 Random numbers: two seed words are derived from ``key`` (any PRNG implementation) and the samples
 come from a counter-based integer hash; jax.random's threefry added ~3 s of XLA compile time per
 planner instance on CPU. The samples only steer the search, never safety.
+
+Robust planning: ``plan(..., disturbance=W)`` (W the half widths of an additive disturbance box,
+may be traced) certifies each candidate's look-ahead *boxes* instead of its nominal states: the
+box ``X_{i+1}`` encloses ``disturb(dynamics(s, a_i), w)`` for every ``s`` in ``X_i`` and ``|w| <=
+W`` (`SafeEnv.box_step`, ``X_0 = {state}``), and each is certified with
+`dmps_jax.shield.robust.certify_box`; the returned first action is then certified for every
+disturbance. Rewards and the critic still follow the nominal look-ahead (``docs/robust.md``).
 """
 from __future__ import annotations
 
@@ -70,6 +77,7 @@ import numpy as np
 from dmps_jax.envs.base import EnvParams, SafeEnv
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import certify_state
+from dmps_jax.shield.robust import certify_box
 
 Array = jax.Array
 
@@ -162,6 +170,8 @@ class ShootingPlanner:
     min_std: float = 0.05
     check_horizon: int | None = None
     continuous: bool = False
+    #: ``plan`` accepts ``disturbance=W`` (robust certification of the candidates)
+    robust = True
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -192,22 +202,32 @@ class ShootingPlanner:
 
     # ---- public API ---------------------------------------------------------------------
     def plan(self, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
-             key: Array) -> tuple[Array, PlanInfo]:
-        """Plan from ``state``; returns ``(first action, PlanInfo)``. Pure and jitted."""
-        action, info, _ = _plan_jit(self, env, params, state, q_fn, pi_fn, key)
+             key: Array, disturbance=None) -> tuple[Array, PlanInfo]:
+        """Plan from ``state``; returns ``(first action, PlanInfo)``. Pure and jitted.
+        ``disturbance``: None, or the half widths ``W`` of a disturbance box (robust
+        certification of the candidates, see the module docstring)."""
+        action, info, _ = self.plan_detailed(env, params, state, q_fn, pi_fn, key, disturbance)
         return action, info
 
     def plan_detailed(self, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
-                      key: Array) -> tuple[Array, PlanInfo, dict]:
+                      key: Array, disturbance=None) -> tuple[Array, PlanInfo, dict]:
         """As `plan`, plus ``extras``: ``backup_states`` (backup steps simulated inside all the
         recoverability checks), and per iteration and candidate ``candidates`` (I, N, H, d),
         ``scores`` (I, N), ``valid`` (I, N), ``plan_lens`` (I, N)."""
-        return _plan_jit(self, env, params, state, q_fn, pi_fn, key)
+        W = None
+        if disturbance is not None:
+            from dmps_jax.envs.robust import disturbance_box
+            if self.continuous:
+                raise ValueError("robust (disturbance) certification is sample-time only: "
+                                 "continuous=True cannot be combined with a disturbance")
+            W = disturbance_box(env, disturbance, params)
+        return _plan_jit(self, env, params, state, q_fn, pi_fn, key, W)
 
     # ---- internals ----------------------------------------------------------------------
-    def _evaluate(self, env, params, state, seqs, traj, q_fn, pi_fn):
+    def _evaluate(self, env, params, state, seqs, traj, q_fn, pi_fn, W=None):
         """Score N candidates. ``seqs`` (N, H, d); ``traj`` leaves (N, H + 1, ...) with
-        ``traj[:, 0] == state``. Returns (score, valid, plan_len, end_state, backup_steps)."""
+        ``traj[:, 0] == state``; ``W`` None or a disturbance box (robust certification of the
+        look-ahead boxes). Returns (score, valid, plan_len, end_state, backup_steps)."""
         H, gamma = self.horizon, self.gamma
         n = seqs.shape[0]
         prev = jax.tree_util.tree_map(lambda x: x[:, :-1], traj)
@@ -216,8 +236,13 @@ class ShootingPlanner:
         rew = jnp.asarray(rew, jnp.float32)
         term = jnp.asarray(term, bool)
         flat = jax.tree_util.tree_map(lambda x: x.reshape((n * H,) + x.shape[2:]), nxt)
-        rec = jax.vmap(lambda s: certify_state(env, params, s, self.check_horizon,
-                                               self.continuous))(flat)
+        if W is None:
+            rec = jax.vmap(lambda s: certify_state(env, params, s, self.check_horizon,
+                                                   self.continuous))(flat)
+        else:
+            lo, hi = self._box_rollout(env, params, state, seqs, W)
+            rec = jax.vmap(lambda a, b: certify_box(env, params, a, b, W, self.check_horizon))(
+                lo, hi)
         cert = rec.certified.reshape(n, H)
         if self.continuous:
             flat_prev = jax.tree_util.tree_map(lambda x: x.reshape((n * H,) + x.shape[2:]), prev)
@@ -247,6 +272,20 @@ class ShootingPlanner:
         boot = jnp.where(alive_end, (gamma ** plan_len.astype(jnp.float32)) * q, 0.0)
         score = ret + boot
         return score, valid, plan_len, end_state, backup_steps
+
+    def _box_rollout(self, env, params, state, seqs, W):
+        """The look-ahead boxes of N sequences (N, H, d) under the disturbance ``W``: leaves
+        (N * H, ...) of ``lo`` and ``hi``, ``X_1 .. X_H`` per candidate."""
+        def one(seq):
+            def body(box, a):
+                box = env.box_step(box[0], box[1], a, W, params)
+                return box, box
+            _, tail = jax.lax.scan(body, (state, state), seq)
+            return tail
+        lo, hi = jax.vmap(one)(seqs)
+        flat = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: x.reshape((-1,) + x.shape[2:]), t)
+        return flat(lo), flat(hi)
 
     def _rollout_open_loop(self, env, params, state, seqs):
         """Roll N open-loop sequences (N, H, d) out; returns traj leaves (N, H + 1, ...)."""
@@ -326,7 +365,7 @@ def _prepend(state: Any, tail: Any) -> Any:
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _plan_jit(planner: ShootingPlanner, env: SafeEnv, params: EnvParams, state: Any, q_fn, pi_fn,
-              key: Array):
+              key: Array, W=None):
     P = planner
     H, N, d = P.horizon, P.num_candidates, env.action_dim
     seed = _seed_words(key)
@@ -342,7 +381,7 @@ def _plan_jit(planner: ShootingPlanner, env: SafeEnv, params: EnvParams, state: 
 
     def iteration(carry, it):
         seqs, traj, best, mean, std, num_cert, bsteps = carry
-        sc, va, pl, es, bs = P._evaluate(env, params, state, seqs, traj, q_fn, pi_fn)
+        sc, va, pl, es, bs = P._evaluate(env, params, state, seqs, traj, q_fn, pi_fn, W)
         i, r = P._pick(sc, va)
         better = (r > best["rank"]) | ((r == best["rank"]) & (r == 2) & (sc[i] > best["score"]))
         new = dict(seq=seqs[i], score=sc[i], rank=r, plan_len=pl[i], end=_tree_take(es, i))

@@ -1,0 +1,68 @@
+"""Robust recoverability under a bounded additive disturbance: interval reachability of the backup.
+
+`certify_box(env, params, lo, hi, W)` certifies every state of the box ``[lo, hi]`` (two states
+of the env's pytree type, equal but for the agent's vector, `SafeEnv.agent_vector`) against every
+disturbance sequence in the box ``W`` (half widths, a traced float32 array): the box is safe
+(`SafeEnv.box_is_safe`) and its closed-loop backup enclosure (`SafeEnv.box_backup_step`, the
+disturbance added every step) reaches the robust stable set (`SafeEnv.box_is_stable`) within
+``horizon`` steps, every enclosure safe on the way. `check_recoverable_robust` certifies the
+successor box of a state under an action: ``disturb(dynamics(state, action), w)`` for every
+``|w| <= W``. The reasons are those of `dmps_jax.shield.recoverable`. Pure, jittable, vmappable;
+the loop has a fixed cap.
+
+Why it is sound: each enclosure contains every state the disturbed model can reach from the box
+under the backup (`dmps_jax.envs.robust`), so a certified box's states all stay safe under every
+disturbance until they enter the robust stable set, which is robustly invariant under the backup
+until the episode's time limit. The shields use it through ``check_recoverable(...,
+disturbance=W)`` (``docs/robust.md``).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.shield.recoverable import (
+    CERTIFIED, HORIZON_EXHAUSTED, UNSAFE_BACKUP, UNSAFE_NEXT, Recoverability,
+)
+
+_RUNNING = -1
+
+
+def certify_box(env: SafeEnv, params: EnvParams, lo: Any, hi: Any, W: jax.Array,
+                horizon: int | None = None) -> Recoverability:
+    """Certify every state of the box ``[lo, hi]`` under every disturbance in ``W`` (see the
+    module docstring); ``horizon`` defaults to ``env.backup_horizon``."""
+    horizon = env.backup_horizon if horizon is None else int(horizon)
+    if horizon < 0:
+        raise ValueError(f"horizon must be >= 0, got {horizon}")
+    status = jnp.where(
+        ~env.box_is_safe(lo, hi, params), UNSAFE_NEXT,
+        jnp.where(env.box_is_stable(lo, hi, W, params), CERTIFIED, _RUNNING)).astype(jnp.int32)
+
+    def cond(carry):
+        i, _, _, status = carry
+        return (status == _RUNNING) & (i < horizon)
+
+    def body(carry):
+        i, lo, hi, _ = carry
+        lo, hi = env.box_backup_step(lo, hi, W, params)
+        status = jnp.where(
+            ~env.box_is_safe(lo, hi, params), UNSAFE_BACKUP,
+            jnp.where(env.box_is_stable(lo, hi, W, params), CERTIFIED, _RUNNING)
+        ).astype(jnp.int32)
+        return i + 1, lo, hi, status
+
+    steps, _, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), lo, hi, status))
+    status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
+    return Recoverability(certified=status == CERTIFIED, reason=status, backup_steps=steps)
+
+
+def check_recoverable_robust(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
+                             W: jax.Array, horizon: int | None = None) -> Recoverability:
+    """Certify the successor box of ``state`` under ``action``: every ``disturb(dynamics(state,
+    action), w)`` with ``|w| <= W`` (`certify_box`)."""
+    lo, hi = env.box_step(state, state, action, W, params)
+    return certify_box(env, params, lo, hi, W, horizon)
