@@ -1,0 +1,111 @@
+"""Test harness of robust certification: disturbed shielded rollouts and the disturbances.
+
+The disturbed system: ``entered = env.disturb(env.dynamics(state, action), w)`` with ``|w| <= W``
+(the model robust certification assumes). Two disturbances, chosen each step:
+
+- random: uniform in the box ``[-W, W]``;
+- adversarial: every component at its bound, pushing towards the nearest hazard (positions and
+  velocities towards the nearest obstacle, gate wall or box; on road / road2d the speed up).
+
+`make_disturbed_rollout(env, params, shield_fn, steps, batch, W)` returns a jitted
+``rollout(key, prop_mode, dist_mode)`` (``prop_mode`` (batch,): 0 random proposals, 1 steer into
+the nearest hazard; ``dist_mode`` (batch,): 0 random, 1 adversarial disturbance) with per-step
+``unsafe`` (float32 ``is_safe`` of the entered state), ``fallback``, ``triggered``, ``state``,
+``entered``, ``action`` and ``w``; an episode that reaches ``params.max_steps`` is reset.
+`oracle_unsafe(name, out)` judges every entered state with the float64 oracle and checks the
+replayed transition (oracle step plus ``w``).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dmps_jax.envs.base import tree_select
+from shield_harness import steer_into_hazard
+
+
+def hazard_direction(env, params, state):
+    """Per component sign (+-1) of the agent vector pointing towards the nearest hazard."""
+    if hasattr(state, "pos"):
+        pos = state.pos
+        if hasattr(params, "orbit_centers"):
+            obst = env.obstacles(state, params)
+            target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
+        else:
+            mid = 0.5 * (params.inner_radii + params.outer_radii)
+            k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
+            ang = state.hazard[k] + jnp.pi
+            target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+        s = jnp.where(target - pos >= 0, 1.0, -1.0)
+        return jnp.concatenate([s, s])
+    x = state.x
+    if hasattr(env, "box"):
+        x0, x1, y0, y1 = env.box
+        s = jnp.where(jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2] >= 0, 1.0, -1.0)
+        return jnp.concatenate([s, s])
+    n = env.action_dim                       # road / road2d: the speed up
+    s = jnp.where(x[n:] >= 0, 1.0, -1.0)
+    return jnp.concatenate([s, s])
+
+
+def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int, W):
+    """See the module docstring. ``shield_fn(state, proposal, key) -> (action, ShieldInfo)``."""
+    W = jnp.broadcast_to(jnp.asarray(W, jnp.float32), (env.disturbance_dim,))
+
+    def one(key, prop_mode, dist_mode):
+        key, reset_key = jax.random.split(key)
+        _, state = env.reset(reset_key, params)
+
+        def step(carry, _):
+            state, key = carry
+            key, k_prop, k_shield, k_w, k_reset = jax.random.split(key, 5)
+            rand = jax.random.uniform(k_prop, (env.action_dim,), minval=-1.0, maxval=1.0)
+            proposal = jnp.where(prop_mode == 0, rand, steer_into_hazard(env, params, state))
+            action, info = shield_fn(state, proposal, k_shield)
+            nominal = env.dynamics(state, action, params)
+            w_rand = jax.random.uniform(k_w, W.shape, minval=-1.0, maxval=1.0) * W
+            w_adv = hazard_direction(env, params, nominal) * W
+            w = jnp.where(dist_mode == 0, w_rand, w_adv)
+            entered = env.disturb(nominal, w)
+            _, fresh = env.reset(k_reset, params)
+            nxt = tree_select(entered.steps >= params.max_steps, fresh, entered)
+            out = {"unsafe": ~env.is_safe(entered, params), "fallback": info.fallback_certified,
+                   "triggered": info.triggered, "state": state, "entered": entered,
+                   "action": action, "w": w}
+            return (nxt, key), out
+
+        _, outs = jax.lax.scan(step, (state, key), None, length=steps)
+        return outs
+
+    @jax.jit
+    def rollout(key, prop_mode, dist_mode):
+        return jax.vmap(one)(jax.random.split(key, batch), prop_mode, dist_mode)
+
+    return rollout
+
+
+def oracle_unsafe(name, out, atol=1e-4) -> int:
+    """Entered states the float64 oracle finds unsafe; asserts that the oracle's own step from
+    each logged state under the executed action, plus the logged ``w``, reproduces the entered
+    state (so the states judged are the disturbed system's)."""
+    from oracle import ORACLES, jax_state_to_dict
+
+    oracle = ORACLES[name]
+    batch, steps = np.asarray(out["action"]).shape[:2]
+    w = np.asarray(out["w"], np.float64)
+    bad = 0
+    for b in range(batch):
+        for t in range(steps):
+            before = jax_state_to_dict(out["state"], (b, t))
+            entered = jax_state_to_dict(out["entered"], (b, t))
+            bad += not oracle.safe(entered)
+            pred = oracle.step(before, np.asarray(out["action"][b, t], np.float64))[0]
+            if "x" in pred:
+                agent, logged = pred["x"] + w[b, t], entered["x"]
+            else:
+                agent = np.concatenate([pred["pos"], pred["vel"]]) + w[b, t]
+                logged = np.concatenate([entered["pos"], entered["vel"]])
+            assert np.all(np.abs(agent - logged) <= atol), (
+                f"{name}: replay of step {t} (rollout {b}): oracle {agent} vs logged {logged}")
+    return bad

@@ -1,0 +1,231 @@
+"""Robust certification under a bounded additive disturbance (``docs/robust.md``).
+
+- enclosures: on random boxes near every hazard, every disturbed successor of every sampled
+  state of the box lies in `box_step` / `box_backup_step`'s box; every state of a box that
+  `box_is_safe` accepts is safe under the float64 oracle; a robustly stable box is safe and its
+  backup box is robustly stable again (the set is invariant);
+- rollouts: the robust MPS shield, under a random and an adversarial disturbance (each
+  component at its bound towards the nearest hazard) with random and steer-into-hazard
+  proposals, enters no unsafe state (float64 oracle, the disturbed transitions replayed) and its
+  fallback is always certified; the nominal shield under the same disturbance fails;
+  DMPS the same way (shorter);
+- refusals: envs without robust certification, bad disturbance boxes, continuous + robust, a
+  planner without the option.
+
+Quick envs run by default; the others with ``-m slow``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmps_jax.envs import make
+from dmps_jax.shield import mps_shield
+from dmps_jax.shield.dmps import dmps_shield
+from dmps_jax.shield.planners.mcts import MCTSPlanner
+from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.recoverable import check_recoverable
+from robust_harness import make_disturbed_rollout, oracle_unsafe
+
+ROBUST = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
+          "single-gate-point", "double-gates-point", "double-gates+-point")
+QUICK = ("obstacle", "dynamic-obstacles-point")
+REFUSED = ("mount-car", "dynamic-obstacles-car", "single-gate-car", "double-gates-car",
+           "double-gates+-car")
+W = 1e-3
+
+
+def by_speed(names):
+    return [n if n in QUICK else pytest.param(n, marks=pytest.mark.slow) for n in names]
+
+
+def sample_boxes(env, params, n, seed=0):
+    """``n`` random boxes (lo, hi states) near the hazards, of half widths up to 0.02 in
+    position and 0.05 in speed, random hazard angles and step counts."""
+    rng = np.random.default_rng(seed)
+    f = np.float32
+    if env.name in ("obstacle", "obstacle2"):
+        x0, x1, y0, y1 = env.box
+        c = np.stack([rng.uniform(x0 - 0.3, x1 + 0.3, n), rng.uniform(y0 - 0.3, y1 + 0.3, n),
+                      rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n)], 1)
+    elif env.name in ("road", "road2d"):
+        k = env.action_dim
+        c = np.concatenate([rng.uniform(0, 3, (n, k)), rng.uniform(-10.5, 10.5, (n, k))], 1)
+    else:
+        hazard = rng.uniform(-np.pi, np.pi, (n, env.n_hazards))
+        if hasattr(params, "orbit_centers"):
+            obst = (np.asarray(params.orbit_centers)[None] + float(params.orbit_radius)
+                    * np.stack([np.cos(hazard), np.sin(hazard)], -1))
+            ang = rng.uniform(-np.pi, np.pi, n)
+            pos = (obst[np.arange(n), rng.integers(0, 6, n)]
+                   + rng.uniform(0.15, 0.6, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))
+        else:
+            mid = 0.5 * (np.asarray(params.inner_radii) + np.asarray(params.outer_radii))
+            r = mid[rng.integers(0, len(mid), n)] + rng.uniform(-0.3, 0.3, n)
+            ang = rng.uniform(-np.pi, np.pi, n)
+            pos = r[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+        vel = np.where(rng.uniform(size=(n, 1)) < 0.5, rng.uniform(-0.1, 0.1, (n, 2)),
+                       rng.uniform(-1, 1, (n, 2)))
+        c = np.concatenate([pos, vel], 1)
+    half = rng.uniform(0, 1, c.shape) * np.where(np.arange(c.shape[1]) < c.shape[1] // 2,
+                                                 0.02, 0.05)
+    half *= rng.uniform(size=(n, 1)) < 0.7          # 30% point boxes
+    steps = rng.integers(0, int(params.max_steps), n).astype(np.int32)
+    _, s0 = env.reset(jax.random.PRNGKey(0), params)
+
+    def state(x, i):
+        s = s0.replace(steps=jnp.asarray(steps[i]))
+        if hasattr(s0, "pos"):
+            s = s.replace(hazard=jnp.asarray(hazard[i], f))
+        return env.with_agent_vector(s, jnp.asarray(x, f))
+
+    lo = [state(c[i] - half[i], i) for i in range(n)]
+    hi = [state(c[i] + half[i], i) for i in range(n)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    return stack(lo), stack(hi)
+
+
+@functools.lru_cache(maxsize=None)
+def enclosure_fn(name):
+    """Compiled once per env: for boxes and per box K sampled states, actions and
+    disturbances: (inside box_step, inside box_backup_step, box safe, box stable, stable
+    box's backup box stable, sampled states)."""
+    env, params = make(name)
+    Wv = jnp.full((env.disturbance_dim,), W, jnp.float32)
+
+    def one(lo, hi, u, a, sw):
+        xl, xh = env.agent_vector(lo), env.agent_vector(hi)
+        xs = xl + u * (xh - xl)                                   # (K, n) states in the box
+        pts = jax.vmap(lambda x: env.with_agent_vector(lo, x))(xs)
+        w = sw * Wv                                               # (K, n)
+        step_lo, step_hi = env.box_step(lo, hi, a, Wv, params)
+        back_lo, back_hi = env.box_backup_step(lo, hi, Wv, params)
+
+        def inside(s, blo, bhi):
+            x = env.agent_vector(s)
+            return jnp.all((x >= env.agent_vector(blo)) & (x <= env.agent_vector(bhi)))
+
+        succ = jax.vmap(lambda s, wi: env.disturb(env.dynamics(s, a, params), wi))(pts, w)
+        back = jax.vmap(lambda s, wi: env.disturb(
+            env.dynamics(s, env.backup_action(s, params), params), wi))(pts, w)
+        in_step = jnp.all(jax.vmap(lambda s: inside(s, step_lo, step_hi))(succ))
+        in_back = jnp.all(jax.vmap(lambda s: inside(s, back_lo, back_hi))(back))
+        stable = env.box_is_stable(lo, hi, Wv, params)
+        return (in_step, in_back, env.box_is_safe(lo, hi, params), stable,
+                env.box_is_stable(back_lo, back_hi, Wv, params), pts)
+
+    return jax.jit(jax.vmap(one))
+
+
+@pytest.mark.parametrize("name", by_speed(ROBUST))
+def test_box_enclosures_are_sound(name):
+    from oracle import ORACLES, jax_state_to_dict
+
+    env, params = make(name)
+    n, k = 256, 8
+    lo, hi = sample_boxes(env, params, n)
+    rng = np.random.default_rng(1)
+    u = jnp.asarray(np.concatenate([np.zeros((n, 1, env.disturbance_dim)),
+                                    np.ones((n, 1, env.disturbance_dim)),
+                                    rng.uniform(size=(n, k - 2, env.disturbance_dim))], 1),
+                    jnp.float32)
+    a = jnp.asarray(rng.uniform(-1, 1, (n, env.action_dim)), jnp.float32)
+    sw = jnp.asarray(np.where(rng.uniform(size=(n, k, env.disturbance_dim)) < 0.5,
+                              np.sign(rng.uniform(-1, 1, (n, k, env.disturbance_dim))),
+                              rng.uniform(-1, 1, (n, k, env.disturbance_dim))), jnp.float32)
+    in_step, in_back, safe, stable, stable_next, pts = (np.asarray(x) if i < 5 else x for i, x in
+                                                        enumerate(enclosure_fn(name)(
+                                                            lo, hi, u, a, sw)))
+    assert in_step.all() and in_back.all(), (name, (~in_step).sum(), (~in_back).sum())
+    assert 0.1 * n < safe.sum() < n, safe.sum()           # not vacuous either way
+    assert stable.sum() > 0 and np.all(safe[stable]) and np.all(stable_next[stable])
+    oracle = ORACLES[name]
+    for i in np.flatnonzero(safe):
+        for j in range(k):
+            assert oracle.safe(jax_state_to_dict(pts, (i, j))), (name, i, j)
+
+
+@functools.lru_cache(maxsize=None)
+def rollouts(name, shield, steps, batch):
+    env, params = make(name)
+    if env.name not in ("road", "road2d"):
+        params = params.replace(max_steps=steps // 2)   # resets inside the rollout
+    if shield == "robust":
+        fn = lambda s, a, k: mps_shield(env, params, s, a, disturbance=W)  # noqa: E731
+    elif shield == "nominal":
+        fn = lambda s, a, k: mps_shield(env, params, s, a)  # noqa: E731
+    else:
+        planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
+        d = env.action_dim
+        pi = jax.tree_util.Partial(lambda obs: jnp.zeros(d))
+        q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
+        fn = lambda s, a, k: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
+                                         disturbance=W)
+    run = make_disturbed_rollout(env, params, fn, steps, batch, W)
+    modes = jnp.arange(batch) % 2
+    return jax.device_get(run(jax.random.PRNGKey(3), modes, (jnp.arange(batch) // 2) % 2))
+
+
+@pytest.mark.parametrize("name", by_speed(ROBUST))
+def test_robust_mps_never_unsafe_under_disturbance(name):
+    out = rollouts(name, "robust", 120, 8)
+    assert not np.asarray(out["unsafe"]).any()
+    assert np.asarray(out["fallback"]).all()
+    assert np.asarray(out["triggered"]).any()                 # the shield had work to do
+    assert oracle_unsafe(name, out) == 0
+
+
+#: envs where the nominal shield is shown to fail under the same disturbance
+NOMINAL_FAILS = ("obstacle", "dynamic-obstacles-point")
+
+
+@pytest.mark.parametrize("name", by_speed(NOMINAL_FAILS))
+def test_nominal_mps_fails_under_disturbance(name):
+    out = rollouts(name, "nominal", 120, 8)
+    assert np.asarray(out["unsafe"]).any()
+
+
+@pytest.mark.parametrize("name", [pytest.param("dynamic-obstacles-point",
+                                               marks=pytest.mark.slow), "obstacle"])
+def test_robust_dmps_never_unsafe_under_disturbance(name):
+    out = rollouts(name, "dmps", 60, 4)
+    assert not np.asarray(out["unsafe"]).any()
+    assert np.asarray(out["fallback"]).all()
+    assert oracle_unsafe(name, out) == 0
+
+
+@pytest.mark.parametrize("name", REFUSED)
+def test_envs_without_robust_certification_refuse(name):
+    env, params = make(name)
+    _, s = env.reset(jax.random.PRNGKey(0), params)
+    with pytest.raises(NotImplementedError, match="robust certification"):
+        mps_shield(env, params, s, jnp.zeros(env.action_dim), disturbance=W)
+
+
+def test_bad_disturbances_are_refused():
+    env, params = make("obstacle")
+    _, s = env.reset(jax.random.PRNGKey(0), params)
+    a = jnp.zeros(2)
+    with pytest.raises(ValueError, match="shape"):
+        check_recoverable(env, params, s, a, disturbance=jnp.zeros(3))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        check_recoverable(env, params, s, a, disturbance=-1e-3)
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        check_recoverable(env, params, s, a, disturbance=jnp.nan)
+    with pytest.raises(ValueError, match="velocity disturbance"):
+        check_recoverable(env, params, s, a, disturbance=0.1)
+    with pytest.raises(ValueError, match="continuous"):
+        check_recoverable(env, params, s, a, continuous=True, disturbance=W)
+    pi = jax.tree_util.Partial(lambda obs: jnp.zeros(2))
+    q = jax.tree_util.Partial(lambda obs, act: jnp.float32(0))
+    with pytest.raises(TypeError, match="MCTSPlanner"):
+        dmps_shield(env, params, s, a, q, pi, jax.random.PRNGKey(0), MCTSPlanner(),
+                    disturbance=W)
+    with pytest.raises(ValueError, match="continuous"):
+        dataclasses.replace(ShootingPlanner(), continuous=True).plan(
+            env, params, s, q, pi, jax.random.PRNGKey(0), disturbance=W)
