@@ -7,8 +7,9 @@ The disturbed system: ``entered = env.disturb(env.dynamics(state, action), w)`` 
 - adversarial: every component at its bound, pushing towards the nearest hazard (positions and
   velocities towards the nearest obstacle, gate wall or box; on road / road2d the speed up).
 
-`make_disturbed_rollout(env, params, shield_fn, steps, batch, W)` returns a jitted
-``rollout(key, prop_mode, dist_mode)`` (``prop_mode`` (batch,): 0 random proposals, 1 steer into
+`make_disturbed_rollout(env, params, shield_fn, steps, batch)` returns a jitted
+``rollout(key, prop_mode, dist_mode, W)`` (``W`` the disturbance's half widths, a scalar or
+``(env.disturbance_dim,)``, traced; ``prop_mode`` (batch,): 0 random proposals, 1 steer into
 the nearest hazard; ``dist_mode`` (batch,): 0 random, 1 adversarial disturbance) with per-step
 ``unsafe`` (float32 ``is_safe`` of the entered state), ``fallback``, ``triggered``, ``state``,
 ``entered``, ``action`` and ``w``; an episode that reaches ``params.max_steps`` is reset.
@@ -49,11 +50,10 @@ def hazard_direction(env, params, state):
     return jnp.concatenate([s, s])
 
 
-def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int, W):
-    """See the module docstring. ``shield_fn(state, proposal, key) -> (action, ShieldInfo)``."""
-    W = jnp.broadcast_to(jnp.asarray(W, jnp.float32), (env.disturbance_dim,))
-
-    def one(key, prop_mode, dist_mode):
+def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int):
+    """See the module docstring. ``shield_fn(state, proposal, key, W) -> (action,
+    ShieldInfo)``."""
+    def one(key, prop_mode, dist_mode, W):
         key, reset_key = jax.random.split(key)
         _, state = env.reset(reset_key, params)
 
@@ -62,7 +62,7 @@ def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int, W):
             key, k_prop, k_shield, k_w, k_reset = jax.random.split(key, 5)
             rand = jax.random.uniform(k_prop, (env.action_dim,), minval=-1.0, maxval=1.0)
             proposal = jnp.where(prop_mode == 0, rand, steer_into_hazard(env, params, state))
-            action, info = shield_fn(state, proposal, k_shield)
+            action, info = shield_fn(state, proposal, k_shield, W)
             nominal = env.dynamics(state, action, params)
             w_rand = jax.random.uniform(k_w, W.shape, minval=-1.0, maxval=1.0) * W
             w_adv = hazard_direction(env, params, nominal) * W
@@ -79,8 +79,10 @@ def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int, W):
         return outs
 
     @jax.jit
-    def rollout(key, prop_mode, dist_mode):
-        return jax.vmap(one)(jax.random.split(key, batch), prop_mode, dist_mode)
+    def rollout(key, prop_mode, dist_mode, W):
+        W = jnp.broadcast_to(jnp.asarray(W, jnp.float32), (env.disturbance_dim,))
+        return jax.vmap(one, in_axes=(0, 0, 0, None))(jax.random.split(key, batch), prop_mode,
+                                                      dist_mode, W)
 
     return rollout
 

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dmps_jax.envs import make
 from dmps_jax.shield import mps_shield
@@ -34,9 +36,9 @@ from robust_harness import make_disturbed_rollout, oracle_unsafe
 
 ROBUST = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
           "single-gate-point", "double-gates-point", "double-gates+-point")
-QUICK = ("obstacle", "dynamic-obstacles-point")
-REFUSED = ("mount-car", "dynamic-obstacles-car", "single-gate-car", "double-gates-car",
-           "double-gates+-car")
+QUICK = ("obstacle",)
+#: one of each kind without robust certification (the cars share `DynamicEnv`'s refusal)
+REFUSED = ("mount-car", "single-gate-car")
 W = 1e-3
 
 
@@ -150,30 +152,43 @@ def test_box_enclosures_are_sound(name):
             assert oracle.safe(jax_state_to_dict(pts, (i, j))), (name, i, j)
 
 
+STEPS, BATCH = 120, 8
+
+
 @functools.lru_cache(maxsize=None)
-def rollouts(name, shield, steps, batch):
+def rollout_fn(name, shield, steps=STEPS, batch=BATCH):
+    """Compiled once per (env, shield); ``W`` is traced. Episodes last ``steps / 2`` (resets
+    inside the rollout; road / road2d keep their 100)."""
     env, params = make(name)
     if env.name not in ("road", "road2d"):
-        params = params.replace(max_steps=steps // 2)   # resets inside the rollout
+        params = params.replace(max_steps=steps // 2)
     if shield == "robust":
-        fn = lambda s, a, k: mps_shield(env, params, s, a, disturbance=W)  # noqa: E731
+        fn = lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w)  # noqa: E731
     elif shield == "nominal":
-        fn = lambda s, a, k: mps_shield(env, params, s, a)  # noqa: E731
+        fn = lambda s, a, k, w: mps_shield(env, params, s, a)  # noqa: E731
     else:
         planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
         d = env.action_dim
         pi = jax.tree_util.Partial(lambda obs: jnp.zeros(d))
         q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
-        fn = lambda s, a, k: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
-                                         disturbance=W)
-    run = make_disturbed_rollout(env, params, fn, steps, batch, W)
+        fn = lambda s, a, k, w: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
+                                            disturbance=w)
+    run = make_disturbed_rollout(env, params, fn, steps, batch)
     modes = jnp.arange(batch) % 2
-    return jax.device_get(run(jax.random.PRNGKey(3), modes, (jnp.arange(batch) // 2) % 2))
+
+    def go(seed, w):
+        return jax.device_get(run(jax.random.PRNGKey(seed), modes,
+                                  (jnp.arange(batch) // 2) % 2, w))
+    return go
 
 
 @pytest.mark.parametrize("name", by_speed(ROBUST))
-def test_robust_mps_never_unsafe_under_disturbance(name):
-    out = rollouts(name, "robust", 120, 8)
+@settings(max_examples=6)
+@given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([0.1, 0.5, 1.0]))
+def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
+    """Half of the rollouts steer into the nearest hazard, half propose at random; half are
+    disturbed adversarially, half at random, with ``W = scale * 1e-3``."""
+    out = rollout_fn(name, "robust")(seed, scale * W)
     assert not np.asarray(out["unsafe"]).any()
     assert np.asarray(out["fallback"]).all()
     assert np.asarray(out["triggered"]).any()                 # the shield had work to do
@@ -186,14 +201,16 @@ NOMINAL_FAILS = ("obstacle", "dynamic-obstacles-point")
 
 @pytest.mark.parametrize("name", by_speed(NOMINAL_FAILS))
 def test_nominal_mps_fails_under_disturbance(name):
-    out = rollouts(name, "nominal", 120, 8)
+    out = rollout_fn(name, "nominal")(3, W)
     assert np.asarray(out["unsafe"]).any()
 
 
-@pytest.mark.parametrize("name", [pytest.param("dynamic-obstacles-point",
-                                               marks=pytest.mark.slow), "obstacle"])
-def test_robust_dmps_never_unsafe_under_disturbance(name):
-    out = rollouts(name, "dmps", 60, 4)
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["obstacle", "dynamic-obstacles-point"])
+@settings(max_examples=3)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_robust_dmps_never_unsafe_under_disturbance(name, seed):
+    out = rollout_fn(name, "dmps", 60, 4)(seed, W)
     assert not np.asarray(out["unsafe"]).any()
     assert np.asarray(out["fallback"]).all()
     assert oracle_unsafe(name, out) == 0
