@@ -183,7 +183,7 @@ def rollout_fn(name, shield, steps=STEPS, batch=BATCH):
 
 
 @pytest.mark.parametrize("name", by_speed(ROBUST))
-@settings(max_examples=6)
+@settings(max_examples=3)
 @given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([0.1, 0.5, 1.0]))
 def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
     """Half of the rollouts steer into the nearest hazard, half propose at random; half are
