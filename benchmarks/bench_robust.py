@@ -1,0 +1,153 @@
+"""Nominal against robust certification under a bounded disturbance, side by side, on the
+benchmarks where robust certification is available (the point agents and the static point tasks).
+
+    python benchmarks/bench_robust.py [--steps 200] [--batch 8] [--envs a,b,...]
+
+Per env, in one run, for the disturbance sizes W = 0, ``--small`` and ``--large`` (half widths
+on every component of the agent's state):
+
+- MPS-shielded rollouts (``--batch`` x ``--steps``, one episode each: ``max_steps`` is set to
+  ``--steps``; proposals steer into the nearest hazard; the executed system is disturbed
+  adversarially, every component at its bound towards the nearest hazard,
+  ``tests/robust_harness.py``): unsafe states entered (float32 ``is_safe``) and triggers per
+  episode, for the nominal shield (``disturbance=None``) and the robust one (``disturbance=W``);
+  at W = 0 also the continuous-time shield (``continuous=True``);
+- time per recoverability check (a vmapped batch of ``--check-batch`` checks of random actions
+  from states of the nominal rollouts, median of ``--repeats``): sample-time, continuous-time,
+  robust at each W; and per shooting-planner call (default `ShootingPlanner`, zero critic and
+  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench_recoverable import median_time  # noqa: E402
+from dmps_jax.envs import make  # noqa: E402
+from dmps_jax.shield import check_recoverable, mps_shield  # noqa: E402
+from dmps_jax.shield.planners.shooting import ShootingPlanner  # noqa: E402
+from robust_harness import make_disturbed_rollout  # noqa: E402
+
+ENVS = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
+        "single-gate-point", "double-gates-point", "double-gates+-point")
+
+
+def bench_env(name, args):
+    env, params = make(name)
+    params = params.replace(max_steps=args.steps)
+    sizes = (0.0, args.small, args.large)
+    row = {"env": name}
+    shields = {
+        "nominal": lambda s, a, k, w: mps_shield(env, params, s, a),
+        "cont": lambda s, a, k, w: mps_shield(env, params, s, a, continuous=True),
+        "robust": lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w),
+    }
+    ones = jnp.ones(args.batch, jnp.int32)
+    pool = None
+    for kind, fn in shields.items():
+        run = make_disturbed_rollout(env, params, fn, args.steps, args.batch)
+        for w in (sizes[:1] if kind == "cont" else sizes):
+            if kind == "robust" and w == 0.0:
+                continue
+            out = jax.device_get(run(jax.random.PRNGKey(0), ones, ones, w))
+            row[f"unsafe_{kind}_{w:g}"] = int(np.asarray(out["unsafe"]).sum())
+            row[f"trig_{kind}_{w:g}"] = float(np.asarray(out["triggered"]).sum()) / args.batch
+            row[f"fallback_{kind}_{w:g}"] = int((~np.asarray(out["fallback"])).sum())
+            if kind == "nominal" and w == 0.0:
+                pool = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]),
+                                              out["state"])
+    idx = np.random.default_rng(0).integers(0, args.steps * args.batch, args.check_batch)
+    states = jax.tree_util.tree_map(lambda x: jnp.asarray(x[idx]), pool)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (args.check_batch, env.action_dim),
+                              minval=-1, maxval=1)
+    zq = jax.tree_util.Partial(lambda o, a: jnp.zeros(()))
+    zpi = jax.tree_util.Partial(lambda o: jnp.zeros(env.action_dim))
+    s0 = jax.tree_util.tree_map(lambda x: x[0], states)
+    modes = [("sample", False, None), ("cont", True, None)]
+    modes += [(f"robust_{w:g}", False, w) for w in sizes[1:]]
+    check_fns = {
+        False: jax.jit(jax.vmap(lambda s, a: check_recoverable(env, params, s, a).certified)),
+        True: jax.jit(jax.vmap(lambda s, a: check_recoverable(
+            env, params, s, a, continuous=True).certified)),
+        "robust": jax.jit(jax.vmap(lambda s, a, w: check_recoverable(
+            env, params, s, a, disturbance=w).certified, in_axes=(0, 0, None))),
+    }
+    for label, cont, w in modes:
+        if w is None:
+            fn = check_fns[cont]
+            call = lambda fn=fn: fn(states, acts)  # noqa: E731
+        else:
+            call = lambda w=w: check_fns["robust"](states, acts, jnp.float32(w))  # noqa: E731
+        row[f"check_{label}"] = 1e6 * median_time(call, args.repeats, warmup=True) \
+            / args.check_batch
+        planner = ShootingPlanner(continuous=cont)
+        keys = iter(jax.random.split(jax.random.PRNGKey(2), args.calls + 1))
+        kw = {} if w is None else {"disturbance": jnp.float32(w)}
+        row[f"plan_{label}"] = 1e3 * median_time(
+            lambda: planner.plan(env, params, s0, zq, zpi, next(keys), **kw)[0], args.calls,
+            warmup=True)
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--small", type=float, default=1e-4)
+    ap.add_argument("--large", type=float, default=1e-3)
+    ap.add_argument("--check-batch", type=int, default=512)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--calls", type=int, default=5)
+    ap.add_argument("--envs", default=",".join(ENVS))
+    args = ap.parse_args()
+    s, l = f"{args.small:g}", f"{args.large:g}"
+    print("# nominal vs robust certification under a bounded disturbance\n")
+    print(f"- command: `python benchmarks/bench_robust.py --steps {args.steps} --batch "
+          f"{args.batch} --small {s} --large {l} --check-batch {args.check_batch} --repeats "
+          f"{args.repeats} --calls {args.calls}`")
+    print(f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+          f"jax {jax.__version__} on {jax.default_backend()}, load average at start "
+          f"{os.getloadavg()[0]:.1f}")
+    print(f"- rollouts: {args.batch} episodes x {args.steps} steps per env, shield and W (MPS, "
+          f"proposals steer into the nearest hazard, adversarial disturbance)\n")
+    print("## Safety and triggers (unsafe states entered / triggers per episode)\n")
+    print(f"| env | W=0: sample-time | continuous | W={s}: nominal | robust | W={l}: nominal "
+          f"| robust | robust fallback uncertified |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    for name in args.envs.split(","):
+        r = bench_env(name, args)
+        rows.append(r)
+
+        def cell(kind, w):
+            return f"{r[f'unsafe_{kind}_{w}']} / {r[f'trig_{kind}_{w}']:.1f}"
+        print(f"| {name} | {cell('nominal', '0')} | {cell('cont', '0')} | "
+              f"{cell('nominal', s)} | {cell('robust', s)} | {cell('nominal', l)} | "
+              f"{cell('robust', l)} | {r[f'fallback_robust_{s}'] + r[f'fallback_robust_{l}']} |",
+              flush=True)
+    print("\n## Cost: time per check (us, in a vmapped batch) and per planner call (ms)\n")
+    print(f"| env | check: sample | continuous | robust {s} | robust {l} | planner: sample | "
+          f"continuous | robust {s} | robust {l} |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        def ratio(kind, label):
+            base = r[f"{kind}_sample"]
+            return f"{r[f'{kind}_{label}']:.1f} ({r[f'{kind}_{label}'] / base:.1f}x)"
+        print(f"| {r['env']} | {r['check_sample']:.1f} | {ratio('check', 'cont')} | "
+              f"{ratio('check', f'robust_{s}')} | {ratio('check', f'robust_{l}')} | "
+              f"{r['plan_sample']:.1f} | {ratio('plan', 'cont')} | "
+              f"{ratio('plan', f'robust_{s}')} | {ratio('plan', f'robust_{l}')} |", flush=True)
+    print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
