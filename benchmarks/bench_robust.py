@@ -98,6 +98,16 @@ def bench_env(name, args):
     return row
 
 
+def cost_row(r, s, l):
+    def ratio(kind, label):
+        base = r[f"{kind}_sample"]
+        return f"{r[f'{kind}_{label}']:.1f} ({r[f'{kind}_{label}'] / base:.1f}x)"
+    return (f"| {r['env']} | {r['check_sample']:.1f} | {ratio('check', 'cont')} | "
+            f"{ratio('check', f'robust_{s}')} | {ratio('check', f'robust_{l}')} | "
+            f"{r['plan_sample']:.1f} | {ratio('plan', 'cont')} | "
+            f"{ratio('plan', f'robust_{s}')} | {ratio('plan', f'robust_{l}')} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=200)
@@ -134,18 +144,13 @@ def main():
               f"{cell('nominal', s)} | {cell('robust', s)} | {cell('nominal', l)} | "
               f"{cell('robust', l)} | {r[f'fallback_robust_{s}'] + r[f'fallback_robust_{l}']} |",
               flush=True)
+        print(cost_row(r, s, l), file=sys.stderr, flush=True)     # partial results as they come
     print("\n## Cost: time per check (us, in a vmapped batch) and per planner call (ms)\n")
     print(f"| env | check: sample | continuous | robust {s} | robust {l} | planner: sample | "
           f"continuous | robust {s} | robust {l} |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        def ratio(kind, label):
-            base = r[f"{kind}_sample"]
-            return f"{r[f'{kind}_{label}']:.1f} ({r[f'{kind}_{label}'] / base:.1f}x)"
-        print(f"| {r['env']} | {r['check_sample']:.1f} | {ratio('check', 'cont')} | "
-              f"{ratio('check', f'robust_{s}')} | {ratio('check', f'robust_{l}')} | "
-              f"{r['plan_sample']:.1f} | {ratio('plan', 'cont')} | "
-              f"{ratio('plan', f'robust_{s}')} | {ratio('plan', f'robust_{l}')} |", flush=True)
+        print(cost_row(r, s, l), flush=True)
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 

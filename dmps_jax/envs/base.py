@@ -310,11 +310,21 @@ class SafeEnv:
         state = self.initial_state(key, params)
         return self.observation(state, params), state
 
-    def step(self, key: Array, state: Any, action: Array, params: EnvParams):
-        """One environment step with auto-reset (see the module docstring)."""
+    def step(self, key: Array, state: Any, action: Array, params: EnvParams,
+             disturbance=None):
+        """One environment step with auto-reset (see the module docstring). ``disturbance``:
+        None (the deterministic model), or the half widths ``W`` of an additive disturbance box
+        (`disturb`; a scalar or ``(disturbance_dim,)``): the state reached gets ``w ~ U[-W, W]``
+        drawn from ``key`` (the disturbed system that robust certification covers)."""
         self.check_action_shape(action)
         action = sanitize_action(action)
         next_state = self.dynamics(state, action, params)
+        if disturbance is not None:
+            from dmps_jax.envs.robust import disturbance_box
+            key, k_w = jax.random.split(key)
+            W = disturbance_box(self, disturbance)
+            next_state = self.disturb(
+                next_state, jax.random.uniform(k_w, W.shape, jnp.float32, -1.0, 1.0) * W)
         reward, terminated = self.reward(state, action, next_state, params)
         terminated = jnp.asarray(terminated, bool)
         truncated = (next_state.steps >= params.max_steps) & ~terminated

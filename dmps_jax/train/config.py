@@ -70,6 +70,10 @@ _HELP = {
     "planner_iters": "shooting: CEM iterations; mcts: search iterations",
     "chunk_steps": "env steps per run_chunk call (multiple of update_every dividing eval_every)",
     "seed_mode": "how seeds are batched: map (lax.map, CPU) or vmap (accelerators)",
+    "continuous": "mps/dmps: certify the motion between samples too (docs/continuous_time.md)",
+    "disturbance": "half width of an additive disturbance on the agent's state, every step: "
+                   "the env draws it uniformly, the shield certifies against all of it "
+                   "(docs/robust.md); 0 = the deterministic model",
 }
 
 
@@ -105,6 +109,8 @@ class TrainConfig:
     planner_iters: int = 2
     chunk_steps: int = 2_500
     seed_mode: str = "map"
+    continuous: bool = False
+    disturbance: float = 0.0
 
     def __post_init__(self):
         # normalise types first (frozen: go through object.__setattr__), then check values
@@ -151,7 +157,7 @@ _INT_FIELDS = ("total_steps", "warmup_steps", "update_every", "batch_size", "pol
                "planner_candidates", "planner_iters", "chunk_steps")
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
                  "exploration_sigma", "ou_theta", "ou_dt", "td3_unsafe_penalty",
-                 "trigger_penalty")
+                 "trigger_penalty", "disturbance")
 _STR_FIELDS = ("env", "method", "profile", "exploration", "planner", "seed_mode")
 
 
@@ -235,6 +241,30 @@ def _validate(c: TrainConfig) -> None:
                          f"got {c.total_steps}")
     if c.total_steps + c.chunk_steps >= 2 ** 31:
         raise ValueError(f"total_steps: must be < 2**31 - chunk_steps, got {c.total_steps}")
+    _validate_safety_options(c)
+
+
+def _validate_safety_options(c: TrainConfig) -> None:
+    """``continuous`` a bool; ``disturbance`` >= 0, not with ``continuous``, and supported by
+    the env with its default params (`dmps_jax.envs.robust.disturbance_box`)."""
+    if not isinstance(c.continuous, bool):
+        raise ValueError(f"continuous: expected true/false, got {c.continuous!r}")
+    if c.disturbance < 0:
+        raise ValueError(f"disturbance: must be >= 0, got {c.disturbance}")
+    if c.disturbance and c.continuous:
+        raise ValueError("disturbance: robust certification is sample-time only; "
+                         "not with continuous=true")
+    if c.disturbance:
+        from dmps_jax.envs import make
+        from dmps_jax.envs.robust import disturbance_box
+        try:
+            env, params = make(c.env)
+        except ValueError:
+            return          # an env outside the registry: its shield checks at trace time
+        try:
+            disturbance_box(env, c.disturbance, params)
+        except (NotImplementedError, ValueError) as err:
+            raise ValueError(f"disturbance: {err}") from None
 
 
 # ------------------------------------------------------------------------------ profiles

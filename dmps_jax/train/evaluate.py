@@ -39,17 +39,19 @@ def shield_for(method: str) -> str:
 
 
 def shielded_action(shield: str, env, params, state, proposed, q_fn, pi_fn, key, planner,
-                    axis_name=None):
+                    axis_name=None, continuous=False, disturbance=None):
     """``(executed_action, triggered, fallback_certified)`` for one decision. ``"none"``: the
     proposal sanitised (NaN -> 0, clipped to [-1, 1]), never a trigger, and no fallback to
-    certify (reported True)."""
+    certify (reported True). ``continuous`` / ``disturbance``: the shields' options."""
     if shield == "none":
         return sanitize_action(proposed), jnp.zeros((), bool), jnp.ones((), bool)
     if shield == "mps":
-        action, info = mps_shield(env, params, state, proposed)
+        action, info = mps_shield(env, params, state, proposed, continuous=continuous,
+                                  disturbance=disturbance)
     elif shield == "dmps":
         action, info = dmps_shield(env, params, state, proposed, q_fn, pi_fn, key,
-                                   planner=planner, axis_name=axis_name)
+                                   planner=planner, axis_name=axis_name, continuous=continuous,
+                                   disturbance=disturbance)
     else:
         raise ValueError(f"shield must be one of {SHIELDS}, got {shield!r}")
     return action, info.triggered, info.fallback_certified

@@ -157,11 +157,13 @@ class Trainer:
         proposed = jnp.where(warm, random, explore)
         noise_state = jnp.where(warm, seed.noise, noise_state)       # OU advances after warm-up
 
+        # continuous / disturbance: the shield's options; the disturbance also acts on the env
+        W = cfg.disturbance or None
         action, triggered, fallback_ok = shielded_action(
             self.shield, env, params, seed.env_state, proposed, agent.q_fn(seed.agent),
-            agent.pi_fn(seed.agent), k_shield, self.planner, axis)
+            agent.pi_fn(seed.agent), k_shield, self.planner, axis, cfg.continuous, W)
         obs2, state2, reward, terminated, truncated, info = env.step(k_env, seed.env_state,
-                                                                     action, params)
+                                                                     action, params, W)
         unsafe = info["unsafe"]
         stored_reward = reward
         if cfg.method == "td3":
