@@ -246,3 +246,18 @@ def test_bad_disturbances_are_refused():
     with pytest.raises(ValueError, match="continuous"):
         dataclasses.replace(ShootingPlanner(), continuous=True).plan(
             env, params, s, q, pi, jax.random.PRNGKey(0), disturbance=W)
+
+
+def test_train_config_safety_options():
+    from dmps_jax.train.config import make_config
+    c = make_config("obstacle", "mps", disturbance=1e-3)
+    assert c.disturbance == 1e-3 and not c.continuous
+    assert make_config("single-gate-point", "dmps", continuous=True).continuous
+    with pytest.raises(ValueError, match="not available"):
+        make_config("single-gate-car", "mps", disturbance=1e-3)
+    with pytest.raises(ValueError, match="sample-time only"):
+        make_config("obstacle", "mps", disturbance=1e-3, continuous=True)
+    with pytest.raises(ValueError, match=">= 0"):
+        make_config("obstacle", "mps", disturbance=-1.0)
+    with pytest.raises(ValueError, match="velocity disturbance"):
+        make_config("obstacle", "mps", disturbance=0.5)
