@@ -418,11 +418,11 @@ class DynamicEnv(SafeEnv):
         """Robust stable set of a point (`SafeEnv.box_is_stable`): every speed component within
         one brake step of rest (``|v| <= max_act dt``), and the position box, grown by the
         farthest the braked point can drift until the time limit, outside every hazard region.
-        The brake zeroes the nominal velocity each step, so under the disturbance it stays
-        within ``vb = max(|v|, W_v + pad)``, and the position moves at most ``vb dt + W_p``
-        per step (plus its rounding); over ``n = max_steps - steps`` steps the box grows by
-        ``R = n (vb dt + W_p + 3e-6 scale)``. One backup step later the same holds with
-        ``n - 1`` and a smaller drift, so the set is robustly invariant until the time limit."""
+        The brake zeroes the nominal velocity each step, so after the first step the speed
+        stays within ``vb = W_v + pad``: over the ``n = max_steps - steps`` steps left the
+        position moves at most ``R = |v| dt + W_p + (n - 1)(vb dt + W_p)`` plus ``3e-6 scale``
+        per step for the rounding. One backup step later ``|v| <= vb`` and ``n`` is one
+        smaller, so the grown box only shrinks: robustly invariant until the time limit."""
         if self.car:
             raise self._no_robust()
         dt, m = f32(params.dt), f32(params.max_act)
@@ -430,11 +430,12 @@ class DynamicEnv(SafeEnv):
         xl, xh = self.agent_vector(lo), self.agent_vector(hi)
         vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
         w_p, w_v = jnp.max(W[:2]), jnp.max(W[2:])
-        vb = jnp.maximum(vmax, w_v + f32(3e-6) * stop + f32(1e-6) * w_v)
+        vb = w_v + f32(3e-6) * stop + f32(1e-6) * w_v
         n = jnp.maximum(jnp.asarray(params.max_steps, jnp.int32) - lo.steps, 0).astype(jnp.float32)
-        drift = vb * dt + w_p
-        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + n * drift
-        reach = n * (drift + f32(3e-6) * scale) * f32(1.0 + 1e-6)
+        first = jnp.minimum(n, 1.0) * (vmax * dt + w_p)
+        later = jnp.maximum(n - 1.0, 0.0) * (vb * dt + w_p)
+        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + first + later
+        reach = (first + later + n * f32(3e-6) * scale) * f32(1.0 + 1e-6)
         clear = self._box_region_clear(xl[:2] - reach, xh[:2] + reach, scale, params, 2.0)
         return (vmax <= stop * f32(1.0 - 1e-6)) & clear & self._finite(lo) & self._finite(hi)
 

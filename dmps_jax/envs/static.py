@@ -382,19 +382,21 @@ class _BoxEnv(StaticEnv):
 
     def box_is_stable(self, lo, hi, W, params) -> Array:
         """Every speed within one brake step of rest (`_stop`), and the position box, grown by
-        the farthest the braked point can drift until the time limit (``n = max_steps -
-        steps`` steps of at most ``pos_gain vb dt + W_p``, ``vb = max(|v|, W_v + pad)``, plus
-        their rounding), misses the unsafe box. Robustly invariant until the time limit, as
+        the farthest the braked point can drift until the time limit (one step of ``pos_gain
+        |v| dt + W_p``, then ``n - 1`` of ``pos_gain vb dt + W_p``, ``vb = W_v + pad``, ``n =
+        max_steps - steps``, plus their rounding), misses the unsafe box. Robustly invariant until the time limit, as
         for the dynamic point envs (`DynamicEnv.box_is_stable`)."""
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         xl, xh = lo.x, hi.x
         vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
         w_p, w_v = jnp.max(W[:2]), jnp.max(W[2:])
-        vb = jnp.maximum(vmax, w_v + self._pad_v(W, params))
+        vb = w_v + self._pad_v(W, params)
         n = jnp.maximum(jnp.asarray(params.max_steps, jnp.int32) - lo.steps, 0).astype(jnp.float32)
-        drift = f(params.pos_gain) * vb * f(params.dt) + w_p
-        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + n * drift
-        reach = n * (drift + f(3e-6) * scale) * f(1.0 + 1e-6)
+        gdt = f(params.pos_gain) * f(params.dt)
+        first = jnp.minimum(n, 1.0) * (gdt * vmax + w_p)
+        later = jnp.maximum(n - 1.0, 0.0) * (gdt * vb + w_p)
+        scale = jnp.maximum(jnp.max(jnp.abs(xl[:2])), jnp.max(jnp.abs(xh[:2]))) + first + later
+        reach = (first + later + n * f(3e-6) * scale) * f(1.0 + 1e-6)
         clear = self._box_clear(xl[:2] - reach, xh[:2] + reach, f(1e-6) * scale)
         return ((vmax <= self._stop(params) * f(1.0 - 1e-6)) & clear & all_finite(xl)
                 & all_finite(xh))
