@@ -52,6 +52,8 @@ def bench_env(name, args):
         "robust": lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w),
     }
     ones = jnp.ones(args.batch, jnp.int32)
+    if args.skip_cost:
+        shields = {"robust": shields["robust"]}
     pool = None
     for kind, fn in shields.items():
         run = make_disturbed_rollout(env, params, fn, args.steps, args.batch)
@@ -65,6 +67,8 @@ def bench_env(name, args):
             if kind == "nominal" and w == 0.0:
                 pool = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]),
                                               out["state"])
+    if args.skip_cost:
+        return row
     idx = np.random.default_rng(0).integers(0, args.steps * args.batch, args.check_batch)
     states = jax.tree_util.tree_map(lambda x: jnp.asarray(x[idx]), pool)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (args.check_batch, env.action_dim),
@@ -118,6 +122,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--envs", default=",".join(ENVS))
+    ap.add_argument("--skip-cost", action="store_true",
+                    help="robust rollouts only (the robust columns of the first table)")
     args = ap.parse_args()
     s, l = f"{args.small:g}", f"{args.large:g}"
     print("# nominal vs robust certification under a bounded disturbance\n")
@@ -138,6 +144,13 @@ def main():
         r = bench_env(name, args)
         rows.append(r)
 
+        if args.skip_cost:
+            print(f"| {name} | - | - | - | {r[f'unsafe_robust_{s}']} / "
+                  f"{r[f'trig_robust_{s}']:.1f} | - | {r[f'unsafe_robust_{l}']} / "
+                  f"{r[f'trig_robust_{l}']:.1f} | "
+                  f"{r[f'fallback_robust_{s}'] + r[f'fallback_robust_{l}']} |", flush=True)
+            continue
+
         def cell(kind, w):
             return f"{r[f'unsafe_{kind}_{w}']} / {r[f'trig_{kind}_{w}']:.1f}"
         print(f"| {name} | {cell('nominal', '0')} | {cell('cont', '0')} | "
@@ -145,6 +158,8 @@ def main():
               f"{cell('robust', l)} | {r[f'fallback_robust_{s}'] + r[f'fallback_robust_{l}']} |",
               flush=True)
         print(cost_row(r, s, l), file=sys.stderr, flush=True)     # partial results as they come
+    if args.skip_cost:
+        return
     print("\n## Cost: time per check (us, in a vmapped batch) and per planner call (ms)\n")
     print(f"| env | check: sample | continuous | robust {s} | robust {l} | planner: sample | "
           f"continuous | robust {s} | robust {l} |")
