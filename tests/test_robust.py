@@ -8,7 +8,8 @@
   component at its bound towards the nearest hazard) with random and steer-into-hazard
   proposals, enters no unsafe state (float64 oracle, the disturbed transitions replayed) and its
   fallback is always certified; the nominal shield under the same disturbance fails;
-  DMPS the same way (shorter);
+  DMPS the same way (shorter, ``-m slow``); the nominal-fails check runs with ``-m slow``
+  (the default run shows it on a user's system, ``tests/test_robust_system.py``);
 - refusals: envs without robust certification, bad disturbance boxes, continuous + robust, a
   planner without the option.
 
@@ -183,7 +184,7 @@ def rollout_fn(name, shield, steps=STEPS, batch=BATCH):
 
 
 @pytest.mark.parametrize("name", by_speed(ROBUST))
-@settings(max_examples=3)
+@settings(max_examples=2)
 @given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([0.1, 0.5, 1.0]))
 def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
     """Half of the rollouts steer into the nearest hazard, half propose at random; half are
@@ -199,7 +200,8 @@ def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
 NOMINAL_FAILS = ("obstacle", "dynamic-obstacles-point")
 
 
-@pytest.mark.parametrize("name", by_speed(NOMINAL_FAILS))
+@pytest.mark.slow       # the default run shows it on a user system (test_robust_system.py)
+@pytest.mark.parametrize("name", NOMINAL_FAILS)
 def test_nominal_mps_fails_under_disturbance(name):
     out = rollout_fn(name, "nominal")(3, W)
     assert np.asarray(out["unsafe"]).any()

@@ -384,8 +384,8 @@ class _BoxEnv(StaticEnv):
         """Every speed within one brake step of rest (`_stop`), and the position box, grown by
         the farthest the braked point can drift until the time limit (one step of ``pos_gain
         |v| dt + W_p``, then ``n - 1`` of ``pos_gain vb dt + W_p``, ``vb = W_v + pad``, ``n =
-        max_steps - steps``, plus their rounding), misses the unsafe box. Robustly invariant until the time limit, as
-        for the dynamic point envs (`DynamicEnv.box_is_stable`)."""
+        max_steps - steps``, plus their rounding), misses the unsafe box. Robustly invariant
+        until the time limit, as for the dynamic point envs (`DynamicEnv.box_is_stable`)."""
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         xl, xh = lo.x, hi.x
         vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
