@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import sanitize_action
-from dmps_jax.shield.dmps import _placeholder_info, dmps_shield
+from dmps_jax.shield.dmps import _placeholder_info, dmps_shield, planner_for, run_planner
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_action,
@@ -85,18 +85,23 @@ class NoShield(_Batched):
 
 @dataclasses.dataclass(frozen=True)
 class MPSShield(_Batched):
+    continuous: bool = False
+    disturbance: float | None = None
     name: ClassVar[str] = "mps"
     plans: ClassVar[bool] = False
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
                  axis_name=None):
-        return mps_shield(env, params, state, proposed)
+        return mps_shield(env, params, state, proposed, continuous=self.continuous,
+                          disturbance=self.disturbance)
 
 
 @dataclasses.dataclass(frozen=True)
 class DMPSShield(_Batched):
     planner: Any
     slots: int | None = None
+    continuous: bool = False
+    disturbance: float | None = None
     name: ClassVar[str] = "dmps"
     plans: ClassVar[bool] = True
 
@@ -109,7 +114,8 @@ class DMPSShield(_Batched):
             raise ValueError("the dmps shield needs actor_fn and critic_fn (the planner's "
                              "rollout policy and the critic it bootstraps with)")
         return dmps_shield(env, params, state, proposed, critic_fn, actor_fn, key,
-                           planner=self.planner, axis_name=axis_name)
+                           planner=self.planner, axis_name=axis_name,
+                           continuous=self.continuous, disturbance=self.disturbance)
 
 
     def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None):
@@ -120,13 +126,14 @@ class DMPSShield(_Batched):
 
     def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name):
         validate_concrete_params(env, params)
-        planner = self.planner
-        horizon = getattr(planner, "check_horizon", None)
+        cont, W = self.continuous, self.disturbance
+        horizon = getattr(self.planner, "check_horizon", None)
+        planner = planner_for(self.planner, cont, W)
 
         def check(s, p):
             action, valid = validate_action(env, p)
-            rec = check_recoverable(env, params, s, action, horizon)
-            fallback = check_fallback(env, params, s, horizon).certified
+            rec = check_recoverable(env, params, s, action, horizon, cont, W)
+            fallback = check_fallback(env, params, s, horizon, cont, W).certified
             return action, valid, rec, fallback, env.backup_action(s, params)
 
         action, valid, rec, fallback_ok, backup = jax.vmap(check)(states, proposed)
@@ -140,8 +147,9 @@ class DMPSShield(_Batched):
         sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
 
         def plan_all(_):
-            a, info = jax.vmap(lambda s, key: planner.plan(env, params, s, critic_fn, actor_fn,
-                                                           key))(sub_states, keys[idx])
+            a, info = jax.vmap(lambda s, key: run_planner(planner, env, params, s, critic_fn,
+                                                          actor_fn, key, W))(sub_states,
+                                                                             keys[idx])
             return jnp.asarray(a, jnp.float32), info
 
         shapes = jax.eval_shape(plan_all, None)
@@ -173,14 +181,19 @@ class DMPSShield(_Batched):
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}
 
 
-def make_shield(name: str, planner=None, slots: int | None = None):
+def make_shield(name: str, planner=None, slots: int | None = None, continuous: bool = False,
+                disturbance: float | None = None):
     """The shield called ``name``; ``planner`` and ``slots`` are only used by ``dmps``
-    (default planner: a `ShootingPlanner` with its defaults; ``slots`` None: no slots)."""
+    (default planner: a `ShootingPlanner` with its defaults; ``slots`` None: no slots).
+    ``continuous`` / ``disturbance``: the mps and dmps shields' certification options
+    (`mps_shield`; ``disturbance`` None: the deterministic model); ``none`` ignores them."""
     if name not in SHIELDS:
         raise ValueError(f"shield must be one of {', '.join(SHIELDS)}, got {name!r}")
     if name == "dmps":
         if planner is None:
             from dmps_jax.shield.planners.shooting import ShootingPlanner
             planner = ShootingPlanner()
-        return DMPSShield(planner, slots)
-    return SHIELDS[name]()
+        return DMPSShield(planner, slots, bool(continuous), disturbance)
+    if name == "mps":
+        return MPSShield(bool(continuous), disturbance)
+    return NoShield()

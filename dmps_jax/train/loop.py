@@ -168,6 +168,9 @@ class Trainer:
         self.learner = learner
         self.storage = storage
         self.shield = shield
+        #: the env's additive disturbance (config.disturbance; None: the deterministic model);
+        #: the shield certifies against the same box (`registry.make_shield`)
+        self.disturbance = config.disturbance or None
         self.planner = getattr(shield, "planner", None)
         self.num_envs = learner.num_envs
         self.num_chunks = config.total_steps // config.chunk_steps
@@ -230,7 +233,8 @@ class Trainer:
         action, sinfo = self.shield(env, params, env_state, proposed, learner.actor_fn(lstate),
                                     learner.critic_fn(lstate), keys[n], axis)
         obs2, state2, reward, terminated, truncated, info = env.step(keys[n + 1], env_state,
-                                                                     action, params)
+                                                                     action, params,
+                                                                     self.disturbance)
         return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
             truncated, info
 
@@ -245,8 +249,8 @@ class Trainer:
         action, sinfo = self.shield.batch(env, params, seed.env_state, proposed,
                                           learner.actor_fn(lstate), learner.critic_fn(lstate),
                                           keys[:, n], axis)
-        stepped = jax.vmap(lambda k, s, a: env.step(k, s, a, params))(keys[:, n + 1],
-                                                                     seed.env_state, action)
+        stepped = jax.vmap(lambda k, s, a: env.step(k, s, a, params, self.disturbance))(
+            keys[:, n + 1], seed.env_state, action)
         return (proposed, explore, extras, action, sinfo) + tuple(stepped)
 
     def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
