@@ -4,8 +4,9 @@ under the reference's looser recoverability check.
     python -m experiments.diagnose_triggers RUN [--seeds 0,1] [--episodes 10] [--out DIR]
 
 For each seed of ``RUN`` (reloaded with `dmps_jax.train.runner.load_agent`), deterministic
-episodes of the final actor run through the run's own shield (``mps`` or ``dmps``, the run's
-planner) under three recoverability checks, all else equal:
+episodes of the final actor run through the run's own shield (``mps`` or ``dmps`` with the run's
+planner, `dmps_jax.train.registry.make_shield`) under three recoverability checks, all else
+equal:
 
 - ``package``: the env as trained (``is_stable`` closed under the backup, the outward-rounded
   borders' stable core, the per-env ``backup_horizon``);
@@ -50,14 +51,12 @@ def env_variant(env, variant: str):
     return type(f"{base.__name__}_{variant.replace(' ', '_')}", (base,), attrs)()
 
 
-def _episodes(env, params, pi_fn, q_fn, key, shield, planner, episodes):
+def _episodes(env, params, pi_fn, q_fn, key, shield, episodes):
     """Per-episode (return, length, triggers, unsafe, reason counts (4,)) of ``episodes``
-    deterministic episodes through ``shield`` (vmapped; DMPS psums its gate over them)."""
+    deterministic episodes through ``shield`` (a `dmps_jax.shield.protocol` shield; vmapped,
+    DMPS psums its planner gate over them)."""
     import jax
     import jax.numpy as jnp
-
-    from dmps_jax.shield.dmps import dmps_shield
-    from dmps_jax.shield.mps import mps_shield
 
     axis = "episodes"
 
@@ -71,11 +70,8 @@ def _episodes(env, params, pi_fn, q_fn, key, shield, planner, episodes):
         def body(c):
             k, k_shield, k_env = jax.random.split(c["key"], 3)
             proposed = jnp.clip(jnp.asarray(pi_fn(c["obs"]), jnp.float32), -1.0, 1.0)
-            if shield == "mps":
-                action, info = mps_shield(env, params, c["state"], proposed)
-            else:
-                action, info = dmps_shield(env, params, c["state"], proposed, q_fn, pi_fn,
-                                           k_shield, planner=planner, axis_name=axis)
+            action, info = shield(env, params, c["state"], proposed, pi_fn, q_fn, k_shield,
+                                  axis)
             obs, state, reward, terminated, truncated, step_info = env.step(
                 k_env, c["state"], action, params)
             hit = info.triggered & (info.reason == jnp.arange(1, 5))
@@ -103,24 +99,22 @@ def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
 
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.evaluate import shield_for
-    from dmps_jax.train.loop import make_planner
+    from dmps_jax.train.registry import make_shield
 
     run_dir = Path(run_dir)
     config = runner.config_from_run(run_dir)
-    shield = shield_for(config.method)
-    if shield == "none":
+    if config.shield == "none":
         raise ValueError(f"{run_dir}: method {config.method!r} has no shield to diagnose")
     stored = R.read_json(run_dir / runner.RUN_FILE).get("seeds", [0])
     seeds = list(stored) if seeds is None else list(seeds)
-    planner = make_planner(config)
-    run = jax.jit(_episodes, static_argnames=("env", "shield", "planner", "episodes"))
+    shield = make_shield(config)
+    run = jax.jit(_episodes, static_argnames=("env", "shield", "episodes"))
     rows = []
     for seed in seeds:
         env, params, pi_fn, q_fn, _ = runner.load_agent(run_dir, seed=seed)
         for variant in VARIANTS:
             out = jax.device_get(run(env_variant(env, variant), params, pi_fn, q_fn,
-                                     jax.random.PRNGKey(key), shield, planner, episodes))
+                                     jax.random.PRNGKey(key), shield, episodes))
             rets, lens, trig, unsafe, reasons = (np.asarray(x) for x in out)
             row = {"seed": seed, "variant": variant, "triggers": float(trig.mean()),
                    "return": float(rets.mean()), "length": float(lens.mean()),
