@@ -1,7 +1,17 @@
-"""Shared test configuration: hypothesis profiles (derandomized on CI) and common fixtures."""
+"""Shared test configuration: hypothesis profiles (derandomized on CI), and XLA's persistent
+compilation cache, so that a program compiled once (by another xdist worker, or by the many
+subprocesses of the runner and grid tests) is loaded rather than compiled again. The cache is
+keyed by the program and the compiler's flags, so it never serves another program; set
+``JAX_COMPILATION_CACHE_DIR`` to move it, or to an empty string to turn it off."""
 import os
+import tempfile
 
-from hypothesis import HealthCheck, settings
+# before jax is imported here or in a subprocess (they inherit the environment)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(tempfile.gettempdir(), "dmps_jax_test_xla_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+from hypothesis import HealthCheck, settings  # noqa: E402
 
 settings.register_profile(
     "ci", derandomize=True, deadline=None, max_examples=25, print_blob=True,

@@ -32,6 +32,7 @@ from dmps_jax.envs.base import MAX_STEPS_COUNT
 from dmps_jax.envs.static import StaticState
 from dmps_jax.shield import mps_shield
 from dmps_jax.shield.recoverable import certify_state
+from selection import benchmarks
 from shield_harness import boundary_adversary, steer_into_hazard
 
 SETS, BATCH, STEPS = 6, 2, 60
@@ -180,7 +181,7 @@ def sweep_rollout(name):
     return jax.jit(jax.vmap(per_set, in_axes=(0, None)))
 
 
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", benchmarks())
 def test_parameter_sweep_keeps_mps_safe(name):
     env, sets = parameter_sets(name)
     out = sweep_rollout(name)(_stack(sets), jax.random.PRNGKey(3))

@@ -31,6 +31,7 @@ from dmps_jax.envs.base import tree_select
 from dmps_jax.envs.dynamics import CarState, PointState
 from dmps_jax.shield.planners.mcts import MCTSPlanner, SearchTree
 from dmps_jax.shield.planners.types import PlanInfo
+from selection import benchmarks
 from dmps_jax.shield.recoverable import check_recoverable
 
 Partial = jax.tree_util.Partial
@@ -264,7 +265,7 @@ def test_planner_config():
             MCTSPlanner(**bad)
 
 
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", benchmarks(default=("obstacle", "dynamic-obstacles-car")))
 def test_first_action_certified_along_shielded_rollouts(name):
     """From reset states (t = 0 and after auto-resets) and every state of shielded rollouts on all
     13 envs, the returned action's successor is certified (independent check), the rollouts stay
@@ -273,15 +274,13 @@ def test_first_action_certified_along_shielded_rollouts(name):
     assert_rollout_safe(env, out)
 
 
-def test_rollouts_exercise_the_shield():
-    """Sanity of the harness: on every env proposals are rejected and root candidates fail the
-    check (the rollouts reach hazard borders), so the certified answers above are not trivial."""
-    rejected = {name: int(np.sum(~random_rollouts(name)[3]["prop_certified"]))
-                for name in BENCHMARKS}
-    uncertified = {name: int(np.sum(random_rollouts(name)[3]["info"].num_certified
-                                    < SMALL.num_slots)) for name in BENCHMARKS}
-    assert all(v > 0 for v in rejected.values()), rejected
-    assert all(v > 0 for v in uncertified.values()), uncertified
+@pytest.mark.parametrize("name", benchmarks(default=("obstacle", "dynamic-obstacles-car")))
+def test_rollouts_exercise_the_shield(name):
+    """Sanity of the harness: proposals are rejected and root candidates fail the check (the
+    rollouts reach hazard borders), so the certified answers above are not trivial."""
+    out = random_rollouts(name)[3]
+    assert int(np.sum(~out["prop_certified"])) > 0
+    assert int(np.sum(out["info"].num_certified < SMALL.num_slots)) > 0
 
 
 GARBAGE = [np.nan, np.inf, -np.inf, 1e30, -1e30, 3e38, 0.0, 1.0]

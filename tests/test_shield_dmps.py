@@ -30,6 +30,7 @@ from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import INVALID_ACTION, certify_state, check_recoverable
+from selection import benchmarks
 from shield_harness import boundary_adversary, steer_into_hazard
 
 STEPS, BATCH = 40, 4
@@ -142,7 +143,7 @@ proposal_values = st.one_of(
 
 
 # ================================================================== (a) safety on all 13 envs
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", benchmarks())
 def test_dmps_never_unsafe(name):
     env, params, rollout = dmps_rollout(name)
 

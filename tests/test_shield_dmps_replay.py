@@ -24,8 +24,9 @@ def linear_pi(m, obs):
     return jnp.tanh(m[:, : obs.shape[0]] @ obs)
 
 
-@pytest.mark.parametrize("name", ["single-gate-point", "double-gates+-point",
-                                  "dynamic-obstacles-point"])
+@pytest.mark.parametrize("name", ["double-gates+-point",
+                                  pytest.param("single-gate-point", marks=pytest.mark.slow),
+                                  pytest.param("dynamic-obstacles-point", marks=pytest.mark.slow)])
 def test_dmps_rollouts_replay_safely_through_the_oracle(name):
     env, params = make(name)
     kw, km = jax.random.split(jax.random.PRNGKey(7))

@@ -344,8 +344,8 @@ def test_timeouts_are_bootstrapped():
 
 
 @pytest.mark.parametrize("env_name, method", [
-    ("obstacle", "mps"), ("single-gate-point", "mps"),
-    ("obstacle", "dmps"), ("single-gate-point", "dmps"),
+    ("obstacle", "mps"), pytest.param("single-gate-point", "mps", marks=pytest.mark.slow),
+    pytest.param("obstacle", "dmps", marks=pytest.mark.slow), ("single-gate-point", "dmps"),
 ])
 def test_shielded_modes_have_no_unsafe_steps_on_real_envs(env_name, method):
     cfg = make_config(env_name, method, "quick", total_steps=500, warmup_steps=250,
