@@ -182,11 +182,14 @@ def test_refusals_are_clear():
 
 @pytest.mark.slow
 def test_backup_brings_the_arm_to_rest_and_the_stable_set_is_closed():
-    """From safe states across the joint box at up to the speed limit, the backup reaches the
-    stable set within the horizon (measured at most 4 steps) and, once there, stays there."""
+    """From states across the joint box at up to the speed limit, farther from the disc than
+    the braking distance (< 0.03 m), the backup reaches the stable set within a third of the
+    horizon (measured: at most 4 steps) and, once there, stays there."""
     rng = np.random.default_rng(1)
     n = 64
-    q = np.concatenate([rng.uniform(-np.pi, np.pi, (n, 1)), rng.uniform(-2.8, 2.8, (n, 1))], 1)
+    q = np.concatenate([rng.uniform(-np.pi, np.pi, (4 * n, 1)),
+                        rng.uniform(-2.8, 2.8, (4 * n, 1))], 1)
+    q = q[clearance64(q) > 0.03][:n]
     qd = rng.uniform(-mr.QD_MAX, mr.QD_MAX, (n, 2))
     qd[:4] = mr.QD_MAX * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
 
@@ -203,7 +206,7 @@ def test_backup_brings_the_arm_to_rest_and_the_stable_set_is_closed():
     stable = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(q, jnp.float32),
                                                jnp.asarray(qd, jnp.float32)))
     first = stable.argmax(1)
-    assert stable.any(1).all() and first.max() < ENV.backup_horizon
+    assert stable.any(1).all() and first.max() < ENV.backup_horizon // 3
     assert all(stable[i, first[i]:].all() for i in range(n))
 
 

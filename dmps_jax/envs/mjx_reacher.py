@@ -25,16 +25,17 @@ timestep 0.01 s, two MJX steps per control step (``dt = 0.02`` s). The target is
   every safe state: ``BACKUP_GAIN * QD_MAX = 1``), which brakes each joint by a factor ~0.2 per
   control step.
 - ``is_stable`` (the shields' stable set, overriding the look-ahead of `SafeEnv.is_stable`):
-  both joint speeds ``<= QD_REST``, ``|q1| <= Q1_REST`` (clear of the joint-limit constraint),
-  and fingertip clearance ``>= HAZARD_RADIUS + STABLE_DIST_FACTOR * DIST_MARGIN +
-  DRIFT_PER_SPEED * (|qd0| + |qd1|)``. The backup contracts the speeds by ~0.2 per step and
-  the fingertip moves at most ~0.0017 m per (rad/s) of speed per step, so that clearance minus
-  ``DRIFT_PER_SPEED`` times the speed never decreases: the set is closed under the backup
+  both joint speeds ``<= QD_REST``, ``|q1| + Q1_DRIFT_PER_SPEED * w <= Q1_REST`` (clear of
+  the joint-limit constraint) and fingertip clearance ``>= HAZARD_RADIUS + STABLE_DIST_FACTOR *
+  DIST_MARGIN + DRIFT_PER_SPEED * w``, with ``w = |qd0| + |qd1|``. The backup contracts the
+  speeds by ~0.19 per step and moves the joints by ~0.0079 s times their speed per step, so
+  that clearance minus ``DRIFT_PER_SPEED * w`` (and the joint1 room) never decreases: the set
+  is closed under the backup
   (derivation and its limits: ``docs/physics_systems.md``; ``tests/test_mjx_system.py`` checks
   it on the MJX model). No look-ahead step is needed, which keeps one MJX step per backup
   iteration in the compiled check.
-- ``backup_horizon``: 12 control steps; the longest backup measured from a safe state at the
-  speed limit is 5 (``docs/physics_systems.md``).
+- ``backup_horizon``: 12 control steps, three times the longest backup measured from safe
+  states at up to the speed limit (4; ``docs/physics_systems.md``).
 - ``reward``: brax's: ``-|fingertip - target| - |action|^2``; never terminates (episodes end at
   ``max_steps``). ``observation`` (12): cos and sin of both joint angles, the target, both joint
   speeds, fingertip minus target, fingertip minus hazard centre.
@@ -64,9 +65,11 @@ BACKUP_GAIN = 0.2
 #: the stable set: joint speeds at most QD_REST [rad/s], |q1| at most Q1_REST [rad]
 QD_REST = 0.01
 Q1_REST = 2.9
-#: the stable set's extra clearance per rad/s of summed joint speed [m]: bounds the fingertip's
-#: drift under the backup from there on (>= 5x the bound derived in docs/physics_systems.md)
+#: the stable set's extra fingertip clearance [m] and joint1 room [rad] per rad/s of summed
+#: joint speed: bound the drift under the backup from there on (about 5x the bounds 0.0020 m
+#: and 0.0097 rad derived in docs/physics_systems.md)
 DRIFT_PER_SPEED = 0.01
+Q1_DRIFT_PER_SPEED = 0.05
 #: link lengths [m]: body1 sits 0.1 along body0's x, the fingertip 0.11 along body1's
 LINK0, LINK1 = 0.1, 0.11
 
@@ -165,7 +168,8 @@ class MjxReacher(SafeEnv):
         q, qd = state.pipeline.q, state.pipeline.qd
         speed = jnp.abs(qd[0]) + jnp.abs(qd[1])
         need = HAZARD_RADIUS + STABLE_DIST_FACTOR * DIST_MARGIN + DRIFT_PER_SPEED * speed
-        return (jnp.all(jnp.abs(qd[:2]) <= QD_REST) & (jnp.abs(q[1]) <= Q1_REST)
+        return (jnp.all(jnp.abs(qd[:2]) <= QD_REST)
+                & (jnp.abs(q[1]) + Q1_DRIFT_PER_SPEED * speed <= Q1_REST)
                 & (hazard_distance(q) >= need))
 
     def is_stable(self, state, params, continuous: bool = False) -> jax.Array:
