@@ -6,7 +6,8 @@ vmapped, against one MJX control step (brax's ``pipeline_step``) measured in the
 States: random joint angles with the fingertip outside the keep-out disc, joint speeds
 U(-2, 2) rad/s; proposals uniform in [-1, 1]^2, so the checks run real backups. Prints a
 markdown table: compile seconds, microseconds per call and per element, and the check's cost in
-MJX steps (the check is one step plus up to ``backup_horizon`` backup steps).
+MJX steps (the check is one step plus up to ``backup_horizon`` backup steps; the vmapped
+check's "compile+first" excludes its compile, done before to pick the single check's state).
 """
 from __future__ import annotations
 
@@ -57,17 +58,20 @@ def main() -> None:
     env = mr.MjxReacher()
     params = env.default_params()
     batch, actions = states(args.batch)
-    one = jax.tree_util.tree_map(lambda x: x[0], batch)
-
     step = lambda s, a: env.dynamics(s, a, params)
     check = lambda s, a: check_recoverable(env, params, s, a)
+    vcheck = jax.jit(jax.vmap(check))
+    rec = jax.device_get(vcheck(batch, actions))
+    # the single check: a certified element with the most backup steps (a full check)
+    i = int(np.argmax(np.where(rec.certified, rec.backup_steps, -1)))
+    one = jax.tree_util.tree_map(lambda x: x[i], batch)
     fns = {
-        "MJX control step (baseline)": (jax.jit(step), (one, actions[0]), 1),
-        "recoverability check": (jax.jit(check), (one, actions[0]), 1),
+        "MJX control step (baseline)": (jax.jit(step), (one, actions[i]), 1),
+        f"recoverability check ({int(rec.backup_steps[i])} backup steps)": (
+            jax.jit(check), (one, actions[i]), 1),
         f"MJX control step, vmapped x{args.batch}": (jax.jit(jax.vmap(step)), (batch, actions),
                                                     args.batch),
-        f"recoverability check, vmapped x{args.batch}": (jax.jit(jax.vmap(check)),
-                                                         (batch, actions), args.batch),
+        f"recoverability check, vmapped x{args.batch}": (vcheck, (batch, actions), args.batch),
     }
     rows = []
     for label, (fn, fargs, n) in fns.items():
@@ -77,7 +81,6 @@ def main() -> None:
         sec = median_time(lambda: fn(*fargs), args.repeats)
         rows.append((label, compile_s, sec, n, out))
     base_single, base_batch = rows[0][2], rows[2][2] / args.batch
-    rec = rows[3][4]
     print(f"mjx-reacher recoverability check, jax {jax.__version__} on {jax.default_backend()} "
           f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores), "
           f"backup_horizon {env.backup_horizon}, batch backup steps mean "

@@ -124,6 +124,12 @@ class MjxReacher(SafeEnv):
     obs_dim: ClassVar[int] = 12
     backup_horizon: ClassVar[int] = 12
 
+    def __post_init__(self):
+        # build brax's robot here, in the caller's (eager) context: built first inside a
+        # trace, e.g. the shard_map behind brax's pmap'd reset, its arrays would carry that
+        # trace's mesh and clash with arrays of the next jit
+        brax_reacher()
+
     def default_params(self) -> ReacherParams:
         return ReacherParams()
 
