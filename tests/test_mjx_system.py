@@ -228,14 +228,15 @@ def test_property_mps_on_mjx_reacher_is_never_unsafe(seed, proposals, adversaria
 @pytest.mark.slow
 def test_mps_adversary_triggers_and_gets_close():
     """The pure adversary is stopped at the disc, not far from it: the shield is not idle and
-    not over-cautious (the fingertip comes within 2 cm of the border)."""
+    not over-cautious (the fingertip comes within 3 cm of the border; braking from the speed
+    limit takes up to ~2 cm)."""
     keys = jax.random.split(jax.random.PRNGKey(0), BATCH)
     triggered = _judge("mps", 0, np.zeros((BATCH, STEPS, 2), np.float32),
                        np.ones((BATCH, STEPS), bool))
     assert triggered.any(1).all()
     _, (q, *_) = jax.device_get(_rollout("mps")(
         keys, jnp.zeros((BATCH, STEPS, 2)), jnp.ones((BATCH, STEPS), bool)))
-    assert (clearance64(q).min(1) < 0.02).all()
+    assert (clearance64(q).min(1) < 0.03).all()
 
 
 @pytest.mark.slow
