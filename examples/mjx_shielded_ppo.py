@@ -85,16 +85,16 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    rows = [train(s, args.timesteps, args.episode_length, args.seed)
-            for s in args.shields.split(",")]
     print(f"mjx-reacher, brax PPO, {args.timesteps} timesteps, episodes of "
           f"{args.episode_length} steps, seed {args.seed}")
     print("| shield | env steps | unsafe steps | eval cost / episode | eval return / episode "
           "| eval triggers / episode | wall [s] |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
+    print("|---|---|---|---|---|---|---|", flush=True)
+    for shield in args.shields.split(","):
+        r = train(shield, args.timesteps, args.episode_length, args.seed)
         print(f"| {r['shield']} | {r['steps']} | {r['unsafe']} | {r['eval_cost']:.1f} | "
-              f"{r['eval_return']:.2f} | {r['eval_triggers']:.1f} | {r['seconds']:.0f} |")
+              f"{r['eval_return']:.2f} | {r['eval_triggers']:.1f} | {r['seconds']:.0f} |",
+              flush=True)
 
 
 if __name__ == "__main__":
