@@ -38,11 +38,16 @@ def mps_rollout(name):
     return env, params, make_rollout(env, params, shield, STEPS, BATCH)
 
 
+def by_env(names=BENCHMARKS):
+    """One xdist group per benchmark, so that both tests below reuse one compiled rollout."""
+    return [pytest.param(n, marks=pytest.mark.xdist_group(f"mps-{n}")) for n in names]
+
+
 def proposals_for(action_dim):
     return hnp.arrays(np.float32, (BATCH, STEPS, action_dim), elements=proposal_values)
 
 
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", by_env())
 def test_mps_never_unsafe(name):
     env, params, rollout = mps_rollout(name)
 
@@ -61,7 +66,7 @@ def test_mps_never_unsafe(name):
     check()
 
 
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", by_env())
 def test_adversaries_trigger_the_shield(name):
     """The adversaries (boundary hugger, steering into the nearest hazard, border lander) make
     the shield replace proposals on every benchmark (else the safety tests above check little),
