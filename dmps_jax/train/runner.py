@@ -335,6 +335,11 @@ def _restore(mgr, step: int, template):
             state=ocp.args.StandardRestore(state_to_host(template)),
             meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
     except Exception as e:      # orbax and tensorstore raise many types for a damaged file
+        if "tree structures do not match" in str(e):
+            raise CheckpointError(
+                f"checkpoint {step} holds another state layout than this config's trainer "
+                f"(written by another learner, or by the trainer before learners and shields "
+                f"were separate parts; such runs load with that version)") from None
         raise CheckpointError(f"checkpoint {step} cannot be read ({_cause(e)})") from None
     want, got = dict(restored["checksum"] or {}), array_checksums(restored["state"])
     bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
@@ -372,7 +377,7 @@ def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quaran
     finally:
         mgr.close()
     if found is None:
-        raise CheckpointError(f"{run_dir} has no intact checkpoint (damaged: steps "
+        raise CheckpointError(f"{run_dir} has no checkpoint this trainer can restore (steps "
                               f"{', '.join(map(str, damaged))}; see the warnings above)")
     if quarantine:
         ck_dir = run_dir / CHECKPOINT_DIR
