@@ -230,7 +230,7 @@ def test_no_intact_checkpoint_stops_with_one_line(full, tmp_path, capsys):
     _remove(part.run_dir / "checkpoints" / "500")
     _flip_byte(part.run_dir / "checkpoints" / "250")
     capsys.readouterr()
-    with pytest.raises(runner.CheckpointError, match="no intact checkpoint") as e:
+    with pytest.raises(runner.CheckpointError, match="no checkpoint this trainer can restore") as e:
         runner.resume(part.run_dir, progress=False, trainer=full.trainer)
     assert "\n" not in str(e.value)
     assert "checkpoint 500 cannot be read" in capsys.readouterr().err
