@@ -286,7 +286,7 @@ def test_rollouts_exercise_the_shield(name):
 GARBAGE = [np.nan, np.inf, -np.inf, 1e30, -1e30, 3e38, 0.0, 1.0]
 
 
-@pytest.mark.parametrize("name", BENCHMARKS)
+@pytest.mark.parametrize("name", benchmarks(default=("obstacle", "dynamic-obstacles-car")))
 @settings(max_examples=2, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(scales=st.lists(st.sampled_from(GARBAGE), min_size=B, max_size=B),

@@ -14,6 +14,9 @@ import pytest
 
 from experiments import report, reproduce
 
+#: one xdist worker for the whole module, so that its module fixtures are built once
+pytestmark = pytest.mark.xdist_group("reproduce")
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--envs", "single-gate-point", "--methods", "mps", "--seeds", "2", "--steps", "4000",
         "--warmup-steps", "500", "--chunk-steps", "500", "--eval-every", "1000",

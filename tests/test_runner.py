@@ -22,6 +22,9 @@ from dmps_jax.train import runner
 from dmps_jax.train.loop import ChunkMetrics
 from experiments import run as cli
 
+#: one xdist worker for the whole module, so that its module fixtures are built once
+pytestmark = pytest.mark.xdist_group("runner")
+
 
 # ==========================================================================================
 # Part A: no trainer needed

@@ -27,6 +27,9 @@ import pytest
 from dmps_jax.train import results as R
 from dmps_jax.train import runner
 
+#: one xdist worker for the whole module, so that its module fixtures are built once
+pytestmark = pytest.mark.xdist_group("runner-faults")
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "single-gate-point"
 TINY = dict(total_steps=1000, warmup_steps=250, update_every=250, chunk_steps=250,

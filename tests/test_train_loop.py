@@ -26,6 +26,9 @@ from dmps_jax.train.config import TrainConfig, make_config, make_custom_config
 from dmps_jax.train.evaluate import evaluate
 from dmps_jax.train.loop import make_train, seed_keys
 
+#: one xdist worker for the whole module, so that its module fixtures are built once
+pytestmark = pytest.mark.xdist_group("train-loop")
+
 TINY = dict(hidden=(16, 16), batch_size=32, buffer_size=4_000, update_every=250,
             chunk_steps=250, eval_episodes=2, planner_candidates=8, planner_iters=1,
             planner_horizon=2)
