@@ -25,7 +25,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 from jax.tree_util import Partial
 
-from dmps_jax.envs import BENCHMARKS, make
+from dmps_jax.envs import make
 from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner

@@ -256,7 +256,6 @@ def test_ou_noise_is_not_advanced_during_warmup(wall_mps):
 
 def test_mps_is_safe_and_trigger_stores_penalty_and_executed(wall_mps):
     trainer, _, state, metrics = wall_mps
-    env, params = trainer.env, trainer.env_params
     trig = sum(m.train_triggers for m in metrics)
     unsafe = sum(m.train_unsafe for m in metrics)
     assert np.all(trig > 0), "random actions near the wall must trigger the shield"

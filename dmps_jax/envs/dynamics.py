@@ -79,7 +79,7 @@ def differential_drive(pose5: Array, a: Array, dt, max_v, max_omega, turn_gain=3
 
     then ``v`` is clipped to [-max_v, max_v] and ``omega`` to [-max_omega, max_omega]; ``theta`` is
     never wrapped. Braking with equal wheel inputs leaves ``omega`` unchanged."""
-    x, y, theta, v, omega = pose5[0], pose5[1], pose5[2], pose5[3], pose5[4]
+    theta, v, omega = pose5[2], pose5[3], pose5[4]
     delta = jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), omega,
                        0.5 * (a[0] + a[1]), turn_gain * (a[0] - a[1])])
     nxt = pose5 + delta * dt
