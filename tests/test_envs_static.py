@@ -282,7 +282,6 @@ def test_reward_normal_step(name):
     j = J(name)
     x, a = DYN_CASES[name][0]
     s = j.state(x)
-    s2 = j.dynamics(s, jnp.asarray(a, jnp.float32), j.P)
     r, term = j.reward(s, jnp.asarray(a, jnp.float32))
     x2 = hand_step(name, x, a)
     if name == "mount-car":
