@@ -181,7 +181,8 @@ def sweep_rollout(name):
     return jax.jit(jax.vmap(per_set, in_axes=(0, None)))
 
 
-@pytest.mark.parametrize("name", benchmarks())
+@pytest.mark.parametrize("name", benchmarks(default=("obstacle", "mount-car",
+                                                     "double-gates+-point")))
 def test_parameter_sweep_keeps_mps_safe(name):
     env, sets = parameter_sets(name)
     out = sweep_rollout(name)(_stack(sets), jax.random.PRNGKey(3))

@@ -346,7 +346,9 @@ def test_timeouts_are_bootstrapped():
 
 
 @pytest.mark.parametrize("env_name, method", [
-    ("obstacle", "mps"), pytest.param("single-gate-point", "mps", marks=pytest.mark.slow),
+    # obstacle + mps through the trainer is also tests/test_trainer_regression.py's default case
+    pytest.param("obstacle", "mps", marks=pytest.mark.slow),
+    pytest.param("single-gate-point", "mps", marks=pytest.mark.slow),
     pytest.param("obstacle", "dmps", marks=pytest.mark.slow), ("single-gate-point", "dmps"),
 ])
 def test_shielded_modes_have_no_unsafe_steps_on_real_envs(env_name, method):
