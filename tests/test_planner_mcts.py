@@ -32,9 +32,6 @@ from dmps_jax.envs.dynamics import CarState, PointState
 from dmps_jax.shield.planners.mcts import MCTSPlanner, SearchTree
 from dmps_jax.shield.planners.types import PlanInfo
 from selection import benchmarks
-
-#: one xdist worker for the module, so that its per-benchmark roll-outs are compiled once
-pytestmark = pytest.mark.xdist_group("planner-mcts")
 from dmps_jax.shield.recoverable import check_recoverable
 
 Partial = jax.tree_util.Partial
