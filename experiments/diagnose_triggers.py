@@ -52,42 +52,17 @@ def env_variant(env, variant: str):
 
 
 def _episodes(env, params, pi_fn, q_fn, key, shield, episodes):
-    """Per-episode (return, length, triggers, unsafe, reason counts (4,)) of ``episodes``
-    deterministic episodes through ``shield`` (a `dmps_jax.shield.protocol` shield; vmapped,
-    DMPS psums its planner gate over them)."""
+    """Per-episode (return, length, triggers, unsafe, triggers per reason code 1-4) of
+    ``episodes`` deterministic episodes through ``shield`` (vmapped; DMPS psums its planner gate
+    over them)."""
     import jax
-    import jax.numpy as jnp
+
+    from dmps_jax.train.evaluate import run_episode
 
     axis = "episodes"
-
-    def one(k):
-        k_reset, k = jax.random.split(k)
-        obs, state = env.reset(k_reset, params)
-
-        def cond(c):
-            return ~c["done"] & (c["t"] < params.max_steps)
-
-        def body(c):
-            k, k_shield, k_env = jax.random.split(c["key"], 3)
-            proposed = jnp.clip(jnp.asarray(pi_fn(c["obs"]), jnp.float32), -1.0, 1.0)
-            action, info = shield(env, params, c["state"], proposed, pi_fn, q_fn, k_shield,
-                                  axis)
-            obs, state, reward, terminated, truncated, step_info = env.step(
-                k_env, c["state"], action, params)
-            hit = info.triggered & (info.reason == jnp.arange(1, 5))
-            return dict(key=k, obs=obs, state=state, t=c["t"] + 1,
-                        done=terminated | truncated, ret=c["ret"] + reward,
-                        trig=c["trig"] + info.triggered.astype(jnp.int32),
-                        reasons=c["reasons"] + hit.astype(jnp.int32),
-                        unsafe=c["unsafe"] + step_info["unsafe"].astype(jnp.int32))
-
-        c = dict(key=k, obs=obs, state=state, t=jnp.int32(0), done=jnp.zeros((), bool),
-                 ret=jnp.float32(0), trig=jnp.int32(0), reasons=jnp.zeros(4, jnp.int32),
-                 unsafe=jnp.int32(0))
-        c = jax.lax.while_loop(cond, body, c)
-        return c["ret"], c["t"], c["trig"], c["unsafe"], c["reasons"]
-
-    return jax.vmap(one, axis_name=axis)(jax.random.split(key, episodes))
+    return jax.vmap(lambda k: run_episode(env, params, pi_fn, q_fn, k, shield, axis,
+                                          reasons=True),
+                    axis_name=axis)(jax.random.split(key, episodes))
 
 
 def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,

@@ -39,10 +39,12 @@ def _axes(outer_axes, inner):
     return names[0] if len(names) == 1 else names
 
 
-def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None):
+def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=False):
     """One deterministic episode through ``shield`` (a `dmps_jax.shield.protocol` shield);
     returns ``(return, length, triggers, unsafe)`` (scalars). ``axis_name``: the vmap axes the
-    DMPS shield psums over (None when not vmapped)."""
+    DMPS shield psums over (None when not vmapped). ``reasons`` (static): also return the
+    triggers per reason code 1-4 of `dmps_jax.shield.recoverable` ((4,) int32) as a fifth
+    element."""
     k_reset, key = jax.random.split(key)
     obs, state = env.reset(k_reset, params)
 
@@ -55,18 +57,25 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None):
         action, info = shield(env, params, c["state"], proposed, pi_fn, q_fn, k_shield,
                               axis_name)
         triggered = info.triggered
+        by_reason = triggered & (info.reason == jnp.arange(1, 5)) if reasons else None
         obs, state, reward, terminated, truncated, info = env.step(k_env, c["state"], action,
                                                                    params)
-        return dict(
+        out = dict(
             key=key, obs=obs, state=state, t=c["t"] + 1, done=terminated | truncated,
             ret=c["ret"] + reward, trig=c["trig"] + triggered.astype(jnp.int32),
             unsafe=c["unsafe"] + info["unsafe"].astype(jnp.int32),
         )
+        if reasons:
+            out["reasons"] = c["reasons"] + by_reason.astype(jnp.int32)
+        return out
 
     c = dict(key=key, obs=obs, state=state, t=jnp.int32(0), done=jnp.zeros((), bool),
              ret=jnp.float32(0.0), trig=jnp.int32(0), unsafe=jnp.int32(0))
+    if reasons:
+        c["reasons"] = jnp.zeros(4, jnp.int32)
     c = jax.lax.while_loop(cond, body, c)
-    return c["ret"], c["t"], c["trig"], c["unsafe"]
+    head = (c["ret"], c["t"], c["trig"], c["unsafe"])
+    return head + (c["reasons"],) if reasons else head
 
 
 def episode_batch(env, params, pi_fn, q_fn, key, shield, episodes, outer_axes=None):
