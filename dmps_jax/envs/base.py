@@ -37,9 +37,12 @@ Provided here:
   (bootstrap time-outs from ``final_obs``). ``info["unsafe"]`` says whether the state reached by
   this step (before any reset) is unsafe.
 
-Out-of-range actions: ``step`` clips every component to [-1, 1] and maps NaN to 0 and +-inf to
-+-1 (`sanitize_action`). The shields treat non-finite proposals as invalid instead (see
-``dmps_jax.shield``). A wrongly shaped action raises ``ValueError`` at trace time.
+Out-of-range actions: the one clamp rule of the package is `sanitize_action` (NaN -> 0,
++-inf -> +-1, then clip to [-1, 1]); ``step`` applies it, and so do the shields, the planners
+and the wrappers. `validate_action` adds the validity flag the shields act on: a proposal with
+a non-finite component is invalid (reason ``INVALID_ACTION``, a trigger, never executed by MPS
+or DMPS). A wrongly shaped action raises ``ValueError`` at trace time. Why +-inf saturates
+instead of mapping to 0: see ``docs/benchmarks.md`` ("The action clamp").
 """
 from __future__ import annotations
 
@@ -89,9 +92,21 @@ def _fmt(arr) -> str:
 
 
 def sanitize_action(action: Array) -> Array:
-    """The documented clamp of `SafeEnv.step`: NaN -> 0, +-inf -> +-1, then clip to [-1, 1]."""
+    """The package's one action clamp (`SafeEnv.step`, the shields, the planners, the
+    wrappers): float32, NaN -> 0, +-inf -> +-1, then every component clipped to [-1, 1].
+    Elementwise, any shape. +-inf saturates like any finite value beyond +-1 (the clamp is
+    monotone in each component); NaN has no sign and goes to the centre of the box."""
     action = jnp.nan_to_num(jnp.asarray(action, jnp.float32), nan=0.0, posinf=1.0, neginf=-1.0)
     return jnp.clip(action, -1.0, 1.0)
+
+
+def validate_action(env: "SafeEnv", action: Array) -> tuple[Array, Array]:
+    """``(sanitize_action(action), valid)`` for one proposal of ``env``: ``valid`` (a bool
+    scalar) is False if any component is non-finite. The shields never execute an invalid
+    proposal (they report ``INVALID_ACTION`` and trigger); the clamped action is only what
+    their checks see. Raises ``ValueError`` at trace time unless the shape is ``(action_dim,)``."""
+    env.check_action_shape(action)
+    return sanitize_action(action), jnp.all(jnp.isfinite(jnp.asarray(action, jnp.float32)))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -189,7 +189,7 @@ class DynamicEnv(SafeEnv):
     ``backup_action``, ``default_params`` and ``_draw_hazards``.
 
     Out-of-range actions: ``dynamics`` uses ``a * max_act`` as given (no clip, as the reference);
-    ``step`` sanitises first (NaN -> 0, clip to [-1, 1], see `base.sanitize_action`).
+    ``step`` clamps first (NaN -> 0, +-inf -> +-1, clip to [-1, 1]: `base.sanitize_action`).
 
     Known limit (as in the paper): safety is checked at the sample times only. A point moves up to
     ``sqrt(2) * 0.1 = 0.141`` per step and a car 0.1, while a gate wall is 0.1 (double-gates+: 0.2)

@@ -6,9 +6,9 @@ axis_name=None) -> (action, ShieldInfo)`` is the public, pure, jittable entry po
 ``planner`` are static; ``q_fn`` / ``pi_fn`` are pytrees such as ``jax.tree_util.Partial(apply,
 weights)``, so new weights do not recompile):
 
-1. ``validate_action``: a proposal with a non-finite component is invalid (reason
-   ``INVALID_ACTION``, a trigger); finite proposals are clipped to [-1, 1] and the clipped action is
-   the one checked and, if accepted, executed.
+1. ``validate_action`` (`dmps_jax.envs.base`): a proposal with a non-finite component is
+   invalid (reason ``INVALID_ACTION``, a trigger); finite proposals are clipped to [-1, 1] and
+   the clipped action is the one checked and, if accepted, executed.
 2. ``check_recoverable`` on the clipped proposal; if certified, execute it. The check uses the
    planner's ``check_horizon`` when it has one (else ``env.backup_horizon``), so proposals and
    plans are certified alike.
@@ -48,11 +48,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
+from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, check_fallback, check_recoverable, validate_action, validate_concrete_params,
+    INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
 )
 from dmps_jax.shield.types import ShieldInfo
 

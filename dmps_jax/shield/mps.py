@@ -2,8 +2,9 @@
 
 ``mps_shield(env, params, state, proposed) -> (action, ShieldInfo)`` is pure and jittable, and
 vmaps over states and proposals (``jax.vmap(mps_shield, in_axes=(None, None, 0, 0))``); ``env`` is
-static. A proposal with a non-finite component is invalid (``reason = INVALID_ACTION``, a trigger);
-finite proposals are clipped to [-1, 1] and the clipped action is the one checked and executed.
+static. A proposal with a non-finite component is invalid (``reason = INVALID_ACTION``, a trigger;
+`dmps_jax.envs.base.validate_action`); finite proposals are clipped to [-1, 1] and the clipped
+action is the one checked and executed.
 The fallback, ``env.backup_action(state)``, is certified whenever ``state`` was reached through the
 shield (the stable set is closed under the backup), which makes the shielded rollout safe forever;
 ``ShieldInfo.fallback_certified`` reports it on every step (one more recoverability check), so a
@@ -17,9 +18,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.base import EnvParams, SafeEnv, validate_action
 from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, check_fallback, check_recoverable, validate_action, validate_concrete_params,
+    INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
 )
 from dmps_jax.shield.types import ShieldInfo
 

@@ -3,9 +3,10 @@
 ``shield(env, params, state, proposed, actor_fn, critic_fn, key, axis_name=None)
 -> (action, ShieldInfo)`` for one decision (``state`` of one env; vmap it for a batch):
 
-- `NoShield` ("none"): the proposal sanitised (non-finite components -> 0, clipped to [-1, 1]);
-  never a trigger; ``reason`` is ``UNCHECKED`` (-1: nothing was checked), or ``INVALID_ACTION``
-  for a non-finite proposal; ``fallback_certified`` True (there is no fallback to certify);
+- `NoShield` ("none"): the proposal clamped as `SafeEnv.step` would (`dmps_jax.envs.base.
+  sanitize_action`: NaN -> 0, +-inf -> +-1, clip to [-1, 1]) and executed; never a trigger;
+  ``reason`` is ``UNCHECKED`` (-1: nothing was checked), or ``INVALID_ACTION`` for a
+  non-finite proposal; ``fallback_certified`` True (there is no fallback to certify);
 - `MPSShield` ("mps"): `dmps_jax.shield.mps.mps_shield` (``actor_fn`` / ``critic_fn`` / ``key``
   unused);
 - `DMPSShield` ("dmps", with its ``planner``): `dmps_jax.shield.dmps.dmps_shield`, the planner
@@ -37,12 +38,11 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import sanitize_action
+from dmps_jax.envs.base import validate_action
 from dmps_jax.shield.dmps import _placeholder_info, dmps_shield, planner_for, run_planner
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_action,
-    validate_concrete_params,
+    INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_concrete_params,
 )
 from dmps_jax.shield.types import ShieldInfo
 
@@ -76,11 +76,11 @@ class NoShield(_Batched):
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
                  axis_name=None):
-        finite = jnp.all(jnp.isfinite(jnp.asarray(proposed, jnp.float32)))
+        action, valid = validate_action(env, proposed)
         info = ShieldInfo(triggered=jnp.zeros((), bool),
-                          reason=jnp.where(finite, UNCHECKED, INVALID_ACTION).astype(jnp.int32),
+                          reason=jnp.where(valid, UNCHECKED, INVALID_ACTION).astype(jnp.int32),
                           backup_steps=jnp.int32(0), fallback_certified=jnp.ones((), bool))
-        return sanitize_action(proposed), info
+        return action, info
 
 
 @dataclasses.dataclass(frozen=True)

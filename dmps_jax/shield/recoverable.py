@@ -151,13 +151,3 @@ def validate_concrete_params(env: SafeEnv, params: Any) -> None:
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return
     env.validate_params(params)
-
-
-def validate_action(env: SafeEnv, action: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(clipped_action, valid)``: ``valid`` is False if any component is non-finite; the
-    returned action has non-finite components replaced by 0 and is clipped to [-1, 1]. Raises
-    ``ValueError`` (at trace time) for a wrongly shaped action."""
-    env.check_action_shape(action)
-    action = jnp.asarray(action, jnp.float32)
-    finite = jnp.isfinite(action)
-    return jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0), jnp.all(finite)

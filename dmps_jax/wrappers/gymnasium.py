@@ -28,8 +28,9 @@ benchmarks, ``+`` spelled ``-plus`` (gymnasium ids cannot hold ``+``): ``obstacl
 
 Actions: an array of shape ``(action_dim,)`` (anything else raises ``ValueError``). With a
 shield, finite actions are clipped to [-1, 1] and non-finite ones are invalid and replaced
-(``reason == 4``); with ``shield=None`` the env's documented clamp applies (NaN -> 0, +-inf ->
-+-1, clip; `dmps_jax.envs.sanitize_action`). ``info["action"]`` is always the executed action.
+(``reason == 4``, `dmps_jax.envs.validate_action`); with ``shield=None`` the env's documented
+clamp applies (NaN -> 0, +-inf -> +-1, clip; `dmps_jax.envs.sanitize_action`).
+``info["action"]`` is always the executed action.
 
 ``info`` of every step: ``cost`` (1.0 if the state entered is unsafe, else 0.0: the per-step
 safety cost of safety-gymnasium / OmniSafe), ``unsafe`` (bool), ``episode_cost`` (cost summed

@@ -74,7 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.base import EnvParams, SafeEnv, sanitize_action
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import certify_state
 from dmps_jax.shield.robust import certify_box
@@ -133,12 +133,6 @@ def _normal(seed, stream, shape) -> Array:
 
 def _tree_take(tree: Any, idx: Array, axis: int = 0) -> Any:
     return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=axis), tree)
-
-
-def _sanitize(a: Array) -> Array:
-    """Non-finite -> 0, then clip to [-1, 1] (for actor outputs used as candidate actions)."""
-    a = jnp.asarray(a, jnp.float32)
-    return jnp.clip(jnp.where(jnp.isfinite(a), a, 0.0), -1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,7 +311,7 @@ class ShootingPlanner:
             parts = [a_b]
             if na > 0:
                 s_a = jax.tree_util.tree_map(lambda x: x[1:1 + na], s)
-                pi = jax.vmap(lambda si: _sanitize(pi_fn(env.observation(si, params))))(s_a)
+                pi = jax.vmap(lambda si: sanitize_action(pi_fn(env.observation(si, params))))(s_a)
                 parts.append(jnp.clip(pi + eps, -1.0, 1.0))
             if nu > 0:
                 parts.append(u)
