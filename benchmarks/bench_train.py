@@ -1,27 +1,36 @@
-"""Training throughput of td3, mps and dmps at the paper's network and update sizes, and the
-bound that sets: 256-256 TD3 updates per second at batch 256 alone.
+"""Training throughput of every learner x shield at the paper's network and update sizes, the
+bound TD3's updates set (256-256 TD3 updates per second at batch 256 alone), and the FLOP rate
+those updates achieve against this CPU's matmul rate.
 
     python benchmarks/bench_train.py [--env double-gates-point] [--steps 3000] [--seeds 1]
                                      [--methods td3,mps,dmps] [--warmup 1000] [--chunk 1000]
-                                     [--seed-mode vmap|map|both] [--json out.json]
+                                     [--seed-mode vmap|map|both] [--planner-slots K]
+                                     [--json out.json]
 
 Setup: ``make_config(env, method, "paper", ...)`` (256-256 MLPs, batch 256, 250 updates every
 250 env steps, buffer 1e6, the paper's planner), but with a SHORT WARM-UP (``--warmup``, default
 1,000 steps instead of 25,000) so that the measured steps do the real updates. Each
 (method, seeds) runs in its own subprocess (clean peak RSS, no shared compile cache). The chunk
 function is compiled ahead of time (``run_chunk.lower(state).compile()``, timed as "compile");
-then the warm-up chunk runs, then ``--steps`` env steps per seed are timed chunk by chunk after
+then the warm-up chunk runs, then ``--steps`` steps per seed are timed chunk by chunk after
 warm-up (``block_until_ready`` per chunk). Evaluation is excluded from the rate: the schedule
 evaluates only after the last step, in one extra chunk timed separately ("final chunk with eval").
 
-Any method name of the CLI is accepted (``--methods td3,dmps,ppo-lag,ppo+dmps``); on-policy
-learners run the paper profile's 64 envs per seed with no warm-up. env-steps/s counts one env
-step of every env of every seed (S seeds x envs x steps / s); updates (one per env step
-per seed after warm-up) are included. ``--seeds 5`` runs each method with 1 and with 5 seeds and
-reports both, so the cost of batched seeds shows. The bound is measured in the same run: a jitted
-``lax.scan`` of 250 `dmps_jax.agents.td3.TD3.update` calls (policy delay 2) on batches of 256
-drawn from a filled 100k buffer; its updates/s is the most env-steps/s any method can reach.
-Prints a markdown table and the provenance (machine, versions, git commit).
+Any method name of the CLI is accepted (``--methods td3,mps,dmps,ppo-lag,ppo+mps,ppo+dmps,cpo``):
+on-policy learners run the paper profile (64-64 nets, 64 envs per seed, 128-step rollouts) with
+no warm-up and ``--chunk`` rounded down to whole rollouts (`bench_config`); a step is then one
+step of all 64 envs. ``--planner-slots K`` gives dmps around an on-policy learner K planner
+slots (only the first K triggered envs plan). env-steps/s counts one env step of every env of
+every seed (S seeds x envs x steps / s); updates are included. ``--seeds 5`` runs each method
+with 1 and with 5 seeds and reports both, so the cost of batched seeds shows.
+
+The bound is measured in the same run (`worker_bound`): a jitted ``lax.scan`` of 250
+`dmps_jax.agents.td3.TD3.update` calls (policy delay 2) on batches of 256 drawn from a filled
+100k buffer; its updates/s is the most env-steps/s TD3 can reach. The same worker reports the
+scan's achieved FLOP rate (FLOPs from XLA's cost analysis, which counts a loop body once, so
+they are multiplied by the trip count; see `worker_bound`) against float32 matmuls timed in the
+same process (`matmul_rate`), in a second table. Prints markdown tables and the provenance
+(machine, versions, git commit, load average).
 """
 from __future__ import annotations
 
@@ -45,24 +54,41 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chunk: int,
-                 seed_mode: str | None) -> dict:
-    import jax
-    import numpy as np
+def bench_config(env: str, method: str, steps: int, warmup: int, chunk: int,
+                 seed_mode: str | None = None, planner_slots: int = 0):
+    """``(config, timed_chunks)``: the paper profile of ``method`` with the benchmark's schedule.
+    On-policy learners (64 envs per seed) get no warm-up, and ``chunk`` rounded down to a whole
+    number of their 128-step rollouts (at least one); ``planner_slots`` applies to dmps with
+    several envs per seed only. ``ValueError`` (from `make_config`) for a bad combination."""
+    from dmps_jax.train.config import ON_POLICY, make_config, profile_defaults, resolve_method
 
-    from dmps_jax.train import results as R
-    from dmps_jax.train.config import ON_POLICY, make_config, resolve_method
-    from dmps_jax.train.loop import make_train, seed_keys
-
-    if resolve_method(method)[0] in ON_POLICY:
-        warmup = 0                          # on-policy learners have no warm-up
+    learner, shield = resolve_method(method)
+    if learner in ON_POLICY:
+        warmup = 0
+        rollout = profile_defaults(env, method, "paper")["update_every"]
+        chunk = max(1, chunk // rollout) * rollout
     timed_chunks = max(1, steps // chunk)
     total = warmup + timed_chunks * chunk + chunk       # + one final chunk that evaluates
     overrides = dict(total_steps=total, warmup_steps=warmup, chunk_steps=chunk,
                      eval_every=total)
     if seed_mode:
         overrides["seed_mode"] = seed_mode
-    config = make_config(env, method=method, profile="paper", **overrides)
+    if planner_slots and shield == "dmps" and learner in ON_POLICY:
+        overrides["planner_slots"] = planner_slots
+    return make_config(env, method=method, profile="paper", **overrides), timed_chunks
+
+
+def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chunk: int,
+                 seed_mode: str | None, planner_slots: int = 0) -> dict:
+    import jax
+    import numpy as np
+
+    from dmps_jax.train import results as R
+    from dmps_jax.train.loop import make_train, seed_keys
+
+    config, timed_chunks = bench_config(env, method, steps, warmup, chunk, seed_mode,
+                                        planner_slots)
+    warmup, chunk = config.warmup_steps, config.chunk_steps
     trainer = make_train(config)
     state = _block(trainer.init(seed_keys(list(range(seeds)))))
 
@@ -116,15 +142,58 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
         "peak_rss_mb": R.peak_rss_mb(),
         "hidden": list(config.hidden), "batch_size": config.batch_size,
         "update_every": config.update_every, "buffer_size": config.buffer_size,
-        "planner": getattr(config, "planner", None),
+        "planner": getattr(config, "planner", None), "planner_slots": config.planner_slots,
         "backend": jax.default_backend(),
     }
+
+
+def xla_flops(compiled) -> float:
+    """``flops`` of XLA's cost analysis of a compiled function (jax returns a dict, older
+    versions a list with one dict per device program; the programs' counts are summed)."""
+    cost = compiled.cost_analysis()
+    parts = cost if isinstance(cost, (list, tuple)) else [cost]
+    return float(sum(p.get("flops", 0.0) for p in parts if p))
+
+
+def matmul_rate(m: int, n: int, k: int, batch: int = 1, repeats: int = 10) -> dict:
+    """This CPU's float32 matmul rate: a jitted ``(batch, m, k) @ (batch, k, n)`` timed
+    best-of-``repeats`` (after one warm call), counted as ``2 m n k batch`` FLOPs."""
+    import jax
+    import jax.numpy as jnp
+
+    ka, kb = jax.random.split(jax.random.PRNGKey(1))
+    a = jax.random.normal(ka, (batch, m, k), jnp.float32)
+    b = jax.random.normal(kb, (batch, k, n), jnp.float32)
+    f = jax.jit(jnp.matmul).lower(a, b).compile()
+    _block(f(a, b))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        _block(f(a, b))
+        best = min(best, time.perf_counter() - t)
+    flops = 2.0 * m * n * k * batch
+    return {"shape": f"{batch}x{m}x{k} @ {batch}x{k}x{n}", "flops": flops, "best_s": best,
+            "flops_per_s": flops / best}
 
 
 def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = None,
                  repeats: int = 8) -> dict:
     """256-256 TD3 updates/s at batch 256: a scan of 250 updates on a filled 100k buffer, seeds
-    batched as the trainer batches them (``mode``: "vmap" or "map"; default the config's)."""
+    batched as the trainer batches them (``mode``: "vmap" or "map"; default the config's).
+
+    Its achieved FLOP rate: the FLOPs of one call divided by the best of the ``repeats`` timed
+    calls. XLA's cost analysis (jax 0.10, CPU) counts a ``while`` loop's body ONCE, whatever
+    its trip count: the 250-update scan, a 1-update scan and a 4-update scan all report the
+    FLOPs of one update, and ``lax.map`` over seeds counts one seed (``vmap`` counts all); a
+    ``cond`` counts its costlier branch. So the FLOPs of one call are computed as
+    ``seeds x 250 x`` the mean FLOPs of one update, from the cost analysis of one update
+    compiled without a loop, with the actor step (every 2nd update: policy delay 2) and
+    without it. The scan's own count is reported too (``flops_scan_xla``), and
+    ``loop_body_counted_once`` says whether it is below half of the 250 updates' FLOPs; if a
+    later XLA counts trip counts (it is not), the scan's own count is used instead.
+    The reference is this CPU's float32 matmul rate measured in the same process right after:
+    a batch of 16 independent 256x256 @ 256x256 products (the update's hidden-layer shape at
+    batch 256) and one 1024x1024 @ 1024x1024 (`matmul_rate`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -147,13 +216,16 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = N
             ptr=jnp.int32(0), size=jnp.int32(n))
         return td3.init(ks[5]), buf, key
 
+    def one_update(agent, buf, key, do_actor):
+        key, kb, kn = jax.random.split(key, 3)
+        agent, closs, aloss = td3.update(agent, sample(buf, kb, B), kn, do_actor)
+        return agent, key, closs
+
     def updates(carry):
         agent, buf, key = carry
 
         def body(c, i):
-            agent, key = c
-            key, kb, kn = jax.random.split(key, 3)
-            agent, closs, aloss = td3.update(agent, sample(buf, kb, B), kn, i % 2 == 0)
+            agent, key, closs = one_update(c[0], buf, c[1], i % 2 == 0)
             return (agent, key), closs
         (agent, key), losses = jax.lax.scan(body, (agent, key), jnp.arange(U))
         return (agent, buf, key), losses
@@ -169,6 +241,14 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = N
     t0 = time.perf_counter()
     f = f.lower(carry).compile()
     compile_s = time.perf_counter() - t0
+    one = jax.tree_util.tree_map(lambda x: x[0], carry)
+    per_update = {flag: xla_flops(jax.jit(lambda c, flag=flag: one_update(*c, flag))
+                                  .lower(one).compile()) for flag in (True, False)}
+    flops_update = 0.5 * (per_update[True] + per_update[False])      # policy delay 2, U even
+    flops_scan_xla = xla_flops(f)
+    counted_seeds = seeds if mode == "vmap" else 1
+    counted_once = flops_scan_xla < 0.5 * U * counted_seeds * flops_update
+    flops_call = seeds * U * flops_update if counted_once else flops_scan_xla
     carry, _ = f(carry)
     _block(carry)
     times = []
@@ -178,9 +258,16 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = N
         _block(loss)
         times.append(time.perf_counter() - t)
     med = float(np.median(times))
+    del carry, loss
+    matmuls = [matmul_rate(256, 256, 256, batch=16), matmul_rate(1024, 1024, 1024)]
     return {"method": "td3 updates alone (bound)", "seeds": seeds, "seed_mode": mode,
             "compile_s": compile_s,
             "updates_per_s": seeds * U / med, "updates_per_s_per_seed": U / med,
+            "flops_update_actor_step": per_update[True],
+            "flops_update_critic_only": per_update[False],
+            "flops_scan_xla": flops_scan_xla, "loop_body_counted_once": bool(counted_once),
+            "flops_per_call": flops_call, "call_s_best": float(min(times)),
+            "achieved_flops_per_s": flops_call / min(times), "matmul": matmuls,
             "peak_rss_mb": R.peak_rss_mb(), "backend": jax.default_backend()}
 
 
@@ -205,6 +292,13 @@ def _load(v):
     return "?" if v is None else "/".join(f"{x:.1f}" for x in v)
 
 
+def _label(r: dict) -> str:
+    """The method column: the method, with its envs per seed and planner slots when not 1/0."""
+    extra = [f"{r['num_envs']} envs"] if r.get("num_envs", 1) > 1 else []
+    extra += [f"{r['planner_slots']} slots"] if r.get("planner_slots") else []
+    return r["method"] + (f" ({', '.join(extra)})" if extra else "")
+
+
 def _fmt(v, f="{:.0f}"):
     return "-" if v is None else f.format(v)
 
@@ -224,7 +318,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed-mode", default=None, choices=("vmap", "map", "both"),
                         help="TrainConfig.seed_mode for the multi-seed runs (default: the "
                              "config's choice)")
-    parser.add_argument("--no-bound", action="store_true", help="skip the TD3-updates bound")
+    parser.add_argument("--planner-slots", type=int, default=0,
+                        help="planner slots for dmps around an on-policy learner (64 envs per "
+                             "seed): plan only for the first K triggered envs (0: no slots)")
+    parser.add_argument("--no-bound", action="store_true",
+                        help="skip the TD3-updates bound and its FLOP rate")
     parser.add_argument("--rounds", type=int, default=1,
                         help="repeat the whole set of measurements, interleaved, and keep the "
                              "best of each (damps the noise of a shared machine)")
@@ -242,15 +340,11 @@ def main(argv=None) -> int:
 
     from dmps_jax.envs.registry import canonical_name, make
     from dmps_jax.train import results as R
-    from dmps_jax.train.config import make_config
 
     env_name = canonical_name(args.env)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:          # validate before spawning anything
-        make_config(env_name, method=m, profile="paper", warmup_steps=args.warmup,
-                    chunk_steps=args.chunk,
-                    total_steps=args.warmup + (max(1, args.steps // args.chunk) + 1) * args.chunk,
-                    eval_every=args.warmup + (max(1, args.steps // args.chunk) + 1) * args.chunk)
+        bench_config(env_name, m, args.steps, args.warmup, args.chunk, None, args.planner_slots)
     env, _ = make(env_name)
     seed_counts = [1] if args.seeds <= 1 else [1, args.seeds]
     modes = [None] if args.seed_mode in (None,) else (
@@ -275,7 +369,8 @@ def main(argv=None) -> int:
                     key = (m, S, mode)
                     r = _run_worker({"kind": "train", "env": env_name, "method": m, "seeds": S,
                                      "steps": args.steps, "warmup": args.warmup,
-                                     "chunk": args.chunk, "seed_mode": mode}, args.timeout)
+                                     "chunk": args.chunk, "seed_mode": mode,
+                                     "planner_slots": args.planner_slots}, args.timeout)
                     runs.setdefault(key, []).append(r)
                     order.append(key) if key not in order else None
                     print(f"# round {rnd} {m} S={S} mode={r.get('seed_mode', mode)}: "
@@ -314,7 +409,7 @@ def main(argv=None) -> int:
         base = next((x for x in rows if x["method"] == "td3" and x["seeds"] == r["seeds"]
                      and x.get("seed_mode") == r.get("seed_mode") and "error" not in x), None)
         ratio = r["env_steps_per_s"] / base["env_steps_per_s"] if base else None
-        print(f"| {r['method']} | {r['seeds']} | {r.get('seed_mode') or '-'} | "
+        print(f"| {_label(r)} | {r['seeds']} | {r.get('seed_mode') or '-'} | "
               f"{_fmt(r['env_steps_per_s'])} | {_fmt(r['env_steps_per_s_per_seed'])} | "
               f"{_fmt(ratio, '{:.2f}')} | {_fmt(r['compile_s'], '{:.1f}')}"
               f"{'' if r['compile_is_aot'] else '*'} | {_fmt(r['final_eval_chunk_s'], '{:.2f}')} | "
@@ -331,7 +426,34 @@ def main(argv=None) -> int:
     print("\nvs td3: env-steps/s ratio to td3 at the same seed count, measured in this run. "
           "compile: ahead-of-time compile of run_chunk (* = first warm-up chunk incl. compile). "
           "The bound is the updates/s of the 256-256 TD3 update alone; one update per env step "
-          "per seed makes it the ceiling of env-steps/s.")
+          "per seed makes it the ceiling of td3's env-steps/s. On-policy rows: the paper "
+          "profile's 64-64 nets and 64 envs per seed, one 128-step rollout per update, chunks of "
+          "whole rollouts; env-steps count every env.")
+    flop_rows = [b for b in bounds if "error" not in b]
+    if flop_rows:
+        print("\n| TD3 update scan (250 updates) | seeds | seed mode | XLA FLOPs per update "
+              "(mean) | achieved GFLOP/s | matmul GFLOP/s: " + " / ".join(
+                  m["shape"] for m in flop_rows[0]["matmul"]) + " | achieved / best matmul |")
+        print("|---|---|---|---|---|---|---|")
+        for b in flop_rows:
+            peak = max(m["flops_per_s"] for m in b["matmul"])
+            fa, fc = b["flops_update_actor_step"] / 1e6, b["flops_update_critic_only"] / 1e6
+            print(f"| td3 updates alone (bound) | {b['seeds']} | {b.get('seed_mode') or '-'} | "
+                  f"{fa:.0f}M / {fc:.0f}M ({0.5 * (fa + fc):.0f}M) | "
+                  f"{b['achieved_flops_per_s'] / 1e9:.1f} | "
+                  + " / ".join(f"{m['flops_per_s'] / 1e9:.1f}" for m in b["matmul"])
+                  + f" | {b['achieved_flops_per_s'] / peak:.0%} |")
+        once = all(b["loop_body_counted_once"] for b in flop_rows)
+        print("\nFLOPs per update: XLA's cost analysis of one update compiled without a loop, "
+              "with / without the actor step (policy delay 2: the mean is the per-update cost). "
+              "Achieved = seeds x 250 x mean FLOPs / best time of one 250-update call. "
+              + ("XLA counted the scan's body once (its own count: "
+                 + ", ".join(f"{b['flops_scan_xla'] / 1e6:.0f}M" for b in flop_rows)
+                 + "), hence the multiplication by the trip count. " if once else
+                 "XLA's count of the scan was used as is (it counted the trip count). ")
+              + "matmul: jitted float32, best of 10, 2mnk FLOPs per product, measured in the "
+              "same process right after the updates. Goal: achieved >= 50% of the best matmul "
+              "rate.")
     for r in rows + bounds:
         if "error" in r:
             print(f"\nERROR {r.get('method') or r.get('kind')} S={r.get('seeds')}:\n{r['error']}")
