@@ -340,6 +340,7 @@ def main(argv=None) -> int:
 
     from dmps_jax.envs.registry import canonical_name, make
     from dmps_jax.train import results as R
+    from dmps_jax.train.config import resolve_method
 
     env_name = canonical_name(args.env)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -391,8 +392,9 @@ def main(argv=None) -> int:
     bounds = [best(runs[k], "updates_per_s") for k in order if k[0] == "bound"]
 
     prov = R.provenance()
-    print(f"\n### bench_train: {env_name}, paper network/update sizes (256-256, batch 256, 250 "
-          f"updates every 250 steps), warm-up shortened to {args.warmup} steps\n")
+    print(f"\n### bench_train: {env_name}, paper profile (td3 family: 256-256, batch 256, 250 "
+          f"updates every 250 steps, warm-up shortened to {args.warmup} steps; on-policy: 64-64, "
+          f"64 envs per seed, 128-step rollouts)\n")
     print(f"machine: {prov['cpu_model']} ({prov['cpu_usable']} usable CPUs), backend "
           f"{prov['backend']} {prov['devices']}, jax {prov['packages']['jax']}, git "
           f"{(prov['git']['commit'] or '?')[:10]}{' (dirty)' if prov['git']['dirty'] else ''}; "
@@ -429,6 +431,21 @@ def main(argv=None) -> int:
           "per seed makes it the ceiling of td3's env-steps/s. On-policy rows: the paper "
           "profile's 64-64 nets and 64 envs per seed, one 128-step rollout per update, chunks of "
           "whole rollouts; env-steps count every env.")
+    shielded = []
+    for r in rows:
+        if "error" in r or resolve_method(r["method"])[1] == "none":
+            continue
+        learner = resolve_method(r["method"])[0]
+        base = next((x for x in rows if "error" not in x and x["seeds"] == r["seeds"]
+                     and x.get("seed_mode") == r.get("seed_mode")
+                     and resolve_method(x["method"]) == (learner, "none")), None)
+        if base is not None:
+            shielded.append(f"{_label(r)} / {base['method']}: "
+                            f"{r['env_steps_per_s'] / base['env_steps_per_s']:.2f}"
+                            + (f" ({r['seeds']} seeds)" if r["seeds"] > 1 else ""))
+    if shielded:
+        print("\nshielded / unshielded env-steps/s, same learner, this run: "
+              + "; ".join(shielded) + ".")
     flop_rows = [b for b in bounds if "error" not in b]
     if flop_rows:
         print("\n| TD3 update scan (250 updates) | seeds | seed mode | XLA FLOPs per update "
