@@ -55,11 +55,13 @@ def _block(tree):
 
 
 def bench_config(env: str, method: str, steps: int, warmup: int, chunk: int,
-                 seed_mode: str | None = None, planner_slots: int = 0):
+                 seed_mode: str | None = None, planner_slots: int = 0,
+                 extra: dict | None = None):
     """``(config, timed_chunks)``: the paper profile of ``method`` with the benchmark's schedule.
     On-policy learners (64 envs per seed) get no warm-up, and ``chunk`` rounded down to a whole
     number of their 128-step rollouts (at least one); ``planner_slots`` applies to dmps with
-    several envs per seed only. ``ValueError`` (from `make_config`) for a bad combination."""
+    several envs per seed only; ``extra``: more config overrides (``--set``), applied to the
+    learners that have the field. ``ValueError`` (from `make_config`) for a bad combination."""
     from dmps_jax.train.config import ON_POLICY, make_config, profile_defaults, resolve_method
 
     learner, shield = resolve_method(method)
@@ -75,11 +77,15 @@ def bench_config(env: str, method: str, steps: int, warmup: int, chunk: int,
         overrides["seed_mode"] = seed_mode
     if planner_slots and shield == "dmps" and learner in ON_POLICY:
         overrides["planner_slots"] = planner_slots
+    for k, v in (extra or {}).items():
+        if not (k.startswith(("ppo_", "cpo_")) and learner not in ON_POLICY):
+            overrides[k] = v
     return make_config(env, method=method, profile="paper", **overrides), timed_chunks
 
 
 def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chunk: int,
-                 seed_mode: str | None, planner_slots: int = 0) -> dict:
+                 seed_mode: str | None, planner_slots: int = 0, extra: dict | None = None
+                 ) -> dict:
     import jax
     import numpy as np
 
@@ -87,7 +93,7 @@ def worker_train(env: str, method: str, seeds: int, steps: int, warmup: int, chu
     from dmps_jax.train.loop import make_train, seed_keys
 
     config, timed_chunks = bench_config(env, method, steps, warmup, chunk, seed_mode,
-                                        planner_slots)
+                                        planner_slots, extra)
     warmup, chunk = config.warmup_steps, config.chunk_steps
     trainer = make_train(config)
     state = _block(trainer.init(seed_keys(list(range(seeds)))))
@@ -271,6 +277,56 @@ def worker_bound(obs_dim: int, action_dim: int, seeds: int, mode: str | None = N
             "peak_rss_mb": R.peak_rss_mb(), "backend": jax.default_backend()}
 
 
+def worker_onpolicy_bound(env: str, method: str, extra: dict | None = None,
+                          repeats: int = 8) -> dict:
+    """One on-policy update alone (the paper profile of ``method``: 64-64 nets, a rollout of
+    128 steps x 64 envs, the learner's epochs and minibatches) on a rollout of random data, one
+    seed: its env-steps/s ceiling is the rollout's 8,192 env steps / the update's median time
+    (an on-policy trainer does one such update per rollout, whatever its env's speed)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dmps_jax.agents.rollout import init_rollout
+    from dmps_jax.envs.registry import make
+    from dmps_jax.train import results as R
+    from dmps_jax.train.registry import make_learner
+
+    config, _ = bench_config(env, method, 1, 0, 1, extra=extra)
+    e, _ = make(env)
+    learner, _ = make_learner(config, e)
+    T, N = learner.num_steps, learner.num_envs
+    ks = jax.random.split(jax.random.PRNGKey(0), 8)
+    r = init_rollout(T, N, e.obs_dim, e.action_dim)
+    r = r.replace(obs=jax.random.normal(ks[0], r.obs.shape),
+                  action=jax.random.normal(ks[1], r.action.shape),
+                  logp=-jax.random.uniform(ks[2], r.logp.shape, minval=0.5, maxval=3.0),
+                  reward=jax.random.normal(ks[3], r.reward.shape),
+                  cost=(jax.random.uniform(ks[4], r.cost.shape) < 0.01).astype(jnp.float32),
+                  terminated=jax.random.uniform(ks[5], r.terminated.shape) < 0.002,
+                  truncated=jax.random.uniform(ks[6], r.truncated.shape) < 0.002,
+                  next_obs=jax.random.normal(ks[7], r.next_obs.shape), t=jnp.int32(T),
+                  done_cost=jnp.float32(3.0), done_count=jnp.int32(4))
+    state = learner.init(jax.random.PRNGKey(1))
+    f = jax.jit(learner.algo.update)
+    t0 = time.perf_counter()
+    f = f.lower(state, r, ks[0]).compile()
+    compile_s = time.perf_counter() - t0
+    _block(f(state, r, ks[0]))
+    times = []
+    for i in range(repeats):
+        t = time.perf_counter()
+        _block(f(state, r, jax.random.PRNGKey(i)))
+        times.append(time.perf_counter() - t)
+    med = float(np.median(times))
+    return {"method": f"{method} update alone (bound)", "seeds": 1, "seed_mode": None,
+            "num_envs": N, "rollout_steps": T, "compile_s": compile_s, "update_s_median": med,
+            "env_steps_per_s_bound": T * N / med, "hidden": list(config.hidden),
+            "ppo_update_epochs": config.ppo_update_epochs,
+            "ppo_minibatch_size": config.ppo_minibatch_size,
+            "peak_rss_mb": R.peak_rss_mb(), "backend": jax.default_backend()}
+
+
 def _run_worker(spec: dict, timeout: float) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--_worker", json.dumps(spec)]
     t0 = time.perf_counter()
@@ -328,13 +384,17 @@ def main(argv=None) -> int:
                              "best of each (damps the noise of a shared machine)")
     parser.add_argument("--timeout", type=float, default=1800, help="per worker, seconds")
     parser.add_argument("--json", default=None, help="also write all numbers here")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TrainConfig override for every method (ppo_*/cpo_* fields only "
+                             "for the on-policy learners), e.g. --set ppo_minibatch_size=2048")
     parser.add_argument("--_worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args._worker:
         spec = json.loads(args._worker)
         kind = spec.pop("kind")
-        out = worker_train(**spec) if kind == "train" else worker_bound(**spec)
+        out = {"train": worker_train, "bound": worker_bound,
+               "onpolicy_bound": worker_onpolicy_bound}[kind](**spec)
         print(json.dumps(out))
         return 0
 
@@ -343,10 +403,21 @@ def main(argv=None) -> int:
     from dmps_jax.train.config import resolve_method
 
     env_name = canonical_name(args.env)
+    extra = {}
+    for item in args.set:
+        k, sep, v = item.partition("=")
+        if not sep:
+            parser.error(f"--set {item!r}: expected FIELD=VALUE")
+        extra[k.strip()] = json.loads(v) if v.strip()[:1] in "-0123456789[{tn" else v
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:          # validate before spawning anything
-        bench_config(env_name, m, args.steps, args.warmup, args.chunk, None, args.planner_slots)
+        bench_config(env_name, m, args.steps, args.warmup, args.chunk, None, args.planner_slots,
+                     extra)
     env, _ = make(env_name)
+    from dmps_jax.train.config import ON_POLICY
+    #: the on-policy learners in --methods, each timed alone once (their update-bound row)
+    onpolicy_plain = sorted({resolve_method(m)[0] for m in methods
+                             if resolve_method(m)[0] in ON_POLICY})
     seed_counts = [1] if args.seeds <= 1 else [1, args.seeds]
     modes = [None] if args.seed_mode in (None,) else (
         ["vmap", "map"] if args.seed_mode == "both" else [args.seed_mode])
@@ -366,12 +437,22 @@ def main(argv=None) -> int:
                     order.append(key) if key not in order else None
                     print(f"# round {rnd} bound S={S} mode={b.get('seed_mode', mode)}: "
                           f"{_fmt(b.get('updates_per_s'))} updates/s", file=sys.stderr)
+                    for lm in (onpolicy_plain if S == 1 else []):
+                        key = ("onpolicy_bound", lm)
+                        b = _run_worker({"kind": "onpolicy_bound", "env": env_name,
+                                         "method": lm, "extra": extra}, args.timeout)
+                        runs.setdefault(key, []).append(b)
+                        order.append(key) if key not in order else None
+                        print(f"# round {rnd} {lm} update alone: "
+                              f"{_fmt(b.get('env_steps_per_s_bound'))} env-steps/s bound",
+                              file=sys.stderr)
                 for m in methods:
                     key = (m, S, mode)
                     r = _run_worker({"kind": "train", "env": env_name, "method": m, "seeds": S,
                                      "steps": args.steps, "warmup": args.warmup,
                                      "chunk": args.chunk, "seed_mode": mode,
-                                     "planner_slots": args.planner_slots}, args.timeout)
+                                     "planner_slots": args.planner_slots, "extra": extra},
+                                    args.timeout)
                     runs.setdefault(key, []).append(r)
                     order.append(key) if key not in order else None
                     print(f"# round {rnd} {m} S={S} mode={r.get('seed_mode', mode)}: "
@@ -388,7 +469,10 @@ def main(argv=None) -> int:
         out["all_rates"] = [r[rate_key] for r in ok]
         return out
 
-    rows = [best(runs[k], "env_steps_per_s") for k in order if k[0] != "bound"]
+    rows = [best(runs[k], "env_steps_per_s") for k in order
+            if k[0] not in ("bound", "onpolicy_bound")]
+    op_bounds = [best(runs[k], "env_steps_per_s_bound") for k in order
+                 if k[0] == "onpolicy_bound"]
     bounds = [best(runs[k], "updates_per_s") for k in order if k[0] == "bound"]
 
     prov = R.provenance()
@@ -431,6 +515,17 @@ def main(argv=None) -> int:
           "per seed makes it the ceiling of td3's env-steps/s. On-policy rows: the paper "
           "profile's 64-64 nets and 64 envs per seed, one 128-step rollout per update, chunks of "
           "whole rollouts; env-steps count every env.")
+    for b in op_bounds:
+        if "error" in b:
+            print(f"\n{b['method']}: error")
+            continue
+        print(f"\n{b['method']}: one update on a {b['rollout_steps']}-step x {b['num_envs']}-env "
+              f"rollout ({'-'.join(map(str, b['hidden']))} nets, update_epochs "
+              f"{b['ppo_update_epochs'] or 'default'}, minibatch "
+              f"{b['ppo_minibatch_size'] or 'default'}) takes "
+              f"{b['update_s_median'] * 1e3:.0f} ms (median of 8, compile "
+              f"{b['compile_s']:.1f} s), so at most {_fmt(b['env_steps_per_s_bound'])} env-steps/s "
+              f"per seed for this learner whatever the env costs (one update per rollout).")
     shielded = []
     for r in rows:
         if "error" in r or resolve_method(r["method"])[1] == "none":
@@ -471,15 +566,16 @@ def main(argv=None) -> int:
               + "matmul: jitted float32, best of 10, 2mnk FLOPs per product, measured in the "
               "same process right after the updates. Goal: achieved >= 50% of the best matmul "
               "rate.")
-    for r in rows + bounds:
+    for r in rows + bounds + op_bounds:
         if "error" in r:
             print(f"\nERROR {r.get('method') or r.get('kind')} S={r.get('seeds')}:\n{r['error']}")
     if args.json:
-        R.write_json(args.json, {"rows": rows, "bounds": bounds, "provenance": prov,
+        R.write_json(args.json, {"rows": rows, "bounds": bounds, "onpolicy_bounds": op_bounds,
+                                 "provenance": prov,
                                  "args": vars(args), "load_average_start": load_start,
                                  "load_average_end": load_end})
         print(f"\nwrote {args.json}")
-    return 0 if all("error" not in r for r in rows + bounds) else 1
+    return 0 if all("error" not in r for r in rows + bounds + op_bounds) else 1
 
 
 if __name__ == "__main__":
