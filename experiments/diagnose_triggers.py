@@ -21,6 +21,14 @@ Per variant and seed it prints triggers per episode (split by the proposal's rea
 unsafe next state, unsafe during the backup, horizon exhausted, invalid action), return per
 episode and unsafe states entered per episode; with ``--out`` it writes ``triggers.md`` and
 ``triggers.csv``.
+
+The critic's view (second table, ``critic.csv``; the package's check only): over the same
+episodes, the learner's critic ``Q(o, a)`` at every triggered step for the failing proposal
+and for the executed action, and at the untriggered steps for the accepted proposal. The trigger
+penalty trains ``Q(o, a_proposed)`` towards the penalty (a terminal transition), so a critic
+that has learned it scores a failing proposal far below the executed action; a critic that
+scores them alike has not, and the actor, which climbs the critic, has no reason to stop
+proposing it.
 """
 from __future__ import annotations
 
@@ -100,6 +108,89 @@ def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
     return rows
 
 
+def _critic_episode(env, params, pi_fn, q_fn, key, shield, axis_name):
+    """One deterministic episode of at most ``params.max_steps`` steps (a fixed-length scan,
+    steps after the end masked): per step ``(live, triggered, Q(o, proposed), Q(o, executed))``."""
+    import jax
+    import jax.numpy as jnp
+
+    from dmps_jax.envs.base import sanitize_action
+
+    k_reset, key = jax.random.split(key)
+    obs, state = env.reset(k_reset, params)
+
+    def body(c, _):
+        key, obs, state, done = c
+        key, k_shield, k_env = jax.random.split(key, 3)
+        proposed = sanitize_action(pi_fn(obs))
+        action, info = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, axis_name)
+        out = (~done, info.triggered & ~done, q_fn(obs, proposed), q_fn(obs, action))
+        obs2, state2, _, terminated, truncated, _ = env.step(k_env, state, action, params)
+        return (key, obs2, state2, done | terminated | truncated), out
+
+    _, out = jax.lax.scan(body, (key, obs, state, jnp.zeros((), bool)), None,
+                          length=int(env.default_params().max_steps))
+    return out
+
+
+def critic_view(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
+                key: int = 0) -> list[dict]:
+    """One row per seed: the critic at triggered and untriggered steps (module docstring)."""
+    import jax
+    import numpy as np
+
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+    from dmps_jax.train.registry import make_shield
+
+    run_dir = Path(run_dir)
+    config = runner.config_from_run(run_dir)
+    stored = R.read_json(run_dir / runner.RUN_FILE).get("seeds", [0])
+    seeds = list(stored) if seeds is None else list(seeds)
+    shield = make_shield(config)
+    axis = "episodes"
+
+    @jax.jit
+    def run(params, pi_fn, q_fn, k):
+        return jax.vmap(lambda kk: _critic_episode(env, params, pi_fn, q_fn, kk, shield, axis),
+                        axis_name=axis)(jax.random.split(k, episodes))
+
+    rows = []
+    for seed in seeds:
+        env, params, pi_fn, q_fn, _ = runner.load_agent(run_dir, seed=seed)
+        live, trig, q_prop, q_exec = (np.asarray(x) for x in jax.device_get(
+            run(params, pi_fn, q_fn, jax.random.PRNGKey(key))))
+        ok = live & ~trig
+        gap = (q_exec - q_prop)[trig]
+        rows.append({
+            "seed": seed, "steps": int(live.sum()), "triggers": int(trig.sum()),
+            "q_proposed_triggered": float(q_prop[trig].mean()) if trig.any() else float("nan"),
+            "q_executed_triggered": float(q_exec[trig].mean()) if trig.any() else float("nan"),
+            "q_accepted": float(q_prop[ok].mean()) if ok.any() else float("nan"),
+            "gap_median": float(np.median(gap)) if gap.size else float("nan"),
+            "proposal_scored_higher": float(np.mean(gap < 0)) if gap.size else float("nan"),
+            "trigger_penalty": float(config.trigger_penalty),
+        })
+    return rows
+
+
+CRITIC_FIELDS = ("seed", "steps", "triggers", "q_proposed_triggered", "q_executed_triggered",
+                 "q_accepted", "gap_median", "proposal_scored_higher", "trigger_penalty")
+
+
+def critic_markdown(rows: list[dict]) -> str:
+    lines = ["The critic's view (package check; Q of the learner's critic):", "",
+             "| seed | steps | triggers | Q(o, a_proposed) at triggers | Q(o, a_executed) at "
+             "triggers | Q(o, a) accepted steps | median Q(exec) - Q(prop) | share of triggers "
+             "where the proposal scores higher | trigger penalty |", "|" + "---|" * 9]
+    for r in rows:
+        lines.append(f"| {r['seed']} | {r['steps']} | {r['triggers']} | "
+                     f"{r['q_proposed_triggered']:.3f} | {r['q_executed_triggered']:.3f} | "
+                     f"{r['q_accepted']:.3f} | {r['gap_median']:.3f} | "
+                     f"{r['proposal_scored_higher']:.0%} | {r['trigger_penalty']:g} |")
+    return "\n".join(lines) + "\n"
+
+
 FIELDS = ("seed", "variant", "triggers", *REASON_NAMES, "return", "length", "unsafe")
 
 
@@ -132,7 +223,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    text = markdown(a.run, rows)
+    critic = critic_view(a.run, seeds, a.episodes)
+    text = markdown(a.run, rows) + "\n" + critic_markdown(critic)
     print(text)
     if a.out:
         out = Path(a.out)
@@ -142,6 +234,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             w = csv.DictWriter(f, FIELDS)
             w.writeheader()
             w.writerows(rows)
+        with open(out / "critic.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, CRITIC_FIELDS)
+            w.writeheader()
+            w.writerows(critic)
     return 0
 
 

@@ -212,6 +212,11 @@ def test_diagnose_triggers(grid, tmp_path):
         assert reasons == pytest.approx(float(r["triggers"]))
     assert float(rows[0]["unsafe"]) == 0.0
     assert "| 1 | reference |" in (tmp_path / "triggers.md").read_text()
+    # the critic's view walks the same episodes: its trigger count is the package check's
+    (critic,) = _rows(tmp_path / "critic.csv")
+    assert int(critic["triggers"]) == pytest.approx(2 * float(rows[0]["triggers"]))
+    assert int(critic["steps"]) == pytest.approx(2 * float(rows[0]["length"]))
+    assert "The critic's view" in (tmp_path / "triggers.md").read_text()
 
 
 @pytest.mark.slow
