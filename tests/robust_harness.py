@@ -5,14 +5,16 @@ The disturbed system: ``entered = env.disturb(env.dynamics(state, action), w)`` 
 
 - random: uniform in the box ``[-W, W]``;
 - adversarial: every component at its bound, pushing towards the nearest hazard (positions and
-  velocities towards the nearest obstacle, gate wall or box; on road / road2d the speed up).
+  velocities towards the nearest obstacle, gate wall or box, a car's heading turned towards it;
+  on road / road2d the speed up; on mount-car to the left).
 
 `make_disturbed_rollout(env, params, shield_fn, steps, batch)` returns a jitted
 ``rollout(key, prop_mode, dist_mode, W)`` (``W`` the disturbance's half widths, a scalar or
 ``(env.disturbance_dim,)``, traced; ``prop_mode`` (batch,): 0 random proposals, 1 steer into
 the nearest hazard; ``dist_mode`` (batch,): 0 random, 1 adversarial disturbance) with per-step
 ``unsafe`` (float32 ``is_safe`` of the entered state), ``fallback``, ``triggered``, ``state``,
-``entered``, ``action`` and ``w``; an episode that reaches ``params.max_steps`` is reset.
+``entered``, ``action`` and ``w``; an episode that reaches ``params.max_steps`` or succeeds
+(``env.reward``'s ``terminated``) is reset, as `SafeEnv.step` resets it.
 `oracle_unsafe(name, out)` judges every entered state with the float64 oracle and checks the
 replayed transition (oracle step plus ``w``).
 """
@@ -27,9 +29,11 @@ from shield_harness import steer_into_hazard
 
 
 def hazard_direction(env, params, state):
-    """Per component sign (+-1) of the agent vector pointing towards the nearest hazard."""
-    if hasattr(state, "pos"):
-        pos = state.pos
+    """Per component sign (+-1) of the agent vector pointing towards the nearest hazard. Car:
+    the position towards it, the heading and turn rate turning towards it, the speed along the
+    heading if that approaches it (else backwards)."""
+    if hasattr(state, "pos") or hasattr(state, "pose"):
+        pos = state.pos if hasattr(state, "pos") else state.pose[:2]
         if hasattr(params, "orbit_centers"):
             obst = env.obstacles(state, params)
             target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
@@ -38,9 +42,17 @@ def hazard_direction(env, params, state):
             k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
             ang = state.hazard[k] + jnp.pi
             target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-        s = jnp.where(target - pos >= 0, 1.0, -1.0)
-        return jnp.concatenate([s, s])
+        d = target - pos
+        s = jnp.where(d >= 0, 1.0, -1.0)
+        if hasattr(state, "pos"):
+            return jnp.concatenate([s, s])
+        th = state.pose[2]
+        turn = jnp.where(jnp.cos(th) * d[1] - jnp.sin(th) * d[0] >= 0, 1.0, -1.0)
+        ahead = jnp.where(jnp.cos(th) * d[0] + jnp.sin(th) * d[1] >= 0, 1.0, -1.0)
+        return jnp.stack([s[0], s[1], turn, ahead, turn])
     x = state.x
+    if env.name == "mount-car":              # unsafe: p <= -pi/3, push left
+        return -jnp.ones(2, jnp.float32)
     if hasattr(env, "box"):
         x0, x1, y0, y1 = env.box
         s = jnp.where(jnp.array([(x0 + x1) / 2, (y0 + y1) / 2]) - x[:2] >= 0, 1.0, -1.0)
@@ -68,8 +80,9 @@ def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int):
             w_adv = hazard_direction(env, params, nominal) * W
             w = jnp.where(dist_mode == 0, w_rand, w_adv)
             entered = env.disturb(nominal, w)
+            _, success = env.reward(state, action, entered, params)
             _, fresh = env.reset(k_reset, params)
-            nxt = tree_select(entered.steps >= params.max_steps, fresh, entered)
+            nxt = tree_select((entered.steps >= params.max_steps) | success, fresh, entered)
             out = {"unsafe": ~env.is_safe(entered, params), "fallback": info.fallback_certified,
                    "triggered": info.triggered, "state": state, "entered": entered,
                    "action": action, "w": w}
@@ -105,6 +118,8 @@ def oracle_unsafe(name, out, atol=1e-4) -> int:
             pred = oracle.step(before, np.asarray(out["action"][b, t], np.float64))[0]
             if "x" in pred:
                 agent, logged = pred["x"] + w[b, t], entered["x"]
+            elif "pose" in pred:
+                agent, logged = pred["pose"] + w[b, t], entered["pose"]
             else:
                 agent = np.concatenate([pred["pos"], pred["vel"]]) + w[b, t]
                 logged = np.concatenate([entered["pos"], entered["vel"]])

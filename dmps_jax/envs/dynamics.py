@@ -340,73 +340,128 @@ class DynamicEnv(SafeEnv):
         ends_ok = self.is_safe(state, params) & self.is_safe(next_state, params)
         return ends_ok & jnp.all(self._pieces_clear(state, next_state, params, grid()))
 
-    # ---- robust certification, point agents (`dmps_jax.envs.robust`, docs/robust.md)
+    # ---- robust certification (`dmps_jax.envs.robust`, docs/robust.md)
     @property
     def disturbance_dim(self) -> int:
-        """4 for the point (``pos``, ``vel``); 0 for the car (not available: its heading enters
-        the position update through ``cos`` and ``sin``, which no monotone bound covers)."""
-        return 0 if self.car else 4
+        """4 for the point (``pos``, ``vel``); 5 for the car (``pose``)."""
+        return 5 if self.car else 4
 
     def agent_vector(self, state) -> Array:
-        """``(px, py, vx, vy)`` of a point agent."""
+        """``(px, py, vx, vy)`` of a point agent; ``(x, y, theta, v, omega)`` of a car."""
         if self.car:
-            raise self._no_robust()
+            return state.pose
         return jnp.concatenate([state.pos, state.vel])
 
     def with_agent_vector(self, state, x):
         if self.car:
-            raise self._no_robust()
+            return state.replace(pose=x)
         return state.replace(pos=x[:2], vel=x[2:])
 
+    def _speeds(self, x: Array) -> Array:
+        """The speed components of an agent vector: ``(vx, vy)`` (point), ``(v,)`` (car)."""
+        return x[3:4] if self.car else x[2:]
+
     def disturbance_relations(self, W, params) -> list[str]:
-        """The velocity disturbance must not outrun the brake: ``W_v <= max_act dt / 2`` (a
-        braked point then stays within one brake step of rest)."""
+        """The speed disturbance must not outrun the brake: ``W_v <= max_act dt / 2`` (a
+        braked agent then stays within one brake step of rest)."""
         out = super().disturbance_relations(W, params)
         stop = float(params.max_act) * float(params.dt)
-        if float(max(W[2:])) > stop / 2:
-            out.append(f"velocity disturbance {float(max(W[2:])):g} > max_act*dt/2={stop / 2:g}")
+        w_v = float(max(self._speeds(W)))
+        if w_v > stop / 2:
+            out.append(f"velocity disturbance {w_v:g} > max_act*dt/2={stop / 2:g}")
         return out
 
     def _pad_scale(self, x_lo, x_hi, fx_lo, fx_hi, params) -> Array:
-        """Per component magnitudes of one point step: positions ``|p| + |p'| + |v| dt``,
-        velocities ``|v| + |v'| + max_act dt``."""
+        """Per component magnitudes of one step. Point: positions ``|p| + |p'| + |v| dt``,
+        velocities ``|v| + |v'| + max_act dt``. Car: positions as the point's, ``theta``:
+        ``|theta| + |theta'| + |omega| dt``, ``v`` and ``omega``: ``|x| + |x'|`` (which bounds
+        the increment) plus ``max_act dt``."""
         def mag(*xs):
             return jnp.max(jnp.abs(jnp.concatenate(xs)))
         dt, m = f32(params.dt), f32(params.max_act)
-        pos = mag(x_lo[:2], x_hi[:2]) + mag(fx_lo[:2], fx_hi[:2]) + mag(x_lo[2:], x_hi[2:]) * dt
+        pos = mag(x_lo[:2], x_hi[:2]) + mag(fx_lo[:2], fx_hi[:2])
+        if self.car:
+            pos = pos + mag(x_lo[3:4], x_hi[3:4]) * dt
+            th = mag(x_lo[2:3], x_hi[2:3]) + mag(fx_lo[2:3], fx_hi[2:3]) \
+                + mag(x_lo[4:], x_hi[4:]) * dt
+            v = mag(x_lo[3:4], x_hi[3:4]) + mag(fx_lo[3:4], fx_hi[3:4]) + m * dt
+            om = mag(x_lo[4:], x_hi[4:]) + mag(fx_lo[4:], fx_hi[4:]) + m * dt
+            return jnp.stack([pos, pos, th, v, om])
+        pos = pos + mag(x_lo[2:], x_hi[2:]) * dt
         vel = mag(x_lo[2:], x_hi[2:]) + mag(fx_lo[2:], fx_hi[2:]) + m * dt
         return jnp.stack([pos, pos, vel, vel])
 
+    def _image(self, lo, hi, action_fn, params):
+        """``(flo, fhi, xl, xh)`` (`SafeEnv._monotone_image`) enclosing ``dynamics(s,
+        action_fn(s))`` over the box, for an ``action_fn`` under which the closed loop is
+        monotone in every component but the car's heading: a fixed action, or the brake.
+        Point: the corners. Car: ``theta, v, omega`` from the corners (``theta + omega dt`` and
+        the clipped speed updates are monotone), the position by interval arithmetic,
+        ``x + dt [v] [cos theta]`` and ``y + dt [v] [sin theta]`` (`dmps_jax.envs.interval`),
+        padded as the corners are."""
+        from dmps_jax.envs.interval import cos_range, mul_range, sin_range
+        from dmps_jax.envs.robust import pad
+        image = self._monotone_image(
+            lo, hi, lambda s: self.dynamics(s, action_fn(s), params), self._pad_scale, params)
+        if not self.car:
+            return image
+        flo, fhi, xl, xh = image
+        pl, ph = lo.pose, hi.pose
+        dt = f32(params.dt)
+        cl, ch = cos_range(pl[2], ph[2])
+        sl, sh = sin_range(pl[2], ph[2])
+        dxl, dxh = mul_range(pl[3], ph[3], cl, ch)
+        dyl, dyh = mul_range(pl[3], ph[3], sl, sh)
+        pos_lo = pl[:2] + jnp.stack([dxl, dyl]) * dt
+        pos_hi = ph[:2] + jnp.stack([dxh, dyh]) * dt
+        mag = lambda *xs: jnp.max(jnp.abs(jnp.concatenate(xs)))  # noqa: E731
+        scale = mag(pl[:2], ph[:2]) + mag(pos_lo, pos_hi) + mag(pl[3:4], ph[3:4]) * dt
+        pos_lo, pos_hi = pad(pos_lo, pos_hi, scale)
+        return flo, fhi, xl.at[:2].set(pos_lo), xh.at[:2].set(pos_hi)
+
     def box_step(self, lo, hi, action, W, params):
-        """The point's step is monotone in the state for a fixed action (``p + v dt``, a clip
-        of ``v + a dt``): the corners' images, padded, plus the disturbance."""
-        if self.car:
-            raise self._no_robust()
-        image = self._monotone_image(lo, hi, lambda s: self.dynamics(s, action, params),
-                                     self._pad_scale, params)
-        return self._box_out(*image, W)
+        """A fixed action: the point's step is monotone in the state (``p + v dt``, a clip of
+        ``v + a dt``), the car's in all but its heading (`_image`); padded, plus the
+        disturbance."""
+        return self._box_out(*self._image(lo, hi, lambda s: action, params), W)
 
     def _box_backup_modes(self, lo, hi, params) -> tuple[Array, Array]:
         """``(surely_out, surely_brake)``: every state of the box takes the backup's move-out
         branch / its brake branch, with a float32 tolerance (gate and obstacle envs)."""
         raise NotImplementedError
 
-    def box_backup_step(self, lo, hi, W, params):
-        """Both branches of the point's backup (move out, brake) are monotone closed-loop
-        maps; the image of the branch every state of the box takes, or the hull of both where
-        the box straddles the switch."""
-        if self.car:
-            raise self._no_robust()
-        dt, m = params.dt, params.max_act
-        brake = self._monotone_image(
-            lo, hi, lambda s: self.dynamics(s, self._brake(s, params), params),
-            self._pad_scale, params)
-        move = self._monotone_image(
-            lo, hi, lambda s: self.dynamics(s, point_move_out(s.pos, dt, m), params),
-            self._pad_scale, params)
-        surely_out, surely_brake = self._box_backup_modes(lo, hi, params)
+    #: the car's move-out actions for ``omega > 0`` and ``omega <= 0`` (the gate cars' full
+    #: reverse, the same for both; ObstaclesCar turns against its turn rate)
+    car_out_actions: ClassVar[tuple] = ((-1.0, -1.0), (-1.0, -1.0))
+
+    def _car_out_image(self, lo, hi, params):
+        """``(xl, xh)`` enclosing the car's move-out branch over the box: the two sub-boxes
+        ``omega >= 0`` and ``omega <= 0`` (those that meet the box) under their fixed actions
+        (`car_out_actions`), hull of the images. Splitting at ``omega = 0`` keeps the turn
+        rate's interval from growing by both turn steps at once."""
         from dmps_jax.envs.robust import hull
-        xl, xh = hull(move[2:], brake[2:], ~surely_brake, ~surely_out)
+        pos_a, neg_a = (jnp.asarray(a, jnp.float32) for a in self.car_out_actions)
+        w_lo, w_hi = lo.pose[4], hi.pose[4]
+        up = self._image(lo.replace(pose=lo.pose.at[4].set(jnp.maximum(w_lo, 0.0))), hi,
+                         lambda s: pos_a, params)
+        down = self._image(lo, hi.replace(pose=hi.pose.at[4].set(jnp.minimum(w_hi, 0.0))),
+                           lambda s: neg_a, params)
+        return hull(up[2:], down[2:], w_hi > 0, w_lo <= 0)
+
+    def box_backup_step(self, lo, hi, W, params):
+        """Both branches of the backup (move out, brake) in closed loop: the point's are
+        monotone maps, the car's are monotone but for the heading (`_image`,
+        `_car_out_image`); the image of the branch every state of the box takes, or the hull of
+        both where the box straddles the switch."""
+        from dmps_jax.envs.robust import hull
+        brake = self._image(lo, hi, lambda s: self._brake(s, params), params)
+        if self.car:
+            move = self._car_out_image(lo, hi, params)
+        else:
+            move = self._image(lo, hi, lambda s: point_move_out(s.pos, params.dt,
+                                                                params.max_act), params)[2:]
+        surely_out, surely_brake = self._box_backup_modes(lo, hi, params)
+        xl, xh = hull(move, brake[2:], ~surely_brake, ~surely_out)
         return self._box_out(brake[0], brake[1], xl, xh, W)
 
     def _box_region_clear(self, plo, phi, scale, params, factor: float = 1.0) -> Array:
@@ -415,21 +470,21 @@ class DynamicEnv(SafeEnv):
         raise NotImplementedError
 
     def box_is_stable(self, lo, hi, W, params) -> Array:
-        """Robust stable set of a point (`SafeEnv.box_is_stable`): every speed component within
-        one brake step of rest (``|v| <= max_act dt``), and the position box, grown by the
-        farthest the braked point can drift until the time limit, outside every hazard region.
-        The brake zeroes the nominal velocity each step, so after the first step the speed
-        stays within ``vb = W_v + pad``: over the ``n = max_steps - steps`` steps left the
-        position moves at most ``R = |v| dt + W_p + (n - 1)(vb dt + W_p)`` plus ``3e-6 scale``
-        per step for the rounding. One backup step later ``|v| <= vb`` and ``n`` is one
-        smaller, so the grown box only shrinks: robustly invariant until the time limit."""
-        if self.car:
-            raise self._no_robust()
+        """Robust stable set (`SafeEnv.box_is_stable`): every speed component within one brake
+        step of rest (``|v| <= max_act dt``), and the position box, grown by the farthest the
+        braked agent can drift until the time limit, outside every hazard region (so the
+        backup brakes throughout). The brake zeroes the nominal speed each step, so after the
+        first step the speed stays within ``vb = W_v + pad``; a point's coordinate moves by at
+        most ``|v_i| dt`` per step, a car's by ``|v cos theta| dt <= |v| dt`` whatever its
+        heading and turn rate. Over the ``n = max_steps - steps`` steps left the position moves
+        at most ``R = |v| dt + W_p + (n - 1)(vb dt + W_p)`` plus ``3e-6 scale`` per step for the
+        rounding. One backup step later ``|v| <= vb`` and ``n`` is one smaller, so the grown
+        box only shrinks: robustly invariant until the time limit."""
         dt, m = f32(params.dt), f32(params.max_act)
         stop = m * dt
         xl, xh = self.agent_vector(lo), self.agent_vector(hi)
-        vmax = jnp.maximum(jnp.max(jnp.abs(xl[2:])), jnp.max(jnp.abs(xh[2:])))
-        w_p, w_v = jnp.max(W[:2]), jnp.max(W[2:])
+        vmax = jnp.maximum(jnp.max(jnp.abs(self._speeds(xl))), jnp.max(jnp.abs(self._speeds(xh))))
+        w_p, w_v = jnp.max(W[:2]), jnp.max(self._speeds(W))
         vb = w_v + f32(3e-6) * stop + f32(1e-6) * w_v
         n = jnp.maximum(jnp.asarray(params.max_steps, jnp.int32) - lo.steps, 0).astype(jnp.float32)
         first = jnp.minimum(n, 1.0) * (vmax * dt + w_p)

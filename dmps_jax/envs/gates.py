@@ -184,7 +184,7 @@ class _GateEnv(DynamicEnv):
     def backup_action(self, state, params) -> Array:
         inside = jnp.any(self._in_rings(state, params, strict=self.strict_backup))
         if self.car:
-            out = -jnp.ones(2, jnp.float32)
+            out = jnp.asarray(self.car_out_actions[0], jnp.float32)
         else:
             out = point_move_out(state.pos, params.dt, params.max_act)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
@@ -234,7 +234,7 @@ class _GateEnv(DynamicEnv):
         return ((rmax[:, None] < inner[None, :] - tol)
                 | (rmin[:, None] > outer[None, :] + tol))
 
-    # ---- robust certification (point agents; docs/robust.md)
+    # ---- robust certification (docs/robust.md)
     def _box_radii(self, plo, phi):
         """``(rmin, rmax, scale)`` of the position box: exact radius range and a bound of the
         coordinates' magnitude."""

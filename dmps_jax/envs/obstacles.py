@@ -212,7 +212,7 @@ class _ObstaclesEnv(DynamicEnv):
         tol = f32(factor) * (f32(DIST_MARGIN) + f32(POS_REL) * scale)
         return (dmax < lo - tol) | (dmin > hi + tol)
 
-    # ---- robust certification (point agents; docs/robust.md)
+    # ---- robust certification (docs/robust.md)
     def box_is_safe(self, lo, hi, params) -> Array:
         """The position box's distance to every obstacle exceeds the radius widened as in
         `is_safe`, plus ``POS_REL * scale``."""
@@ -304,8 +304,13 @@ class ObstaclesCar(_ObstaclesEnv):
     double_hazard_update: ClassVar[bool] = True
     default_high_pos: ClassVar[float] = 4.0
 
+    #: turn against the turn rate while reversing: ``omega > 0`` / ``omega <= 0``
+    car_out_actions: ClassVar[tuple] = ((-1.0, -0.3), (-0.3, -1.0))
+
     def backup_action(self, state, params) -> Array:
+        """Inside an annulus (the squared test of ``reference_stable``) reverse while turning
+        against the turn rate (`car_out_actions`), else brake."""
         inside = ~self._outside_annuli(state, params)
-        turn = jnp.where(state.pose[4] > 0, jnp.asarray([-1.0, -0.3], jnp.float32),
-                         jnp.asarray([-0.3, -1.0], jnp.float32))
+        pos_a, neg_a = (jnp.asarray(a, jnp.float32) for a in self.car_out_actions)
+        turn = jnp.where(state.pose[4] > 0, pos_a, neg_a)
         return jnp.where(inside, turn, self._brake(state, params)).astype(jnp.float32)
