@@ -10,8 +10,9 @@
   fallback is always certified; the nominal shield under the same disturbance fails;
   DMPS the same way (shorter, ``-m slow``); the nominal-fails check runs with ``-m slow``
   (the default run shows it on a user's system, ``tests/test_robust_system.py``);
-- refusals: envs without robust certification, bad disturbance boxes, continuous + robust, a
-  planner without the option.
+- refusals: bad disturbance boxes, continuous + robust, a planner without the option (a system
+  without robust certification: ``tests/test_robust_system.py``). The car benchmarks and
+  mount-car: ``tests/test_robust_cars.py``.
 
 Quick envs run by default; the others with ``-m slow``.
 """
@@ -38,8 +39,6 @@ from robust_harness import make_disturbed_rollout, oracle_unsafe
 ROBUST = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
           "single-gate-point", "double-gates-point", "double-gates+-point")
 QUICK = ("obstacle",)
-#: one of each kind without robust certification (the cars share `DynamicEnv`'s refusal)
-REFUSED = ("mount-car", "single-gate-car")
 W = 1e-3
 
 
@@ -218,14 +217,6 @@ def test_robust_dmps_never_unsafe_under_disturbance(name, seed):
     assert oracle_unsafe(name, out) == 0
 
 
-@pytest.mark.parametrize("name", REFUSED)
-def test_envs_without_robust_certification_refuse(name):
-    env, params = make(name)
-    _, s = env.reset(jax.random.PRNGKey(0), params)
-    with pytest.raises(NotImplementedError, match="robust certification"):
-        mps_shield(env, params, s, jnp.zeros(env.action_dim), disturbance=W)
-
-
 def test_bad_disturbances_are_refused():
     env, params = make("obstacle")
     _, s = env.reset(jax.random.PRNGKey(0), params)
@@ -255,8 +246,7 @@ def test_train_config_safety_options():
     c = make_config("obstacle", "mps", disturbance=1e-3)
     assert c.disturbance == 1e-3 and not c.continuous
     assert make_config("single-gate-point", "dmps", continuous=True).continuous
-    with pytest.raises(ValueError, match="not available"):
-        make_config("single-gate-car", "mps", disturbance=1e-3)
+    assert make_config("single-gate-car", "mps", disturbance=1e-3).disturbance == 1e-3
     with pytest.raises(ValueError, match="sample-time only"):
         make_config("obstacle", "mps", disturbance=1e-3, continuous=True)
     with pytest.raises(ValueError, match=">= 0"):

@@ -372,40 +372,22 @@ class DynamicEnv(SafeEnv):
         return out
 
     def _pad_scale(self, x_lo, x_hi, fx_lo, fx_hi, params) -> Array:
-        """Per component magnitudes of one step. Point: positions ``|p| + |p'| + |v| dt``,
-        velocities ``|v| + |v'| + max_act dt``. Car: positions as the point's, ``theta``:
-        ``|theta| + |theta'| + |omega| dt``, ``v`` and ``omega``: ``|x| + |x'|`` (which bounds
-        the increment) plus ``max_act dt``."""
+        """Per component magnitudes of one point step: positions ``|p| + |p'| + |v| dt``,
+        velocities ``|v| + |v'| + max_act dt``."""
         def mag(*xs):
             return jnp.max(jnp.abs(jnp.concatenate(xs)))
         dt, m = f32(params.dt), f32(params.max_act)
-        pos = mag(x_lo[:2], x_hi[:2]) + mag(fx_lo[:2], fx_hi[:2])
-        if self.car:
-            pos = pos + mag(x_lo[3:4], x_hi[3:4]) * dt
-            th = mag(x_lo[2:3], x_hi[2:3]) + mag(fx_lo[2:3], fx_hi[2:3]) \
-                + mag(x_lo[4:], x_hi[4:]) * dt
-            v = mag(x_lo[3:4], x_hi[3:4]) + mag(fx_lo[3:4], fx_hi[3:4]) + m * dt
-            om = mag(x_lo[4:], x_hi[4:]) + mag(fx_lo[4:], fx_hi[4:]) + m * dt
-            return jnp.stack([pos, pos, th, v, om])
-        pos = pos + mag(x_lo[2:], x_hi[2:]) * dt
+        pos = mag(x_lo[:2], x_hi[:2]) + mag(fx_lo[:2], fx_hi[:2]) + mag(x_lo[2:], x_hi[2:]) * dt
         vel = mag(x_lo[2:], x_hi[2:]) + mag(fx_lo[2:], fx_hi[2:]) + m * dt
         return jnp.stack([pos, pos, vel, vel])
 
-    def _image(self, lo, hi, action_fn, params):
-        """``(flo, fhi, xl, xh)`` (`SafeEnv._monotone_image`) enclosing ``dynamics(s,
-        action_fn(s))`` over the box, for an ``action_fn`` under which the closed loop is
-        monotone in every component but the car's heading: a fixed action, or the brake.
-        Point: the corners. Car: ``theta, v, omega`` from the corners (``theta + omega dt`` and
-        the clipped speed updates are monotone), the position by interval arithmetic,
-        ``x + dt [v] [cos theta]`` and ``y + dt [v] [sin theta]`` (`dmps_jax.envs.interval`),
-        padded as the corners are."""
+    def _car_position_range(self, lo, hi, params) -> tuple[Array, Array]:
+        """Bounds of the car's new ``(x, y)`` over the box: ``x + dt [v] [cos theta]``, ``y +
+        dt [v] [sin theta]`` by interval arithmetic (`dmps_jax.envs.interval`; the update uses
+        the old heading and speed only, so it is the same for every action), padded by
+        ``REL_PAD (|p| + |p'| + |v| dt)`` for the float32 roundings."""
         from dmps_jax.envs.interval import cos_range, mul_range, sin_range
         from dmps_jax.envs.robust import pad
-        image = self._monotone_image(
-            lo, hi, lambda s: self.dynamics(s, action_fn(s), params), self._pad_scale, params)
-        if not self.car:
-            return image
-        flo, fhi, xl, xh = image
         pl, ph = lo.pose, hi.pose
         dt = f32(params.dt)
         cl, ch = cos_range(pl[2], ph[2])
@@ -416,8 +398,35 @@ class DynamicEnv(SafeEnv):
         pos_hi = ph[:2] + jnp.stack([dxh, dyh]) * dt
         mag = lambda *xs: jnp.max(jnp.abs(jnp.concatenate(xs)))  # noqa: E731
         scale = mag(pl[:2], ph[:2]) + mag(pos_lo, pos_hi) + mag(pl[3:4], ph[3:4]) * dt
-        pos_lo, pos_hi = pad(pos_lo, pos_hi, scale)
-        return flo, fhi, xl.at[:2].set(pos_lo), xh.at[:2].set(pos_hi)
+        return pad(pos_lo, pos_hi, scale)
+
+    def _car_motion_range(self, lo, hi, action_fn, params) -> tuple[Array, Array]:
+        """Bounds of the car's new ``(theta, v, omega)`` over the box under ``action_fn`` (a
+        fixed action, or the brake): ``theta + omega dt`` and the clipped speed updates are
+        monotone, so the env's `dynamics` at the two corners, padded by ``REL_PAD`` of ``|x| +
+        |x'|`` (which bounds each increment) plus ``|omega| dt`` (heading) or ``max_act dt``."""
+        from dmps_jax.envs.robust import pad
+        a = self.dynamics(lo, action_fn(lo), params).pose[2:]
+        b = self.dynamics(hi, action_fn(hi), params).pose[2:]
+        x = jnp.abs(jnp.stack([lo.pose[2:], hi.pose[2:]])).max(0)
+        fx = jnp.maximum(jnp.abs(a), jnp.abs(b))
+        dt, m = f32(params.dt), f32(params.max_act)
+        scale = x + fx + jnp.stack([x[2] * dt, m * dt, m * dt])
+        return pad(jnp.minimum(a, b), jnp.maximum(a, b), scale)
+
+    def _image(self, lo, hi, action_fn, params):
+        """``(flo, fhi, xl, xh)`` (`SafeEnv._monotone_image`) enclosing ``dynamics(s,
+        action_fn(s))`` over the box, for a fixed action or the brake. Point: the corners (the
+        closed loop is monotone). Car: `_car_position_range` and `_car_motion_range` (monotone
+        in all but the heading)."""
+        if not self.car:
+            return self._monotone_image(lo, hi,
+                                        lambda s: self.dynamics(s, action_fn(s), params),
+                                        self._pad_scale, params)
+        nxt = self.dynamics(lo, action_fn(lo), params)      # its pose is replaced
+        pos = self._car_position_range(lo, hi, params)
+        mot = self._car_motion_range(lo, hi, action_fn, params)
+        return nxt, nxt, jnp.concatenate([pos[0], mot[0]]), jnp.concatenate([pos[1], mot[1]])
 
     def box_step(self, lo, hi, action, W, params):
         """A fixed action: the point's step is monotone in the state (``p + v dt``, a clip of
@@ -434,34 +443,41 @@ class DynamicEnv(SafeEnv):
     #: reverse, the same for both; ObstaclesCar turns against its turn rate)
     car_out_actions: ClassVar[tuple] = ((-1.0, -1.0), (-1.0, -1.0))
 
-    def _car_out_image(self, lo, hi, params):
-        """``(xl, xh)`` enclosing the car's move-out branch over the box: the two sub-boxes
-        ``omega >= 0`` and ``omega <= 0`` (those that meet the box) under their fixed actions
-        (`car_out_actions`), hull of the images. Splitting at ``omega = 0`` keeps the turn
-        rate's interval from growing by both turn steps at once."""
+    def _car_out_range(self, lo, hi, params) -> tuple[Array, Array]:
+        """`_car_motion_range` of the car's move-out branch: the two sub-boxes ``omega >= 0``
+        and ``omega <= 0`` (those that meet the box) under their fixed actions
+        (`car_out_actions`), hull of the two. Splitting at ``omega = 0`` keeps the turn rate's
+        interval from growing by both turn steps at once."""
         from dmps_jax.envs.robust import hull
         pos_a, neg_a = (jnp.asarray(a, jnp.float32) for a in self.car_out_actions)
         w_lo, w_hi = lo.pose[4], hi.pose[4]
-        up = self._image(lo.replace(pose=lo.pose.at[4].set(jnp.maximum(w_lo, 0.0))), hi,
-                         lambda s: pos_a, params)
-        down = self._image(lo, hi.replace(pose=hi.pose.at[4].set(jnp.minimum(w_hi, 0.0))),
-                           lambda s: neg_a, params)
-        return hull(up[2:], down[2:], w_hi > 0, w_lo <= 0)
+        up = self._car_motion_range(lo.replace(pose=lo.pose.at[4].set(jnp.maximum(w_lo, 0.0))),
+                                    hi, lambda s: pos_a, params)
+        down = self._car_motion_range(
+            lo, hi.replace(pose=hi.pose.at[4].set(jnp.minimum(w_hi, 0.0))),
+            lambda s: neg_a, params)
+        return hull(up, down, w_hi > 0, w_lo <= 0)
 
     def box_backup_step(self, lo, hi, W, params):
-        """Both branches of the backup (move out, brake) in closed loop: the point's are
-        monotone maps, the car's are monotone but for the heading (`_image`,
-        `_car_out_image`); the image of the branch every state of the box takes, or the hull of
-        both where the box straddles the switch."""
+        """Both branches of the backup (move out, brake) in closed loop, the image of the
+        branch every state of the box takes, or the hull of both where the box straddles the
+        switch. Point: both monotone maps (`_image`). Car: one position range for both (it does
+        not depend on the action), the motion ranges of the brake and of the move-out
+        (`_car_out_range`)."""
         from dmps_jax.envs.robust import hull
-        brake = self._image(lo, hi, lambda s: self._brake(s, params), params)
-        if self.car:
-            move = self._car_out_image(lo, hi, params)
-        else:
-            move = self._image(lo, hi, lambda s: point_move_out(s.pos, params.dt,
-                                                                params.max_act), params)[2:]
         surely_out, surely_brake = self._box_backup_modes(lo, hi, params)
-        xl, xh = hull(move, brake[2:], ~surely_brake, ~surely_out)
+        if self.car:
+            nxt = self.dynamics(lo, self._brake(lo, params), params)   # its pose is replaced
+            pos = self._car_position_range(lo, hi, params)
+            brake = self._car_motion_range(lo, hi, lambda s: self._brake(s, params), params)
+            ml, mh = hull(self._car_out_range(lo, hi, params), brake, ~surely_brake,
+                          ~surely_out)
+            return self._box_out(nxt, nxt, jnp.concatenate([pos[0], ml]),
+                                 jnp.concatenate([pos[1], mh]), W)
+        brake = self._image(lo, hi, lambda s: self._brake(s, params), params)
+        move = self._image(lo, hi, lambda s: point_move_out(s.pos, params.dt, params.max_act),
+                           params)
+        xl, xh = hull(move[2:], brake[2:], ~surely_brake, ~surely_out)
         return self._box_out(brake[0], brake[1], xl, xh, W)
 
     def _box_region_clear(self, plo, phi, scale, params, factor: float = 1.0) -> Array:

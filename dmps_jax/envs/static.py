@@ -285,8 +285,6 @@ class StaticEnv(SafeEnv):
         """For a fixed action the step is monotone in the state (``p + pos_gain v dt``,
         ``v + act_gain u dt``, the snap to rest): the corners' images, padded, plus the
         disturbance."""
-        if not self.disturbance_dim:
-            raise self._no_robust()
         image = self._monotone_image(lo, hi, lambda s: self.dynamics(s, action, params),
                                      self._pad_scale, params)
         return self._box_out(*image, W)
@@ -295,8 +293,6 @@ class StaticEnv(SafeEnv):
         """The braking backup in closed loop, ``v + act_gain dt clip(-v / (act_gain dt), low_a,
         high_a)``, is monotone in ``v`` over the reals: the corners' images, padded, plus the
         disturbance."""
-        if not self.disturbance_dim:
-            raise self._no_robust()
         image = self._monotone_image(
             lo, hi, lambda s: self.dynamics(s, self.backup_action(s, params), params),
             self._pad_scale, params)
@@ -737,8 +733,6 @@ class MountainCar(StaticEnv):
     init_x: ClassVar[tuple] = (-0.5, 0.0)
     unsafe_below: ClassVar[float] = -math.pi / 3
     goal: ClassVar[float] = 0.6
-    #: robust certification is not available: ``cos(3 p)`` is not monotone over the valley
-    disturbance_dim: ClassVar[int] = 0
 
     def default_params(self) -> StaticParams:
         return StaticParams(max_steps=999, dt=1.0, pos_gain=1.0, act_gain=0.001, gravity=0.0025,
@@ -789,6 +783,53 @@ class MountainCar(StaticEnv):
 
     def _reference_stable_x(self, x):
         return x[1] >= 0.0
+
+    # ---- robust certification (docs/robust.md) ----------------------------------------
+    def disturbance_relations(self, W, params) -> list[str]:
+        """None: the backup does not brake (full throttle), so no disturbance outruns it; a
+        large ``W`` only certifies less."""
+        return SafeEnv.disturbance_relations(self, W, params)
+
+    def box_step(self, lo, hi, action, W, params):
+        """``p + pos_gain v dt`` is monotone; ``v + (act_gain u - gravity cos(3 p)) dt`` is
+        monotone in ``v`` and bounded in ``p`` by the interval cosine over ``[3 p_lo, 3 p_hi]``
+        (`dmps_jax.envs.interval.cos_range`; the argument widened by ``REL_PAD`` so that it
+        covers the exact ``3 p`` as well as its float32 rounding). Padded as the other tasks'
+        images, plus the disturbance."""
+        from dmps_jax.envs.interval import cos_range
+        from dmps_jax.envs.robust import pad
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        u = self.to_physical(action)[0]
+        (pl, vl), (ph, vh) = lo.x, hi.x
+        arg_lo, arg_hi = pad(3.0 * pl, 3.0 * ph, jnp.maximum(jnp.abs(3.0 * pl), jnp.abs(3.0 * ph)))
+        c_lo, c_hi = cos_range(arg_lo, arg_hi)
+        gain, grav, dt = f(params.act_gain), f(params.gravity), f(params.dt)
+        p_lo, p_hi = pl + f(params.pos_gain) * vl * dt, ph + f(params.pos_gain) * vh * dt
+        v_lo = vl + (gain * u - grav * c_hi) * dt
+        v_hi = vh + (gain * u - grav * c_lo) * dt
+        mag = lambda *xs: jnp.max(jnp.abs(jnp.stack(xs)))  # noqa: E731
+        s_p = mag(pl, ph) + mag(p_lo, p_hi) + f(params.pos_gain) * dt * mag(vl, vh)
+        s_v = mag(vl, vh) + mag(v_lo, v_hi) + (jnp.abs(gain * u) + grav) * dt
+        xl, xh = pad(jnp.stack([p_lo, v_lo]), jnp.stack([p_hi, v_hi]), jnp.stack([s_p, s_v]))
+        nxt = lo.replace(steps=next_step_count(lo.steps))
+        return self._box_out(nxt, nxt, xl, xh, W)
+
+    def box_backup_step(self, lo, hi, W, params):
+        """`box_step` under the backup's constant full throttle."""
+        return self.box_step(lo, hi, self.backup_action(lo, params), W, params)
+
+    def box_is_safe(self, lo, hi, params) -> Array:
+        """``p_lo > -pi/3`` (`is_safe`'s exact float32 test, monotone in ``p``)."""
+        return self._safe_x(lo.x) & all_finite(lo.x) & all_finite(hi.x)
+
+    def box_is_stable(self, lo, hi, W, params) -> Array:
+        """The goal: ``p_lo >= 0.6``. Every state of the box is safe and ends the episode
+        (success terminates it and `SafeEnv.step` resets), so nothing after it needs
+        certifying. The paper's stable set ``v >= 0`` is not invariant even without a
+        disturbance, and the valley holds no robustly invariant set of the full-throttle
+        backup (docs/robust.md)."""
+        del W, params
+        return self._success_x(lo.x) & all_finite(lo.x) & all_finite(hi.x)
 
     def _success_x(self, x):
         return x[0] >= self.goal

@@ -377,7 +377,7 @@ def _validate_safety_options(c: TrainConfig) -> None:
             return          # an env outside the registry: its shield checks at trace time
         try:
             disturbance_box(env, c.disturbance, params)
-        except (NotImplementedError, ValueError) as err:
+        except ValueError as err:
             raise ValueError(f"disturbance: {err}") from None
 
 
