@@ -1,5 +1,5 @@
-"""Nominal against robust certification under a bounded disturbance, side by side, on the
-benchmarks where robust certification is available (the point agents and the static point tasks).
+"""Nominal against robust certification under a bounded disturbance, side by side, on the 13
+benchmarks.
 
     python benchmarks/bench_robust.py [--steps 200] [--batch 8] [--envs a,b,...]
 
@@ -15,7 +15,10 @@ on every component of the agent's state):
 - time per recoverability check (a vmapped batch of ``--check-batch`` checks of random actions
   from states of the nominal rollouts, median of ``--repeats``): sample-time, continuous-time,
   robust at each W; and per shooting-planner call (default `ShootingPlanner`, zero critic and
-  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one.
+  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one;
+- mount-car only: the fraction of a (p, v) grid (p in [-1, 0.6], |v| <= 0.06, 81 x 61 states)
+  whose full-throttle successor is certified, nominal and robust at each W, and whether the
+  start state's is.
 """
 from __future__ import annotations
 
@@ -38,7 +41,9 @@ from dmps_jax.shield.planners.shooting import ShootingPlanner  # noqa: E402
 from robust_harness import make_disturbed_rollout  # noqa: E402
 
 ENVS = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
-        "single-gate-point", "double-gates-point", "double-gates+-point")
+        "single-gate-point", "double-gates-point", "double-gates+-point",
+        "dynamic-obstacles-car", "single-gate-car", "double-gates-car", "double-gates+-car",
+        "mount-car")
 
 
 def bench_env(name, args):
@@ -102,6 +107,24 @@ def bench_env(name, args):
     return row
 
 
+def mount_car_grid(sizes):
+    """``(nominal fraction, {W: robust fraction}, {W: start certified})`` on mount-car's grid
+    (see the module docstring)."""
+    env, params = make("mount-car")
+    pp, vv = np.meshgrid(np.linspace(-1.0, 0.6, 81), np.linspace(-0.06, 0.06, 61))
+    xs = jnp.asarray(np.stack([pp.ravel(), vv.ravel()], 1), jnp.float32)
+    _, s0 = env.reset(jax.random.PRNGKey(0), params)
+    states = jax.vmap(lambda x: s0.replace(x=x))(xs)
+    acts = jnp.ones((xs.shape[0], 1), jnp.float32)
+    nominal = jax.jit(jax.vmap(lambda s, a: check_recoverable(env, params, s, a).certified))
+    robust = jax.jit(jax.vmap(lambda s, a, w: check_recoverable(
+        env, params, s, a, disturbance=w).certified, in_axes=(0, 0, None)))
+    one = jax.tree_util.tree_map(lambda x: x[None], s0)
+    frac = {w: float(robust(states, acts, jnp.float32(w)).mean()) for w in sizes}
+    start = {w: bool(robust(one, acts[:1], jnp.float32(w))[0]) for w in sizes}
+    return float(nominal(states, acts).mean()), frac, start
+
+
 def cost_row(r, s, l):
     def ratio(kind, label):
         base = r[f"{kind}_sample"]
@@ -127,9 +150,10 @@ def main():
     args = ap.parse_args()
     s, l = f"{args.small:g}", f"{args.large:g}"
     print("# nominal vs robust certification under a bounded disturbance\n")
+    envs = "" if args.envs == ",".join(ENVS) else f" --envs {args.envs}"
     print(f"- command: `python benchmarks/bench_robust.py --steps {args.steps} --batch "
           f"{args.batch} --small {s} --large {l} --check-batch {args.check_batch} --repeats "
-          f"{args.repeats} --calls {args.calls}`")
+          f"{args.repeats} --calls {args.calls}{envs}`")
     print(f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"jax {jax.__version__} on {jax.default_backend()}, load average at start "
           f"{os.getloadavg()[0]:.1f}")
@@ -166,6 +190,16 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(cost_row(r, s, l), flush=True)
+    if "mount-car" in args.envs.split(","):
+        sizes = (0.0, args.small, args.large)
+        nominal, frac, start = mount_car_grid(sizes)
+        print("\n## mount-car: full-throttle successors certified on a (p, v) grid\n")
+        print("| | nominal | " + " | ".join(f"robust W={w:g}" for w in sizes) + " |")
+        print("|---|---|" + "---|" * len(sizes))
+        print(f"| grid fraction | {nominal:.3f} | "
+              + " | ".join(f"{frac[w]:.3f}" for w in sizes) + " |")
+        print("| start state | yes | " + " | ".join("yes" if start[w] else "no" for w in sizes)
+              + " |")
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 
