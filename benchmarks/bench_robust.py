@@ -17,8 +17,10 @@ on every component of the agent's state):
   robust at each W; and per shooting-planner call (default `ShootingPlanner`, zero critic and
   actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one;
 - mount-car only: the fraction of a (p, v) grid (p in [-1, 0.6], |v| <= 0.06, 81 x 61 states)
-  whose full-throttle successor is certified, nominal and robust at each W, and whether the
-  start state's is.
+  whose full-throttle successor is certified, nominal and robust at each W, whether the start
+  state's is, and, from the start state, the width of the robust backup's position box after
+  20 / 50 / 100 steps and the first step at which it is not safe (the wrapping effect); the
+  nominal backup's steps from the start to the goal.
 """
 from __future__ import annotations
 
@@ -125,6 +127,33 @@ def mount_car_grid(sizes):
     return float(nominal(states, acts).mean()), frac, start
 
 
+def mount_car_start_boxes(sizes, horizon=300):
+    """Per W: (position-box widths after 20 / 50 / 100 backup steps from the start state's
+    full-throttle successor box, the first step whose box is not safe); and the nominal
+    backup's steps from the start to the goal."""
+    env, params = make("mount-car")
+    _, s = env.reset(jax.random.PRNGKey(0), params)
+    a = env.backup_action(s, params)
+    step = jax.jit(lambda lo, hi, W: env.box_backup_step(lo, hi, W, params))
+    out = {}
+    for w in sizes:
+        W = jnp.full((2,), w, jnp.float32)
+        lo, hi = env.box_step(s, s, a, W, params)
+        widths, unsafe = {}, None
+        for k in range(horizon + 1):
+            if k in (20, 50, 100):
+                widths[k] = float(hi.x[0] - lo.x[0])
+            if not bool(env.box_is_safe(lo, hi, params)):
+                unsafe = k
+                break
+            lo, hi = step(lo, hi, W)
+        out[w] = (widths, unsafe)
+    x, k = s, 0
+    while not bool(env._success_x(x.x)) and k < int(params.max_steps):
+        x, k = env.dynamics(x, a, params), k + 1
+    return out, k
+
+
 def cost_row(r, s, l):
     def ratio(kind, label):
         base = r[f"{kind}_sample"]
@@ -200,6 +229,15 @@ def main():
               + " | ".join(f"{frac[w]:.3f}" for w in sizes) + " |")
         print("| start state | yes | " + " | ".join("yes" if start[w] else "no" for w in sizes)
               + " |")
+        boxes, to_goal = mount_car_start_boxes(sizes)
+        print(f"\nFrom the start state (nominal full throttle reaches the goal after {to_goal} "
+              f"steps): the robust backup's position-box width after 20 / 50 / 100 steps, and "
+              f"the first step whose box is not safe\n")
+        print("| W | 20 | 50 | 100 | first unsafe box |")
+        print("|---|---|---|---|---|")
+        for w, (widths, unsafe) in boxes.items():
+            cells = " | ".join(f"{widths[k]:.2g}" if k in widths else "-" for k in (20, 50, 100))
+            print(f"| {w:g} | {cells} | {unsafe if unsafe is not None else 'none'} |")
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 

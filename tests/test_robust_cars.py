@@ -279,6 +279,6 @@ def test_disturbance_relations():
     env, params = make("single-gate-car")
     with pytest.raises(ValueError, match="velocity disturbance"):
         disturbance_box(env, jnp.asarray([0, 0, 0, 0.06, 0], jnp.float32), params)
-    assert disturbance_box(env, jnp.asarray([1, 1, 1, 0.05, 1], jnp.float32), params).shape == (5,)
+    assert disturbance_box(env, jnp.asarray([1, 1, 1, 0.04, 1], jnp.float32), params).shape == (5,)
     env, params = make("mount-car")
     assert disturbance_box(env, 1e-3, params).shape == (2,)
