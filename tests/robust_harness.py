@@ -11,7 +11,7 @@ The disturbed system: ``entered = env.disturb(env.dynamics(state, action), w)`` 
 `make_disturbed_rollout(env, params, shield_fn, steps, batch)` returns a jitted
 ``rollout(key, prop_mode, dist_mode, W)`` (``W`` the disturbance's half widths, a scalar or
 ``(env.disturbance_dim,)``, traced; ``prop_mode`` (batch,): 0 random proposals, 1 steer into
-the nearest hazard; ``dist_mode`` (batch,): 0 random, 1 adversarial disturbance) with per-step
+the nearest hazard (`hazard_proposal`); ``dist_mode`` (batch,): 0 random, 1 adversarial disturbance) with per-step
 ``unsafe`` (float32 ``is_safe`` of the entered state), ``fallback``, ``triggered``, ``state``,
 ``entered``, ``action`` and ``w``; an episode that reaches ``params.max_steps`` or succeeds
 (``env.reward``'s ``terminated``) is reset, as `SafeEnv.step` resets it.
@@ -62,6 +62,30 @@ def hazard_direction(env, params, state):
     return jnp.concatenate([s, s])
 
 
+def hazard_proposal(env, params, state):
+    """Full force towards the nearest hazard: `shield_harness.steer_into_hazard`, except for the
+    car, whose turn rate that proposal only ever accelerates (the car spins where it starts):
+    here the wheel difference steers the turn rate to ``2 x`` the heading error (clipped to the
+    turn-rate limit) at full forward power."""
+    if not hasattr(state, "pose"):
+        return steer_into_hazard(env, params, state)
+    pos, theta, omega = state.pose[:2], state.pose[2], state.pose[4]
+    if hasattr(params, "orbit_centers"):
+        obst = env.obstacles(state, params)
+        target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
+    else:
+        mid = 0.5 * (params.inner_radii + params.outer_radii)
+        k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
+        ang = state.hazard[k] + jnp.pi
+        target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    d = target - pos
+    err = jnp.arctan2(jnp.sin(jnp.arctan2(d[1], d[0]) - theta),
+                      jnp.cos(jnp.arctan2(d[1], d[0]) - theta))
+    want = jnp.clip(2.0 * err, -params.max_omega, params.max_omega)
+    diff = jnp.clip((want - omega) / (params.turn_gain * params.max_act * params.dt), -2.0, 2.0)
+    return jnp.clip(jnp.stack([1.0 + diff / 2, 1.0 - diff / 2]), -1.0, 1.0).astype(jnp.float32)
+
+
 def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int):
     """See the module docstring. ``shield_fn(state, proposal, key, W) -> (action,
     ShieldInfo)``."""
@@ -73,7 +97,7 @@ def make_disturbed_rollout(env, params, shield_fn, steps: int, batch: int):
             state, key = carry
             key, k_prop, k_shield, k_w, k_reset = jax.random.split(key, 5)
             rand = jax.random.uniform(k_prop, (env.action_dim,), minval=-1.0, maxval=1.0)
-            proposal = jnp.where(prop_mode == 0, rand, steer_into_hazard(env, params, state))
+            proposal = jnp.where(prop_mode == 0, rand, hazard_proposal(env, params, state))
             action, info = shield_fn(state, proposal, k_shield, W)
             nominal = env.dynamics(state, action, params)
             w_rand = jax.random.uniform(k_w, W.shape, minval=-1.0, maxval=1.0) * W

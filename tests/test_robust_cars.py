@@ -13,7 +13,8 @@
   cars) its backup box is robustly stable (mount-car's stable set is the goal, terminal);
 - rollouts (``-m slow``: each compiles for ~40 s): robust MPS under the adversarial and the
   random disturbance of ``tests/robust_harness.py`` enters no unsafe state (float64 oracle,
-  replayed); the nominal shield under the same disturbance fails where it does.
+  replayed), the fallback always certified on the cars; the nominal shield under the same
+  disturbance enters unsafe states on all five; robust DMPS (shooting planner) on two cars.
 """
 from __future__ import annotations
 
@@ -29,6 +30,8 @@ from hypothesis import strategies as st
 from dmps_jax.envs import make
 from dmps_jax.envs.interval import TRIG_PAD, cos_range, mul_range, sin_range
 from dmps_jax.shield import mps_shield
+from dmps_jax.shield.dmps import dmps_shield
+from dmps_jax.shield.planners.shooting import ShootingPlanner
 from robust_harness import make_disturbed_rollout, oracle_unsafe
 
 CARS = ("dynamic-obstacles-car", "single-gate-car", "double-gates-car", "double-gates+-car")
@@ -233,15 +236,23 @@ STEPS, BATCH = 120, 8
 
 
 @functools.lru_cache(maxsize=None)
-def rollout_fn(name, robust):
+def rollout_fn(name, shield, steps=STEPS):
+    """Compiled once per (env, shield: "robust" / "nominal" MPS, "dmps" robust DMPS with a
+    shooting planner); ``W`` traced; episodes of ``steps / 2`` (mount-car keeps its 999)."""
     env, params = make(name)
     if name != "mount-car":
-        params = params.replace(max_steps=STEPS // 2)
-    if robust:
+        params = params.replace(max_steps=steps // 2)
+    if shield == "robust":
         fn = lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w)  # noqa: E731
-    else:
+    elif shield == "nominal":
         fn = lambda s, a, k, w: mps_shield(env, params, s, a)  # noqa: E731
-    run = make_disturbed_rollout(env, params, fn, STEPS, BATCH)
+    else:
+        planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
+        pi = jax.tree_util.Partial(lambda obs: jnp.zeros(2))
+        q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
+        fn = lambda s, a, k, w: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
+                                            disturbance=w)
+    run = make_disturbed_rollout(env, params, fn, steps, BATCH)
     modes = jnp.arange(BATCH) % 2
     return lambda seed, w: jax.device_get(run(jax.random.PRNGKey(seed), modes,
                                               (jnp.arange(BATCH) // 2) % 2, w))
@@ -254,7 +265,7 @@ def rollout_fn(name, robust):
 def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
     """Half of the rollouts steer into the nearest hazard, half propose at random; half are
     disturbed adversarially, half at random, with ``W = scale * 1e-3``."""
-    out = rollout_fn(name, True)(seed, scale * W)
+    out = rollout_fn(name, "robust")(seed, scale * W)
     assert not np.asarray(out["unsafe"]).any()
     if name != "mount-car":        # mount-car's start is not robustly certifiable (docs)
         assert np.asarray(out["fallback"]).all()
@@ -262,14 +273,23 @@ def test_robust_mps_never_unsafe_under_disturbance(name, seed, scale):
     assert oracle_unsafe(name, out) == 0
 
 
-#: where the nominal shield is shown to enter unsafe states under the same disturbance
-NOMINAL_FAILS = ("dynamic-obstacles-car", "single-gate-car")
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ENVS)
+def test_nominal_mps_fails_under_disturbance(name):
+    """The nominal shield under the same disturbance (W = 1e-3) enters unsafe states on each
+    of the five."""
+    assert np.asarray(rollout_fn(name, "nominal")(3, W)["unsafe"]).any()
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", NOMINAL_FAILS)
-def test_nominal_mps_fails_under_disturbance(name):
-    assert np.asarray(rollout_fn(name, False)(3, W)["unsafe"]).any()
+@pytest.mark.parametrize("name", ["single-gate-car", "dynamic-obstacles-car"])
+@settings(max_examples=2, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_robust_dmps_never_unsafe_under_disturbance(name, seed):
+    out = rollout_fn(name, "dmps", 60)(seed, W)
+    assert not np.asarray(out["unsafe"]).any()
+    assert np.asarray(out["fallback"]).all()
+    assert oracle_unsafe(name, out) == 0
 
 
 def test_disturbance_relations():
