@@ -187,7 +187,7 @@ class SafeEnv:
 
     # ---- robust certification under a bounded disturbance (`dmps_jax.envs.robust`) ------
     #: length of `agent_vector`, the state components an additive disturbance acts on; 0 where
-    #: robust certification is not available (the car benchmarks, mount-car)
+    #: robust certification is not available (mjx-reacher; a user's `System` without the bounds)
     disturbance_dim: ClassVar[int] = 0
 
     def _no_robust(self):

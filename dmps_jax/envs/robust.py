@@ -8,9 +8,11 @@ box** ``[lo, hi]`` of agent states (two states of the env's own pytree type, equ
 but the agent's vector) through this model in closed loop with the backup policy, and tests
 whole boxes against the hazards. Derivation and limits: ``docs/robust.md``.
 
-Soundness of a box image. The benchmarks' closed-loop maps are monotone (non-decreasing in every
-input component) over the reals in each backup mode, so the image of a box is enclosed by the
-images of its two corners. Float32 evaluation can break that monotonicity by a few units in the
+Soundness of a box image. Most of the benchmarks' closed-loop maps are monotone (non-decreasing
+in every input component) over the reals in each backup mode, so the image of a box is enclosed
+by the images of its two corners; where they are not (the car's position through ``cos`` /
+``sin`` of its heading, mount-car's ``cos(3 p)``), interval arithmetic bounds them
+(`dmps_jax.envs.interval`). Float32 evaluation can break that monotonicity by a few units in the
 last place; `pad` widens each image by `REL_PAD` of the magnitudes involved (more than 5x the
 worst rounding of the few operations of one step). Where the backup switches mode inside the box
 (a box that straddles a ring border), both modes' images are taken and their hull kept. The
