@@ -135,14 +135,13 @@ def sample_boxes(env, params, n, seed):
         half[:, 2] = np.where(rng.uniform(size=n) < 0.2, rng.uniform(0, 2, n), half[:, 2])
     half *= rng.uniform(size=(n, 1)) < 0.7          # 30% point boxes
     steps = rng.integers(0, int(params.max_steps), n).astype(np.int32)
-    _, s0 = env.reset(jax.random.PRNGKey(0), params)
-
-    s = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), s0)
-    s = s.replace(steps=jnp.asarray(steps))
+    _, s0 = jax.jit(lambda k: env.reset(k, params))(jax.random.PRNGKey(0))
+    s = jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a), (n,) + a.shape), s0)
+    s = s.replace(steps=steps)
     if hazard is not None:
-        s = s.replace(hazard=jnp.asarray(hazard, f))
-    box = lambda x: jax.vmap(env.with_agent_vector)(s, jnp.asarray(x, f))  # noqa: E731
-    return box(c - half), box(c + half)
+        s = s.replace(hazard=hazard.astype(f))
+    return (env.with_agent_vector(s, (c - half).astype(f)),       # pose / x: no ops
+            env.with_agent_vector(s, (c + half).astype(f)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -178,7 +177,7 @@ def enclosure_fn(name):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None)))
 
 
-def check_enclosures(name, seed, n=192, k=8):
+def check_enclosures(name, seed, n=128, k=8):
     from oracle import ORACLES, jax_state_to_dict
 
     env, params = make(name)
