@@ -234,9 +234,10 @@ class SafeEnv:
 
     def box_is_stable(self, lo: Any, hi: Any, W: Array, params: EnvParams) -> Array:
         """The robust stable set: True only if every state of the box is safe and, for every
-        disturbance sequence in ``W``, the backup keeps it safe until the episode's time limit
-        (``params.max_steps``), with `box_backup_step` of a stable box stable again one step
-        later (robustly invariant over the episode; ``docs/robust.md``)."""
+        disturbance sequence in ``W``, the backup keeps it safe until the episode ends (its time
+        limit ``params.max_steps``), with `box_backup_step` of a stable box stable again one
+        step later (robustly invariant over the episode), or every state of the box ends the
+        episode itself (mount-car's goal, where success terminates it; ``docs/robust.md``)."""
         raise self._no_robust()
 
     def _monotone_image(self, lo: Any, hi: Any, f, scale_fn, params: EnvParams):
