@@ -15,7 +15,8 @@ on every component of the agent's state):
 - time per recoverability check (a vmapped batch of ``--check-batch`` checks of random actions
   from states of the nominal rollouts, median of ``--repeats``): sample-time, continuous-time,
   robust at each W; and per shooting-planner call (default `ShootingPlanner`, zero critic and
-  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one;
+  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one,
+  and the fraction of the check batch each check certifies (how much the boxes' growth costs);
 - mount-car only: the fraction of a (p, v) grid (p in [-1, 0.6], |v| <= 0.06, 81 x 61 states)
   whose full-throttle successor is certified, nominal and robust at each W, whether the start
   state's is, and, from the start state, the width of the robust backup's position box after
@@ -100,6 +101,7 @@ def bench_env(name, args):
             call = lambda w=w: check_fns["robust"](states, acts, jnp.float32(w))  # noqa: E731
         row[f"check_{label}"] = 1e6 * median_time(call, args.repeats, warmup=True) \
             / args.check_batch
+        row[f"cert_{label}"] = float(np.asarray(call()).mean())
         planner = ShootingPlanner(continuous=cont)
         keys = iter(jax.random.split(jax.random.PRNGKey(2), args.calls + 1))
         kw = {} if w is None else {"disturbance": jnp.float32(w)}
@@ -219,6 +221,13 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(cost_row(r, s, l), flush=True)
+    print("\n## Fraction of the check batch certified (random actions from the nominal "
+          "rollouts' states)\n")
+    print(f"| env | sample-time | continuous | robust {s} | robust {l} |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['env']} | {r['cert_sample']:.3f} | {r['cert_cont']:.3f} | "
+              f"{r[f'cert_robust_{s}']:.3f} | {r[f'cert_robust_{l}']:.3f} |")
     if "mount-car" in args.envs.split(","):
         sizes = (0.0, args.small, args.large)
         nominal, frac, start = mount_car_grid(sizes)
