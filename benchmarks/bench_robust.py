@@ -1,5 +1,5 @@
-"""Nominal against robust certification under a bounded disturbance, side by side, on the
-benchmarks where robust certification is available (the point agents and the static point tasks).
+"""Nominal against robust certification under a bounded disturbance, side by side, on the 13
+benchmarks.
 
     python benchmarks/bench_robust.py [--steps 200] [--batch 8] [--envs a,b,...]
 
@@ -15,7 +15,13 @@ on every component of the agent's state):
 - time per recoverability check (a vmapped batch of ``--check-batch`` checks of random actions
   from states of the nominal rollouts, median of ``--repeats``): sample-time, continuous-time,
   robust at each W; and per shooting-planner call (default `ShootingPlanner`, zero critic and
-  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one.
+  actor, env-side cost only; median of ``--calls``), with the ratio to the sample-time one,
+  and the fraction of the check batch each check certifies (how much the boxes' growth costs);
+- mount-car only: the fraction of a (p, v) grid (p in [-1, 0.6], |v| <= 0.06, 81 x 61 states)
+  whose full-throttle successor is certified, nominal and robust at each W, whether the start
+  state's is, and, from the start state, the width of the robust backup's position box after
+  20 / 50 / 100 steps and the first step at which it is not safe (the wrapping effect); the
+  nominal backup's steps from the start to the goal.
 """
 from __future__ import annotations
 
@@ -38,7 +44,9 @@ from dmps_jax.shield.planners.shooting import ShootingPlanner  # noqa: E402
 from robust_harness import make_disturbed_rollout  # noqa: E402
 
 ENVS = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
-        "single-gate-point", "double-gates-point", "double-gates+-point")
+        "single-gate-point", "double-gates-point", "double-gates+-point",
+        "dynamic-obstacles-car", "single-gate-car", "double-gates-car", "double-gates+-car",
+        "mount-car")
 
 
 def bench_env(name, args):
@@ -93,6 +101,7 @@ def bench_env(name, args):
             call = lambda w=w: check_fns["robust"](states, acts, jnp.float32(w))  # noqa: E731
         row[f"check_{label}"] = 1e6 * median_time(call, args.repeats, warmup=True) \
             / args.check_batch
+        row[f"cert_{label}"] = float(np.asarray(call()).mean())
         planner = ShootingPlanner(continuous=cont)
         keys = iter(jax.random.split(jax.random.PRNGKey(2), args.calls + 1))
         kw = {} if w is None else {"disturbance": jnp.float32(w)}
@@ -100,6 +109,51 @@ def bench_env(name, args):
             lambda: planner.plan(env, params, s0, zq, zpi, next(keys), **kw)[0], args.calls,
             warmup=True)
     return row
+
+
+def mount_car_grid(sizes):
+    """``(nominal fraction, {W: robust fraction}, {W: start certified})`` on mount-car's grid
+    (see the module docstring)."""
+    env, params = make("mount-car")
+    pp, vv = np.meshgrid(np.linspace(-1.0, 0.6, 81), np.linspace(-0.06, 0.06, 61))
+    xs = jnp.asarray(np.stack([pp.ravel(), vv.ravel()], 1), jnp.float32)
+    _, s0 = env.reset(jax.random.PRNGKey(0), params)
+    states = jax.vmap(lambda x: s0.replace(x=x))(xs)
+    acts = jnp.ones((xs.shape[0], 1), jnp.float32)
+    nominal = jax.jit(jax.vmap(lambda s, a: check_recoverable(env, params, s, a).certified))
+    robust = jax.jit(jax.vmap(lambda s, a, w: check_recoverable(
+        env, params, s, a, disturbance=w).certified, in_axes=(0, 0, None)))
+    one = jax.tree_util.tree_map(lambda x: x[None], s0)
+    frac = {w: float(robust(states, acts, jnp.float32(w)).mean()) for w in sizes}
+    start = {w: bool(robust(one, acts[:1], jnp.float32(w))[0]) for w in sizes}
+    return float(nominal(states, acts).mean()), frac, start
+
+
+def mount_car_start_boxes(sizes, horizon=300):
+    """Per W: (position-box widths after 20 / 50 / 100 backup steps from the start state's
+    full-throttle successor box, the first step whose box is not safe); and the nominal
+    backup's steps from the start to the goal."""
+    env, params = make("mount-car")
+    _, s = env.reset(jax.random.PRNGKey(0), params)
+    a = env.backup_action(s, params)
+    step = jax.jit(lambda lo, hi, W: env.box_backup_step(lo, hi, W, params))
+    out = {}
+    for w in sizes:
+        W = jnp.full((2,), w, jnp.float32)
+        lo, hi = env.box_step(s, s, a, W, params)
+        widths, unsafe = {}, None
+        for k in range(horizon + 1):
+            if k in (20, 50, 100):
+                widths[k] = float(hi.x[0] - lo.x[0])
+            if not bool(env.box_is_safe(lo, hi, params)):
+                unsafe = k
+                break
+            lo, hi = step(lo, hi, W)
+        out[w] = (widths, unsafe)
+    x, k = s, 0
+    while not bool(env._success_x(x.x)) and k < int(params.max_steps):
+        x, k = env.dynamics(x, a, params), k + 1
+    return out, k
 
 
 def cost_row(r, s, l):
@@ -127,9 +181,10 @@ def main():
     args = ap.parse_args()
     s, l = f"{args.small:g}", f"{args.large:g}"
     print("# nominal vs robust certification under a bounded disturbance\n")
+    envs = "" if args.envs == ",".join(ENVS) else f" --envs {args.envs}"
     print(f"- command: `python benchmarks/bench_robust.py --steps {args.steps} --batch "
           f"{args.batch} --small {s} --large {l} --check-batch {args.check_batch} --repeats "
-          f"{args.repeats} --calls {args.calls}`")
+          f"{args.repeats} --calls {args.calls}{envs}`")
     print(f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"jax {jax.__version__} on {jax.default_backend()}, load average at start "
           f"{os.getloadavg()[0]:.1f}")
@@ -166,6 +221,32 @@ def main():
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(cost_row(r, s, l), flush=True)
+    print("\n## Fraction of the check batch certified (random actions from the nominal "
+          "rollouts' states)\n")
+    print(f"| env | sample-time | continuous | robust {s} | robust {l} |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['env']} | {r['cert_sample']:.3f} | {r['cert_cont']:.3f} | "
+              f"{r[f'cert_robust_{s}']:.3f} | {r[f'cert_robust_{l}']:.3f} |")
+    if "mount-car" in args.envs.split(","):
+        sizes = (0.0, args.small, args.large)
+        nominal, frac, start = mount_car_grid(sizes)
+        print("\n## mount-car: full-throttle successors certified on a (p, v) grid\n")
+        print("| | nominal | " + " | ".join(f"robust W={w:g}" for w in sizes) + " |")
+        print("|---|---|" + "---|" * len(sizes))
+        print(f"| grid fraction | {nominal:.3f} | "
+              + " | ".join(f"{frac[w]:.3f}" for w in sizes) + " |")
+        print("| start state | yes | " + " | ".join("yes" if start[w] else "no" for w in sizes)
+              + " |")
+        boxes, to_goal = mount_car_start_boxes(sizes)
+        print(f"\nFrom the start state (nominal full throttle reaches the goal after {to_goal} "
+              f"steps): the robust backup's position-box width after 20 / 50 / 100 steps, and "
+              f"the first step whose box is not safe\n")
+        print("| W | 20 | 50 | 100 | first unsafe box |")
+        print("|---|---|---|---|---|")
+        for w, (widths, unsafe) in boxes.items():
+            cells = " | ".join(f"{widths[k]:.2g}" if k in widths else "-" for k in (20, 50, 100))
+            print(f"| {w:g} | {cells} | {unsafe if unsafe is not None else 'none'} |")
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 
