@@ -440,7 +440,7 @@ def main(argv=None) -> int:
                     for lm in (onpolicy_plain if S == 1 else []):
                         key = ("onpolicy_bound", lm)
                         b = _run_worker({"kind": "onpolicy_bound", "env": env_name,
-                                         "method": lm, "extra": extra}, args.timeout)
+                                         "method": f"{lm}+none", "extra": extra}, args.timeout)
                         runs.setdefault(key, []).append(b)
                         order.append(key) if key not in order else None
                         print(f"# round {rnd} {lm} update alone: "

@@ -2,6 +2,8 @@
 
     python -m experiments.report runs/grid_quick --out experiments/results/quick
     python -m experiments.report runs/a_run runs/another_run          # any run folders
+    python -m experiments.report runs/grid_b --previous experiments/results/quick/cells.csv \
+        --out experiments/results/quick                                # add to a report
 
 Each argument is a run folder (``config.json``) or a folder holding run folders (a grid of
 `experiments.reproduce`). The cells must share one profile, and each benchmark / method may come
@@ -22,6 +24,14 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
   episode against env steps, all methods on one figure (mean over seeds, min-max band).
 - ``episodes/<benchmark>_<method>.png``: the run folder's picture of one episode of its final agent
   (first seed) through its shield, where the run has one (``plots/episode.png``).
+
+``--previous CELLS_CSV`` (repeatable) adds the cells of an earlier report's ``cells.csv`` for
+every benchmark / method that no run folder given here provides (a run folder wins): their
+final numbers, commit, machine and wall time enter the tables and the new ``cells.csv``
+unchanged. A ``cells.csv`` holds no learning curves, episodes or config: those cells are left
+out of the curves (the figure names them), their episode pictures are whatever ``--out``
+already holds, and of their config only the row's steps and evaluation episodes are known (the
+profile's evaluation episodes where an older ``cells.csv`` has no such column). ``tables.md`` names the cells that came from a ``cells.csv``.
 """
 from __future__ import annotations
 
@@ -30,6 +40,7 @@ import csv
 import shutil
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
@@ -124,9 +135,50 @@ def _machine(prov: dict) -> str:
             f"jax {(prov.get('packages') or {}).get('jax') or '?'}")
 
 
-def load_cells(paths: Sequence[str | Path]) -> tuple[str, dict]:
-    """``(profile, {(env, method): cell})``; `ReportError` on mixed profiles or two runs of one
-    benchmark and method."""
+_PER_SEED_FLOATS = ("return_mean", "return_std", "triggers_per_episode", "unsafe_per_episode")
+_PER_SEED_INTS = ("seed", "train_triggers_total", "train_unsafe_total", "eval_unsafe_total")
+
+
+def previous_cells(csv_path: str | Path) -> dict:
+    """``{(env, method): cell}`` from an earlier report's ``cells.csv`` (one row per seed)."""
+    from dmps_jax.train.config import profile_defaults
+
+    path = Path(csv_path)
+    if not path.is_file():
+        raise ReportError(f"--previous {path}: no such file")
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    missing = sorted(set(CELL_FIELDS) - {"eval_episodes"} - set(rows[0] if rows else CELL_FIELDS))
+    if missing:
+        raise ReportError(f"--previous {path}: not a report's cells.csv (no {', '.join(missing)})")
+    cells: dict = {}
+    for r in rows:
+        key = (r["benchmark"], r["method"])
+        if key not in cells:
+            num = lambda k: float(r[k]) if r.get(k) not in (None, "") else None
+            cells[key] = {
+                "run_dir": Path(r["run"]), "env": r["benchmark"], "method": r["method"],
+                "config": SimpleNamespace(
+                    total_steps=int(r["steps"]),
+                    eval_episodes=int(r["eval_episodes"]) if r.get("eval_episodes") else
+                    profile_defaults(r["benchmark"], r["method"], r["profile"])["eval_episodes"]),
+                "profile": r["profile"], "seeds": [], "status": "completed",
+                "step": int(r["steps"]), "evals": [], "per_seed": [], "completed": True,
+                "wall_time_s": num("wall_time_s"), "env_steps_per_s": num("env_steps_per_s"),
+                "commits": r["commit"].split(), "dirty": False, "machine": r["machine"],
+                "previous": str(path)}
+        seed_row = {k: float(r[k]) for k in _PER_SEED_FLOATS}
+        seed_row.update({k: int(float(r[k])) for k in _PER_SEED_INTS})
+        cells[key]["per_seed"].append(seed_row)
+        cells[key]["seeds"].append(seed_row["seed"])
+    return cells
+
+
+def load_cells(paths: Sequence[str | Path],
+               previous: Sequence[str | Path] = ()) -> tuple[str, dict]:
+    """``(profile, {(env, method): cell})`` from run folders, completed by the cells of earlier
+    reports' ``cells.csv`` (``previous``) that no run folder provides; `ReportError` on mixed
+    profiles or two runs of one benchmark and method."""
     cells: dict = {}
     for run_dir in find_runs(paths):
         c = load_cell(run_dir)
@@ -135,6 +187,9 @@ def load_cells(paths: Sequence[str | Path]) -> tuple[str, dict]:
             raise ReportError(f"two runs of {c['env']} / {c['method']}: {cells[key]['run_dir']} "
                               f"and {run_dir}; report them separately")
         cells[key] = c
+    for csv_path in previous:
+        for key, c in previous_cells(csv_path).items():
+            cells.setdefault(key, c)
     profiles = sorted({c["profile"] for c in cells.values()})
     if len(profiles) > 1:
         raise ReportError(f"the runs mix profiles {', '.join(profiles)}; one profile per report")
@@ -219,10 +274,16 @@ def tables_markdown(cells: dict, profile: str) -> str:
     idx2 = {(r["benchmark"], r["method"], r["metric"]): r for r in t2}
     methods = methods_of(cells)
     prov = provenance_line(cells)
+    earlier = sorted((c["previous"], f"{e} / {m}") for (e, m), c in cells.items()
+                     if "previous" in c)
+    from_csv = (["Cells from an earlier report's cells.csv (no run folder here): "
+                 + "; ".join(f"{src}: " + ", ".join(n for s2, n in earlier if s2 == src)
+                             for src in sorted({s2 for s2, _ in earlier})) + ".", ""]
+                if earlier else [])
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
              "seeds (population std) of each seed's final evaluation (deterministic episodes). "
-             "`missing`: no run; `incomplete`: the run has not finished.", "",
+             "`missing`: no run; `incomplete`: the run has not finished.", "", *from_csv,
              "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
              prov, "",
              "| benchmark | " + " | ".join(
@@ -261,7 +322,8 @@ def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
 
 
 TABLE_FIELDS = ("benchmark", "method", "metric", "mean", "std", "total", "seeds", "status")
-CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "return_mean",
+CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "eval_episodes",
+               "return_mean",
                "return_std", "triggers_per_episode", "unsafe_per_episode", "train_triggers_total",
                "train_unsafe_total", "eval_unsafe_total", "wall_time_s", "env_steps_per_s",
                "commit", "machine", "run")
@@ -279,6 +341,7 @@ def cell_rows(cells: dict) -> list[dict]:
             for r in c["per_seed"]:
                 rows.append({**r, "benchmark": env, "method": m, "profile": c["profile"],
                              "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
+                             "eval_episodes": c["config"].eval_episodes,
                              "wall_time_s": c["wall_time_s"],
                              "env_steps_per_s": c["env_steps_per_s"],
                              "commit": " ".join(x[:10] for x in c["commits"]),
@@ -296,7 +359,9 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 
     from dmps_jax.train.results import _curves as seed_curves
 
-    have = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]]
+    have = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]
+            and "previous" not in cells[(env, m)]]
+    earlier = [_label(m) for m in methods_of(cells) if "previous" in cells.get((env, m), {})]
     if not have:
         return None
     fig = Figure(figsize=(15, 4), dpi=90)
@@ -317,9 +382,11 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    missing = [_label(m) for m in METHODS if m not in have]
+    missing = [_label(m) for m in METHODS if m not in have and _label(m) not in earlier]
     fig.suptitle(f"{env}, {profile} profile: mean over seeds, band = min-max"
-                 + (f"  (missing: {', '.join(missing)})" if missing else ""), fontsize=10)
+                 + (f"  (missing: {', '.join(missing)})" if missing else "")
+                 + (f"  (no curves: {', '.join(earlier)}, from an earlier report's cells.csv)"
+                    if earlier else ""), fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -329,12 +396,13 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 # ------------------------------------------------------------------------------------------
 # main
 # ------------------------------------------------------------------------------------------
-def write_report(paths: Sequence[str | Path], out: str | Path) -> dict:
+def write_report(paths: Sequence[str | Path], out: str | Path,
+                 previous: Sequence[str | Path] = ()) -> dict:
     """Write tables.md, table1.csv, table2.csv, cells.csv, curves/*.png and episodes/*.png to
-    ``out``."""
+    ``out`` (``previous``: earlier reports' cells.csv, see the module docstring)."""
     from dmps_jax.envs.registry import BENCHMARKS
 
-    profile, cells = load_cells(paths)
+    profile, cells = load_cells(paths, previous)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tables.md").write_text(tables_markdown(cells, profile))
@@ -346,7 +414,7 @@ def write_report(paths: Sequence[str | Path], out: str | Path) -> dict:
                if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
     for (env, method), c in sorted(cells.items()):
         episode = c["run_dir"] / "plots" / "episode.png"
-        if c["completed"] and episode.exists():
+        if c["completed"] and "previous" not in c and episode.exists():
             (out / "episodes").mkdir(exist_ok=True)
             shutil.copyfile(episode, out / "episodes" / f"{env}_{method}.png")
     return {"profile": profile, "cells": cells, "figures": figures, "out": out}
@@ -358,9 +426,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                                             "folders or grid folders.")
     p.add_argument("paths", nargs="+", metavar="RUN_OR_GRID")
     p.add_argument("--out", default=None, help="output folder (default <first path>/report)")
+    p.add_argument("--previous", action="append", default=[], metavar="CELLS_CSV",
+                   help="an earlier report's cells.csv: its cells fill the benchmarks / methods "
+                        "that no run folder here provides (repeatable)")
     args = p.parse_args(argv)
     try:
-        res = write_report(args.paths, args.out or Path(args.paths[0]) / "report")
+        res = write_report(args.paths, args.out or Path(args.paths[0]) / "report",
+                           args.previous)
     except (ReportError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
     done = sum(c["completed"] for c in res["cells"].values())

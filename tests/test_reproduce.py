@@ -117,6 +117,37 @@ def test_report_refuses_mixed_profiles(grid, tmp_path):
         report.load_cells([out, other])
 
 
+def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
+    """--previous: an earlier report's cells fill the benchmarks / methods without a run folder,
+    with their numbers unchanged; a run folder wins over a row of the same cell."""
+    out, _ = grid
+    rows = _rows(out / "report" / "cells.csv")
+    earlier = tmp_path / "earlier.csv"
+    with open(earlier, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows([{**r, "benchmark": "road", "return_mean": "7.5"} for r in rows] + rows)
+    res = report.write_report([out / "single-gate-point_mps"], tmp_path / "rep", [earlier])
+    assert res["cells"][("single-gate-point", "mps")]["run_dir"] == out / "single-gate-point_mps"
+    t2 = {(r["benchmark"], r["method"], r["metric"]): r for r in _rows(tmp_path / "rep" / "table2.csv")}
+    assert t2[("road", "mps", "return_mean")]["status"] == "ok"
+    assert float(t2[("road", "mps", "return_mean")]["mean"]) == 7.5
+    assert (t2[("single-gate-point", "mps", "return_mean")]["mean"]
+            == _rows(out / "report" / "table2.csv")[
+                [(r["benchmark"], r["method"], r["metric"]) for r in _rows(out / "report" / "table2.csv")]
+                .index(("single-gate-point", "mps", "return_mean"))]["mean"])
+    new_cells = _rows(tmp_path / "rep" / "cells.csv")
+    assert sorted({c["benchmark"] for c in new_cells}) == ["road", "single-gate-point"]
+    assert all(c["eval_episodes"] == "2" for c in new_cells)       # TINY's, not the profile's
+    assert "earlier.csv: road / mps" in (tmp_path / "rep" / "tables.md").read_text()
+    assert not (tmp_path / "rep" / "curves" / "road.png").exists()     # no curves in a csv
+    with pytest.raises(report.ReportError, match="no such file"):
+        report.load_cells([out], [tmp_path / "nowhere.csv"])
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(report.ReportError, match="not a report's cells.csv"):
+        report.load_cells([out], [tmp_path / "bad.csv"])
+
+
 @pytest.mark.slow
 def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
     out, _ = grid
