@@ -357,6 +357,7 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
     each method's mean over seeds with a min-max band. None if no completed cell."""
     from matplotlib.figure import Figure
 
+    from dmps_jax.train.results import steps_axis
     from dmps_jax.train.results import _curves as seed_curves
 
     have = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]
@@ -378,7 +379,7 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
                             alpha=0.18, lw=0)
             ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
                     label=f"{_label(m)} ({len(seeds)} seeds)")
-        ax.set_xlabel("env steps")
+        steps_axis(ax)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)

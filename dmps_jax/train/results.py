@@ -551,6 +551,21 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
 # ------------------------------------------------------------------------------------------
 # Plots
 # ------------------------------------------------------------------------------------------
+def _steps_label(x, _pos=None) -> str:
+    """An env-step tick: 25k, 1.5M (full numbers crowd each other past 100,000)."""
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:g}M"
+    return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
+
+
+def steps_axis(ax) -> None:
+    """Label ``ax``'s x axis as env steps, ticks as `_steps_label`."""
+    from matplotlib.ticker import FuncFormatter
+
+    ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(FuncFormatter(_steps_label))
+
+
 def _curves(evals: Sequence[Mapping], key: str):
     """(steps, values[S, T], seeds) for the evaluation steps every seed has."""
     seeds = sorted({r["seed"] for r in evals})
@@ -591,7 +606,7 @@ def plot_learning_curves(evals: Sequence[Mapping], out_dir: str | os.PathLike,
             ax.fill_between(steps, lo, hi, color="C0", alpha=0.2, label="min-max over seeds")
         ax.plot(steps, mean, color="C0", lw=2, marker="o" if len(steps) < 30 else None,
                 ms=3, label=f"mean over {len(seeds)} seed(s)")
-        ax.set_xlabel("env steps")
+        steps_axis(ax)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
