@@ -148,6 +148,29 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
         report.load_cells([out], [tmp_path / "bad.csv"])
 
 
+def test_compare_runs_lists_differing_fields(grid, tmp_path, capsys):
+    """compare_runs: one row per run with the config fields that differ; an unfinished run has
+    no numbers."""
+    import shutil
+
+    from experiments import compare_runs
+
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    other = tmp_path / "other"
+    other.mkdir()
+    cfg = json.loads((run / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "disturbance": 0.001}))
+    shutil.copy(run / "run.json", other / "run.json")
+    assert compare_runs.main([str(run), str(other), "--out", str(tmp_path / "t.md")]) == 0
+    text = capsys.readouterr().out
+    assert text == (tmp_path / "t.md").read_text()
+    header, _, first, second = text.splitlines()
+    assert "| disturbance |" in header and "return / ep" in header
+    assert first.startswith("| single-gate-point_mps | 0.0 | ") and "+-" in first
+    assert second.startswith("| other | 0.001 | not completed |")
+
+
 @pytest.mark.slow
 def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
     out, _ = grid
