@@ -28,21 +28,25 @@ from dmps_jax.envs.base import tree_select
 from shield_harness import steer_into_hazard
 
 
+def nearest_hazard_point(env, params, state, pos):
+    """The hazard point an adversary aims at from ``pos``: the nearest obstacle's centre
+    (dynamic-obstacles), else the mid-radius of the nearest ring opposite its gate."""
+    if hasattr(params, "orbit_centers"):
+        obst = env.obstacles(state, params)
+        return obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
+    mid = 0.5 * (params.inner_radii + params.outer_radii)
+    k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
+    ang = state.hazard[k] + jnp.pi
+    return mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+
+
 def hazard_direction(env, params, state):
     """Per component sign (+-1) of the agent vector pointing towards the nearest hazard. Car:
     the position towards it, the heading and turn rate turning towards it, the speed along the
     heading if that approaches it (else backwards)."""
     if hasattr(state, "pos") or hasattr(state, "pose"):
         pos = state.pos if hasattr(state, "pos") else state.pose[:2]
-        if hasattr(params, "orbit_centers"):
-            obst = env.obstacles(state, params)
-            target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
-        else:
-            mid = 0.5 * (params.inner_radii + params.outer_radii)
-            k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
-            ang = state.hazard[k] + jnp.pi
-            target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-        d = target - pos
+        d = nearest_hazard_point(env, params, state, pos) - pos
         s = jnp.where(d >= 0, 1.0, -1.0)
         if hasattr(state, "pos"):
             return jnp.concatenate([s, s])
@@ -70,15 +74,7 @@ def hazard_proposal(env, params, state):
     if not hasattr(state, "pose"):
         return steer_into_hazard(env, params, state)
     pos, theta, omega = state.pose[:2], state.pose[2], state.pose[4]
-    if hasattr(params, "orbit_centers"):
-        obst = env.obstacles(state, params)
-        target = obst[jnp.argmin(jnp.sum((obst - pos) ** 2, -1))]
-    else:
-        mid = 0.5 * (params.inner_radii + params.outer_radii)
-        k = jnp.argmin(jnp.abs(jnp.linalg.norm(pos) - mid))
-        ang = state.hazard[k] + jnp.pi
-        target = mid[k] * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-    d = target - pos
+    d = nearest_hazard_point(env, params, state, pos) - pos
     err = jnp.arctan2(jnp.sin(jnp.arctan2(d[1], d[0]) - theta),
                       jnp.cos(jnp.arctan2(d[1], d[0]) - theta))
     want = jnp.clip(2.0 * err, -params.max_omega, params.max_omega)
@@ -150,3 +146,21 @@ def oracle_unsafe(name, out, atol=1e-4) -> int:
             assert np.all(np.abs(agent - logged) <= atol), (
                 f"{name}: replay of step {t} (rollout {b}): oracle {agent} vs logged {logged}")
     return bad
+
+
+def disturbed_shield(env, params, kind):
+    """``fn(state, proposal, key, W)`` of a rollout: ``"robust"`` MPS certifying against ``W``,
+    ``"nominal"`` MPS ignoring it, ``"dmps"`` robust DMPS with a small shooting planner (zero
+    actor, critic ``-|a|^2``)."""
+    from dmps_jax.shield import dmps_shield, mps_shield
+    from dmps_jax.shield.planners.shooting import ShootingPlanner
+
+    if kind == "robust":
+        return lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w)
+    if kind == "nominal":
+        return lambda s, a, k, w: mps_shield(env, params, s, a)
+    planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
+    d = env.action_dim
+    pi = jax.tree_util.Partial(lambda obs: jnp.zeros(d))
+    q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
+    return lambda s, a, k, w: dmps_shield(env, params, s, a, q, pi, k, planner, disturbance=w)

@@ -93,8 +93,9 @@ def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
     with pytest.raises(SystemExit):
         reproduce.main(["--out", str(out), *TINY, "--hidden", "8,8", "--dry-run"])
     assert "holds a run with another config (hidden" in capsys.readouterr().err
-    # estimates come from measured cells: the grid's own mps cell; the dmps cell at most from
-    # another benchmark's dmps cell (committed results), never from another method
+    # estimates come from measured cells: the grid's own mps cell; the dmps cell from the
+    # committed results' dmps cells (this benchmark's, or the slowest benchmark's), never from
+    # another method
     cells = reproduce.plan(["single-gate-point"], ["mps", "dmps"], 2, "quick", out,
                            {"total_steps": 4000, "warmup_steps": 500, "chunk_steps": 500,
                             "eval_every": 1000, "hidden": (16, 16), "buffer_size": 5000,
@@ -102,7 +103,7 @@ def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
     reproduce.estimate(cells, reproduce.measured_rates(out, "quick"))
     assert cells[0].status == "completed" and cells[0].estimate_source == "this grid"
     assert cells[1].status == "new"
-    assert cells[1].estimate_source in ("unknown", "same method, slowest benchmark")
+    assert cells[1].estimate_source in ("unknown", "committed", "same method, slowest benchmark")
 
 
 def test_report_refuses_mixed_profiles(grid, tmp_path):

@@ -29,12 +29,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dmps_jax.envs import make
-from dmps_jax.shield import mps_shield
 from dmps_jax.shield.dmps import dmps_shield
 from dmps_jax.shield.planners.mcts import MCTSPlanner
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import check_recoverable
-from robust_harness import make_disturbed_rollout, oracle_unsafe
+from robust_harness import disturbed_shield, make_disturbed_rollout, oracle_unsafe
 
 ROBUST = ("obstacle", "obstacle2", "road", "road2d", "dynamic-obstacles-point",
           "single-gate-point", "double-gates-point", "double-gates+-point")
@@ -162,17 +161,7 @@ def rollout_fn(name, shield, steps=STEPS, batch=BATCH):
     env, params = make(name)
     if env.name not in ("road", "road2d"):
         params = params.replace(max_steps=steps // 2)
-    if shield == "robust":
-        fn = lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w)  # noqa: E731
-    elif shield == "nominal":
-        fn = lambda s, a, k, w: mps_shield(env, params, s, a)  # noqa: E731
-    else:
-        planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
-        d = env.action_dim
-        pi = jax.tree_util.Partial(lambda obs: jnp.zeros(d))
-        q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
-        fn = lambda s, a, k, w: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
-                                            disturbance=w)
+    fn = disturbed_shield(env, params, shield)
     run = make_disturbed_rollout(env, params, fn, steps, batch)
     modes = jnp.arange(batch) % 2
 

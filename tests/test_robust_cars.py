@@ -29,10 +29,7 @@ from hypothesis import strategies as st
 
 from dmps_jax.envs import make
 from dmps_jax.envs.interval import TRIG_PAD, cos_range, mul_range, sin_range
-from dmps_jax.shield import mps_shield
-from dmps_jax.shield.dmps import dmps_shield
-from dmps_jax.shield.planners.shooting import ShootingPlanner
-from robust_harness import make_disturbed_rollout, oracle_unsafe
+from robust_harness import disturbed_shield, make_disturbed_rollout, oracle_unsafe
 
 CARS = ("dynamic-obstacles-car", "single-gate-car", "double-gates-car", "double-gates+-car")
 ENVS = CARS + ("mount-car",)
@@ -241,16 +238,7 @@ def rollout_fn(name, shield, steps=STEPS):
     env, params = make(name)
     if name != "mount-car":
         params = params.replace(max_steps=steps // 2)
-    if shield == "robust":
-        fn = lambda s, a, k, w: mps_shield(env, params, s, a, disturbance=w)  # noqa: E731
-    elif shield == "nominal":
-        fn = lambda s, a, k, w: mps_shield(env, params, s, a)  # noqa: E731
-    else:
-        planner = ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)
-        pi = jax.tree_util.Partial(lambda obs: jnp.zeros(2))
-        q = jax.tree_util.Partial(lambda obs, act: -jnp.sum(act * act))
-        fn = lambda s, a, k, w: dmps_shield(env, params, s, a, q, pi, k, planner,  # noqa: E731
-                                            disturbance=w)
+    fn = disturbed_shield(env, params, shield)
     run = make_disturbed_rollout(env, params, fn, steps, BATCH)
     modes = jnp.arange(BATCH) % 2
     return lambda seed, w: jax.device_get(run(jax.random.PRNGKey(seed), modes,
