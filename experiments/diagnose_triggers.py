@@ -33,10 +33,11 @@ proposing it.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from typing import Sequence
+
+from experiments.report import write_csv
 
 REASON_NAMES = ("unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
 VARIANTS = ("package", "horizon x4", "reference")
@@ -230,14 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "triggers.md").write_text(text)
-        with open(out / "triggers.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-        with open(out / "critic.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, CRITIC_FIELDS)
-            w.writeheader()
-            w.writerows(critic)
+        write_csv(out / "triggers.csv", rows, FIELDS)
+        write_csv(out / "critic.csv", critic, CRITIC_FIELDS)
     return 0
 
 

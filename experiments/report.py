@@ -310,7 +310,7 @@ def tables_markdown(cells: dict, profile: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
+def write_csv(path: Path, rows: list[dict], fields: Sequence[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(fields), extrasaction="ignore",
@@ -408,9 +408,9 @@ def write_report(paths: Sequence[str | Path], out: str | Path,
     out.mkdir(parents=True, exist_ok=True)
     (out / "tables.md").write_text(tables_markdown(cells, profile))
     t1, t2 = table_rows(cells)
-    _write_csv(out / "table1.csv", t1, TABLE_FIELDS)
-    _write_csv(out / "table2.csv", t2, TABLE_FIELDS)
-    _write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
+    write_csv(out / "table1.csv", t1, TABLE_FIELDS)
+    write_csv(out / "table2.csv", t2, TABLE_FIELDS)
+    write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
     figures = [p for env in BENCHMARKS
                if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
     for (env, method), c in sorted(cells.items()):
