@@ -7,7 +7,8 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from dmps_jax.envs import make
-from dmps_jax.envs.render import TIMELAPSE_FRAMES, render_episode, save_episode_gif
+from dmps_jax.envs.render import (TIMELAPSE_FRAMES, render_episode, ring_crossings,
+                                  save_episode_gif)
 from dmps_jax.train.plots import episode_states
 
 
@@ -33,3 +34,31 @@ def test_timelapse_of_moving_obstacles_and_gif(tmp_path):
     gif = save_episode_gif(env, ep["states"], params, tmp_path / "ep.gif", max_frames=5)
     assert Image.open(gif).n_frames == 5
     assert matplotlib.get_backend() == backend      # the library never switches it
+
+
+def test_gate_crossings_draw_the_opening_where_the_path_passed():
+    """Gate tasks: at each ring crossing the ring's opening is drawn at that step, and the path
+    crosses inside it (the wall at the last step would hide that)."""
+    env, params = make("single-gate-point")
+    pi = jax.tree_util.Partial(lambda o: -jnp.sign(o[:2]))
+    ep = episode_states(env, params, pi, None, jax.random.PRNGKey(0), "mps")
+    assert not ep["unsafe"].any()
+    path = np.asarray(ep["states"].pos)
+    crossings = ring_crossings(ep["states"], params, path)
+    assert crossings and all(k == 0 for _, k in crossings)
+    opening = float(params.opening)
+    for t, k in crossings:                      # the crossing happens through the opening
+        mid = np.mean(path[t:t + 2], axis=0)
+        gap = np.angle(np.exp(1j * (np.arctan2(mid[1], mid[0])
+                                    - float(ep["states"].hazard[t, k]))))
+        assert abs(gap) <= opening + 0.2
+    fig = Figure()
+    render_episode(env, ep["states"], params, ax=fig.add_subplot())
+    ax = fig.axes[0]
+    wedges = [p for p in ax.patches if p.get_zorder() == 6]
+    assert len(wedges) == min(TIMELAPSE_FRAMES, len(crossings))
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert sum(t.startswith("step ") and t.endswith("ring 1") for t in labels) == len(wedges)
+    assert ring_crossings(ep["states"], params.replace(inner_radii=params.inner_radii + 5,
+                                                       outer_radii=params.outer_radii + 5),
+                          path) == []

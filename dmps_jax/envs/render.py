@@ -3,9 +3,10 @@
 ``render_state(env, state, params)`` draws one state: the agent, the hazards (obstacles, gate
 walls, unsafe box), the goal. ``render_episode(env, states, params)`` draws an episode from a
 stacked pytree of states (leading time axis, e.g. a scan's output): the agent's path over the
-last state, and for benchmarks whose hazards move (dynamic-obstacles) a time-lapse: the obstacles
-and the agent at the same instants (the closest approaches) in the same colour, so a path never
-seems to cross an obstacle it did not meet. ``save_episode_gif(env, states, params, path)`` writes the episode as an
+last state, and for benchmarks whose hazards move a time-lapse, so a path never seems to cross a
+hazard it did not meet: for dynamic-obstacles the obstacles and the agent at the same instants
+(the closest approaches) in the same colour; for the gate tasks, whose walls rotate, each ring's
+opening and the agent at the steps where the path crosses that ring, in the same colour. ``save_episode_gif(env, states, params, path)`` writes the episode as an
 animated GIF, one frame per sampled step.
 
 ``render_state`` and ``render_episode`` return the matplotlib ``Figure`` (pass ``ax`` to draw
@@ -87,6 +88,43 @@ def _timelapse(env, states, params, ax, path) -> None:
               title_fontsize=7)
 
 
+def ring_crossings(states, params, path) -> list[tuple[int, int]]:
+    """``(step index, ring)`` for every step whose motion crosses a gate ring's mid radius (the
+    path's radius passes ``(inner + outer) / 2`` between this step and the next), in time order;
+    empty for envs without rings."""
+    if not hasattr(params, "inner_radii") or not hasattr(states, "hazard"):
+        return []
+    r = np.linalg.norm(path, axis=-1)
+    mids = 0.5 * (np.asarray(params.inner_radii) + np.asarray(params.outer_radii))
+    side = np.sign(r[:, None] - mids[None, :])
+    t, k = np.nonzero(side[:-1] != side[1:])
+    order = np.argsort(t, kind="stable")
+    return [(int(t[i]), int(k[i])) for i in order]
+
+
+def _gate_timelapse(states, params, ax, path, crossings) -> None:
+    """Each ring crossing (at most ``TIMELAPSE_FRAMES``, evenly chosen): the crossed ring's
+    opening at that step and the agent there, in one colour."""
+    import matplotlib.cm as cm
+    from matplotlib.patches import Wedge
+
+    pick = np.unique(np.linspace(0, len(crossings) - 1, min(TIMELAPSE_FRAMES, len(crossings)))
+                     .round().astype(int))
+    colors = cm.viridis(np.linspace(0.0, 0.9, len(pick)))
+    hazard = np.asarray(states.hazard)
+    inner, outer = np.asarray(params.inner_radii), np.asarray(params.outer_radii)
+    opening = float(np.asarray(params.opening))
+    for (t, k), color in zip((crossings[i] for i in pick), colors):
+        a = float(hazard[t, k])
+        ax.add_patch(Wedge((0.0, 0.0), float(outer[k]), np.degrees(a - opening),
+                           np.degrees(a + opening), width=float(outer[k] - inner[k]),
+                           facecolor=color, alpha=0.6, zorder=6, edgecolor="k", lw=0.5))
+        ax.plot([path[t, 0]], [path[t, 1]], "o", ms=7, color=color, mec="k", zorder=8,
+                label=f"step {int(np.asarray(_at(states, t).steps))}: ring {k + 1}")
+    ax.legend(loc="lower left", fontsize=7, title="ring crossings: the opening & agent",
+              title_fontsize=7)
+
+
 def render_episode(env, states, params, ax=None, title: str | None = None):
     """Draw an episode from a stacked state pytree: the last state, the agent's path and, for
     moving hazards, the time-lapse described in the module docstring; returns the figure."""
@@ -98,6 +136,8 @@ def render_episode(env, states, params, ax=None, title: str | None = None):
     ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1, alpha=0.8, zorder=7)
     if moving_hazards(env, states, params) is not None:
         _timelapse(env, states, params, ax, path)
+    elif crossings := ring_crossings(states, params, path):
+        _gate_timelapse(states, params, ax, path, crossings)
     return fig
 
 
