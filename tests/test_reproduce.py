@@ -149,6 +149,20 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
         report.load_cells([out], [tmp_path / "bad.csv"])
 
 
+def test_redraw_run_picture_from_the_checkpoint(grid):
+    """A finished run's episode picture drawn again from its checkpoint, in its place."""
+    from PIL import Image
+
+    from dmps_jax.train.plots import redraw_run_picture
+
+    out, _ = grid
+    path = out / "single-gate-point_mps" / "plots" / "episode.png"
+    before = Image.open(path).size
+    path.unlink()
+    assert redraw_run_picture(out / "single-gate-point_mps") == path
+    assert Image.open(path).size == before and path.read_bytes()[:4] == b"\x89PNG"
+
+
 def test_compare_runs_lists_differing_fields(grid, tmp_path, capsys):
     """compare_runs: one row per run with the config fields that differ; an unfinished run has
     no numbers."""

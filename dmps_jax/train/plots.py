@@ -61,17 +61,32 @@ def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     """``plots/episode.png``: one episode of the first seed's final agent through the run's own
     shield (td3: none) and planner. Returns its path; ``None`` (nothing drawn) for an env
     without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
+    pi_fn, q_fn = trainer.agent_fns(state, 0)
+    return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
+                            q_fn, trainer.shield.name, trainer.planner, seeds[0])
+
+
+def redraw_run_picture(run_dir) -> Path | None:
+    """``plots/episode.png`` of a finished run drawn again from its last checkpoint (the first
+    seed), as `write_run_pictures` draws it: for a run made before a change of the drawing."""
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+    from dmps_jax.train.registry import make_planner
+
+    seed = R.read_json(Path(run_dir) / runner.RUN_FILE).get("seeds", [0])[0]
+    env, params, pi_fn, q_fn, config = runner.load_agent(run_dir, seed=seed)
+    return _episode_picture(run_dir, config, env, params, pi_fn, q_fn, config.shield,
+                            make_planner(config), seed)
+
+
+def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, planner, seed):
     from matplotlib.figure import Figure
 
     from dmps_jax.envs.render import render_episode
-    config = trainer.config
-    env, params = trainer.env, trainer.env_params
     if not callable(getattr(env, "draw", None)):
         return None
-    pi_fn, q_fn = trainer.agent_fns(state, 0)
-    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), trainer.shield.name,
-                        trainer.planner)
-    title = (f"{config.env} / {config.method}, seed {seeds[0]}, final agent: return "
+    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield, planner)
+    title = (f"{config.env} / {config.method}, seed {seed}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
              f"{int(ep['unsafe'].sum())} unsafe steps")
     out = Path(run_dir) / "plots"
