@@ -75,9 +75,10 @@ def _episodes(env, params, pi_fn, q_fn, key, shield, episodes):
 
 
 def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
-             key: int = 0) -> list[dict]:
-    """One row per (seed, variant): ``triggers``, ``return``, ``unsafe`` and the reasons'
-    triggers, all per episode."""
+             key: int = 0) -> tuple[list[dict], list[dict]]:
+    """``(rows, critic)``: one row per (seed, variant) with ``triggers``, ``return``,
+    ``unsafe`` and the reasons' triggers, all per episode; one `critic_row` per seed, over the
+    same episodes under the package's check."""
     import jax
     import numpy as np
 
@@ -93,9 +94,12 @@ def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
     seeds = list(stored) if seeds is None else list(seeds)
     shield = make_shield(config)
     run = jax.jit(_episodes, static_argnames=("env", "shield", "episodes"))
-    rows = []
+    run_critic = jax.jit(_critic_episodes, static_argnames=("env", "shield", "episodes"))
+    rows, critic = [], []
     for seed in seeds:
         env, params, pi_fn, q_fn, _ = runner.load_agent(run_dir, seed=seed)
+        critic.append(critic_row(seed, config, jax.device_get(run_critic(
+            env, params, pi_fn, q_fn, jax.random.PRNGKey(key), shield, episodes))))
         for variant in VARIANTS:
             out = jax.device_get(run(env_variant(env, variant), params, pi_fn, q_fn,
                                      jax.random.PRNGKey(key), shield, episodes))
@@ -106,7 +110,7 @@ def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
             row.update({name: float(reasons[:, i].mean())
                         for i, name in enumerate(REASON_NAMES)})
             rows.append(row)
-    return rows
+    return rows, critic
 
 
 def _critic_episode(env, params, pi_fn, q_fn, key, shield, axis_name):
@@ -134,45 +138,33 @@ def _critic_episode(env, params, pi_fn, q_fn, key, shield, axis_name):
     return out
 
 
-def critic_view(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
-                key: int = 0) -> list[dict]:
-    """One row per seed: the critic at triggered and untriggered steps (module docstring)."""
+def _critic_episodes(env, params, pi_fn, q_fn, key, shield, episodes):
+    """`_critic_episode` for ``episodes`` episodes, vmapped as `_episodes` (the same keys, so
+    the same episodes)."""
     import jax
+
+    axis = "episodes"
+    return jax.vmap(lambda k: _critic_episode(env, params, pi_fn, q_fn, k, shield, axis),
+                    axis_name=axis)(jax.random.split(key, episodes))
+
+
+def critic_row(seed, config, out) -> dict:
+    """The critic at triggered and untriggered steps (module docstring) from the
+    ``(live, triggered, Q(o, proposed), Q(o, executed))`` arrays of `_critic_episodes`."""
     import numpy as np
 
-    from dmps_jax.train import results as R
-    from dmps_jax.train import runner
-    from dmps_jax.train.registry import make_shield
-
-    run_dir = Path(run_dir)
-    config = runner.config_from_run(run_dir)
-    stored = R.read_json(run_dir / runner.RUN_FILE).get("seeds", [0])
-    seeds = list(stored) if seeds is None else list(seeds)
-    shield = make_shield(config)
-    axis = "episodes"
-
-    @jax.jit
-    def run(params, pi_fn, q_fn, k):
-        return jax.vmap(lambda kk: _critic_episode(env, params, pi_fn, q_fn, kk, shield, axis),
-                        axis_name=axis)(jax.random.split(k, episodes))
-
-    rows = []
-    for seed in seeds:
-        env, params, pi_fn, q_fn, _ = runner.load_agent(run_dir, seed=seed)
-        live, trig, q_prop, q_exec = (np.asarray(x) for x in jax.device_get(
-            run(params, pi_fn, q_fn, jax.random.PRNGKey(key))))
-        ok = live & ~trig
-        gap = (q_exec - q_prop)[trig]
-        rows.append({
-            "seed": seed, "steps": int(live.sum()), "triggers": int(trig.sum()),
-            "q_proposed_triggered": float(q_prop[trig].mean()) if trig.any() else float("nan"),
-            "q_executed_triggered": float(q_exec[trig].mean()) if trig.any() else float("nan"),
-            "q_accepted": float(q_prop[ok].mean()) if ok.any() else float("nan"),
-            "gap_median": float(np.median(gap)) if gap.size else float("nan"),
-            "proposal_scored_higher": float(np.mean(gap < 0)) if gap.size else float("nan"),
-            "trigger_penalty": float(config.trigger_penalty),
-        })
-    return rows
+    live, trig, q_prop, q_exec = (np.asarray(x) for x in out)
+    ok = live & ~trig
+    gap = (q_exec - q_prop)[trig]
+    return {
+        "seed": seed, "steps": int(live.sum()), "triggers": int(trig.sum()),
+        "q_proposed_triggered": float(q_prop[trig].mean()) if trig.any() else float("nan"),
+        "q_executed_triggered": float(q_exec[trig].mean()) if trig.any() else float("nan"),
+        "q_accepted": float(q_prop[ok].mean()) if ok.any() else float("nan"),
+        "gap_median": float(np.median(gap)) if gap.size else float("nan"),
+        "proposal_scored_higher": float(np.mean(gap < 0)) if gap.size else float("nan"),
+        "trigger_penalty": float(config.trigger_penalty),
+    }
 
 
 CRITIC_FIELDS = ("seed", "steps", "triggers", "q_proposed_triggered", "q_executed_triggered",
@@ -220,11 +212,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--episodes must be >= 1, got {a.episodes}")
     seeds = None if a.seeds is None else [int(s) for s in a.seeds.split(",") if s]
     try:
-        rows = diagnose(a.run, seeds, a.episodes)
+        rows, critic = diagnose(a.run, seeds, a.episodes)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    critic = critic_view(a.run, seeds, a.episodes)
     text = markdown(a.run, rows) + "\n" + critic_markdown(critic)
     print(text)
     if a.out:
