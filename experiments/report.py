@@ -32,6 +32,11 @@ unchanged. A ``cells.csv`` holds no learning curves, episodes or config: those c
 out of the curves (the figure names them), their episode pictures are whatever ``--out``
 already holds, and of their config only the row's steps and evaluation episodes are known (the
 profile's evaluation episodes where an older ``cells.csv`` has no such column). ``tables.md`` names the cells that came from a ``cells.csv``.
+
+``--last K`` averages each seed's last K evaluations (return, triggers and unsafe steps per
+episode) instead of taking its final one, for tables less at the mercy of one checkpoint's
+10 episodes; ``tables.md`` says so, ``cells.csv``'s ``return_std`` is then empty, and the totals
+(unsafe steps, triggers in training) are unchanged. Not with ``--previous``.
 """
 from __future__ import annotations
 
@@ -99,8 +104,30 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
     return runs
 
 
-def load_cell(run_dir: Path) -> dict:
-    """One run folder: config, seeds, status, evaluation rows, per-seed finals, provenance."""
+#: the per-seed evaluation values that ``--last K`` averages over a seed's last K evaluations
+WINDOWED = ("return_mean", "triggers_per_episode", "unsafe_per_episode")
+
+
+def last_evaluations(per_seed: list[dict], evals: Sequence[dict], last: int,
+                     run_dir: Path) -> list[dict]:
+    """``per_seed`` with `WINDOWED` replaced by their mean over each seed's last ``last``
+    evaluations (``return_std``, one evaluation's spread over episodes, becomes None);
+    `ReportError` if a seed has fewer evaluations."""
+    rows = []
+    for r in per_seed:
+        ev = sorted((e for e in evals if e["seed"] == r["seed"]), key=lambda e: e["step"])
+        if len(ev) < last:
+            raise ReportError(f"{run_dir}: seed {r['seed']} has {len(ev)} evaluation(s), "
+                              f"fewer than --last {last}")
+        window = ev[-last:]
+        rows.append({**r, "return_std": None, "window_first_step": window[0]["step"],
+                     **{k: float(np.mean([e[k] for e in window])) for k in WINDOWED}})
+    return rows
+
+
+def load_cell(run_dir: Path, last: int = 1) -> dict:
+    """One run folder: config, seeds, status, evaluation rows, per-seed finals (``last`` > 1:
+    means over each seed's last ``last`` evaluations, `last_evaluations`), provenance."""
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
 
@@ -115,10 +142,13 @@ def load_cell(run_dir: Path) -> dict:
     sessions = prov.get("previous_sessions", []) + [prov]
     done = (R.read_json(run_dir / runner.SUMMARY_JSON)
             if (run_dir / runner.SUMMARY_JSON).exists() else {})
+    per_seed = summary["per_seed"]
+    if last > 1 and info.get("status") == "completed":
+        per_seed = last_evaluations(per_seed, evals, last, run_dir)
     return {
         "run_dir": run_dir, "config": config, "env": config.env, "method": config.method,
         "profile": config.profile, "seeds": seeds, "status": info.get("status", "missing"),
-        "step": int(info.get("step", 0)), "evals": evals, "per_seed": summary["per_seed"],
+        "step": int(info.get("step", 0)), "evals": evals, "per_seed": per_seed,
         "completed": info.get("status") == "completed",
         "wall_time_s": done.get("wall_time_s"), "env_steps_per_s": done.get("env_steps_per_s"),
         "commits": sorted({(s.get("git") or {}).get("commit") or "unknown" for s in sessions}),
@@ -174,14 +204,21 @@ def previous_cells(csv_path: str | Path) -> dict:
     return cells
 
 
-def load_cells(paths: Sequence[str | Path],
-               previous: Sequence[str | Path] = ()) -> tuple[str, dict]:
+def load_cells(paths: Sequence[str | Path], previous: Sequence[str | Path] = (),
+               last: int = 1) -> tuple[str, dict]:
     """``(profile, {(env, method): cell})`` from run folders, completed by the cells of earlier
-    reports' ``cells.csv`` (``previous``) that no run folder provides; `ReportError` on mixed
-    profiles or two runs of one benchmark and method."""
+    reports' ``cells.csv`` (``previous``) that no run folder provides; per-seed values of the
+    final evaluation, or (``last`` > 1) means over each seed's last ``last`` evaluations.
+    `ReportError` on mixed profiles, two runs of one benchmark and method, ``last`` < 1, or
+    ``last`` > 1 with ``previous`` (a ``cells.csv`` holds final evaluations only)."""
+    if last < 1:
+        raise ReportError(f"--last {last}: must be at least 1")
+    if last > 1 and previous:
+        raise ReportError(f"--last {last} needs every cell's evaluation history; a --previous "
+                          "cells.csv holds final evaluations only")
     cells: dict = {}
     for run_dir in find_runs(paths):
-        c = load_cell(run_dir)
+        c = load_cell(run_dir, last)
         key = (c["env"], c["method"])
         if key in cells:
             raise ReportError(f"two runs of {c['env']} / {c['method']}: {cells[key]['run_dir']} "
@@ -266,7 +303,18 @@ def provenance_line(cells: dict) -> str:
             f"machine: {'; '.join(machines)}")
 
 
-def tables_markdown(cells: dict, profile: str) -> str:
+def _what(cells: dict, last: int) -> str:
+    """What each table entry averages over seeds."""
+    if last == 1:
+        return "each seed's final evaluation"
+    firsts = sorted({r["window_first_step"] for c in cells.values() if c["completed"]
+                     for r in c["per_seed"] if "window_first_step" in r})
+    since = (f", from step {firsts[0]:,}" if len(firsts) == 1 else
+             f", from steps {firsts[0]:,}-{firsts[-1]:,}" if firsts else "")
+    return f"each seed's mean over its last {last} evaluations{since}"
+
+
+def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     from dmps_jax.envs.registry import BENCHMARKS
 
     t1, t2 = table_rows(cells)
@@ -282,7 +330,7 @@ def tables_markdown(cells: dict, profile: str) -> str:
                 if earlier else [])
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
-             "seeds (population std) of each seed's final evaluation (deterministic episodes). "
+             f"seeds (population std) of {_what(cells, last)} (deterministic episodes). "
              "`missing`: no run; `incomplete`: the run has not finished.", "", *from_csv,
              "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
              prov, "",
@@ -398,15 +446,16 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 # main
 # ------------------------------------------------------------------------------------------
 def write_report(paths: Sequence[str | Path], out: str | Path,
-                 previous: Sequence[str | Path] = ()) -> dict:
+                 previous: Sequence[str | Path] = (), last: int = 1) -> dict:
     """Write tables.md, table1.csv, table2.csv, cells.csv, curves/*.png and episodes/*.png to
-    ``out`` (``previous``: earlier reports' cells.csv, see the module docstring)."""
+    ``out`` (``previous``: earlier reports' cells.csv; ``last``: the evaluations averaged per
+    seed; see the module docstring)."""
     from dmps_jax.envs.registry import BENCHMARKS
 
-    profile, cells = load_cells(paths, previous)
+    profile, cells = load_cells(paths, previous, last)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "tables.md").write_text(tables_markdown(cells, profile))
+    (out / "tables.md").write_text(tables_markdown(cells, profile, last))
     t1, t2 = table_rows(cells)
     write_csv(out / "table1.csv", t1, TABLE_FIELDS)
     write_csv(out / "table2.csv", t2, TABLE_FIELDS)
@@ -430,10 +479,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--previous", action="append", default=[], metavar="CELLS_CSV",
                    help="an earlier report's cells.csv: its cells fill the benchmarks / methods "
                         "that no run folder here provides (repeatable)")
+    p.add_argument("--last", type=int, default=1, metavar="K",
+                   help="average each seed's last K evaluations instead of taking its final "
+                        "one (default 1: the final evaluation)")
     args = p.parse_args(argv)
     try:
         res = write_report(args.paths, args.out or Path(args.paths[0]) / "report",
-                           args.previous)
+                           args.previous, args.last)
     except (ReportError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
     done = sum(c["completed"] for c in res["cells"].values())

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import report, reproduce
@@ -147,6 +148,33 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
     (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
     with pytest.raises(report.ReportError, match="not a report's cells.csv"):
         report.load_cells([out], [tmp_path / "bad.csv"])
+
+
+def test_report_last_k_evaluations(grid, tmp_path):
+    """--last K: each seed's entry is the mean of its last K evaluation rows (from eval.jsonl,
+    computed here by hand), the header says so, the totals do not change; K beyond a seed's
+    evaluations, K < 1 and K > 1 with --previous are one-line errors."""
+    out, _ = grid
+    run = out / "single-gate-point_mps"
+    evals = [json.loads(line) for line in (run / "metrics" / "eval.jsonl").read_text().splitlines()]
+    res = report.write_report([run], tmp_path / "rep", last=2)
+    final = report.load_cells([run])[1][("single-gate-point", "mps")]["per_seed"]
+    for row, fin in zip(res["cells"][("single-gate-point", "mps")]["per_seed"], final):
+        mine = sorted((e for e in evals if e["seed"] == row["seed"]), key=lambda e: e["step"])[-2:]
+        for k in ("return_mean", "triggers_per_episode", "unsafe_per_episode"):
+            assert row[k] == pytest.approx(np.mean([e[k] for e in mine]), rel=1e-6)
+        assert row["train_unsafe_total"] == fin["train_unsafe_total"]
+        assert row["train_triggers_total"] == fin["train_triggers_total"]
+        assert row["return_std"] is None
+    assert (f"mean over its last 2 evaluations, from step {mine[0]['step']:,}"
+            in (tmp_path / "rep" / "tables.md").read_text())
+    n = len([e for e in evals if e["seed"] == 0])
+    with pytest.raises(report.ReportError, match=f"fewer than --last {n + 1}"):
+        report.load_cells([run], last=n + 1)
+    with pytest.raises(report.ReportError, match="at least 1"):
+        report.load_cells([run], last=0)
+    with pytest.raises(report.ReportError, match="final evaluations only"):
+        report.load_cells([run], [out / "report" / "cells.csv"], last=2)
 
 
 def test_redraw_run_picture_from_the_checkpoint(grid):
