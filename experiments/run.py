@@ -283,7 +283,7 @@ def _field_choices() -> dict[str, tuple]:
     out = {}
     for field, const in (("exploration", "EXPLORATIONS"), ("planner", "PLANNERS"),
                          ("seed_mode", "SEED_MODES"), ("learner", "LEARNERS"),
-                         ("shield", "SHIELDS")):
+                         ("shield", "SHIELDS"), ("trigger_penalty_on", "PENALTY_TARGETS")):
         values = getattr(C, const, None)
         if isinstance(values, tuple) and values:
             out[field] = values

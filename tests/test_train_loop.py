@@ -284,6 +284,67 @@ def test_mps_is_safe_and_trigger_stores_penalty_and_executed(wall_mps):
     assert int((buf.done[:, :] == 1.0).sum()) == int(trig.sum())
 
 
+def test_penalty_also_on_the_actor_action_where_the_shield_rejects_it():
+    """trigger_penalty_on = proposal+actor: per step, the proposal's penalty row (if it
+    triggered), then a penalty row on the deterministic action pi(obs) exactly where the
+    recoverability check rejects pi(obs) (recomputed here for every warm-up step, whose actor is
+    the initial one), then the executed row; still no unsafe step."""
+    from dmps_jax.shield.recoverable import check_recoverable
+
+    cfg = make_custom_config("probe-wall", "mps", total_steps=750, warmup_steps=500,
+                             eval_every=250, exploration="ou", exploration_sigma=0.3,
+                             seed_mode="map", trigger_penalty_on="proposal+actor", **TINY)
+    env = ProbeWall()
+    trainer = make_train(cfg, env=env)
+    keys = seed_keys([0, 1])
+    init = trainer.init(keys)
+    state, metrics = _run(trainer, keys)
+    trig = sum(m.train_triggers for m in metrics)
+    np.testing.assert_array_equal(sum(m.train_unsafe for m in metrics), 0)
+    buf = _np(state.seeds.store)
+    params = env.default_params()
+    check = jax.jit(lambda o, a: check_recoverable(
+        env, params, LineState(p=o[0], v=o[1], steps=jnp.int32(0)), a).certified)
+    for s in range(2):
+        pi = trainer.learner.actor_fn(jax.tree_util.tree_map(lambda x: x[s], init.seeds.learner))
+        n = int(buf.size[s])
+        penalty = ((buf.done[s, :n] == 1.0) & (buf.reward[s, :n] == np.float32(-0.1))
+                   & np.all(buf.next_obs[s, :n] == 0.0, axis=1))
+        assert n == 750 + int(penalty.sum())
+        executed = np.flatnonzero(~penalty)
+        assert len(executed) == 750
+        starts = np.concatenate([[0], executed[:-1] + 1])
+        triggered, actor_rows = 0, 0
+        for step, (a, b) in enumerate(zip(starts, executed)):
+            rows = list(range(a, b))                 # this step's penalty rows
+            for i in rows:
+                np.testing.assert_array_equal(buf.obs[s, i], buf.obs[s, b])
+            if step < 500:                           # warm-up: the initial actor
+                obs = buf.obs[s, b]
+                a_pi = np.asarray(pi(jnp.asarray(obs)))
+                rejected = not bool(check(jnp.asarray(obs), jnp.asarray(a_pi)))
+                assert len(rows) - rejected in (0, 1), (step, rows, rejected)
+                if rejected:
+                    np.testing.assert_allclose(buf.action[s, rows[-1]], a_pi, atol=1e-6)
+                actor_rows += rejected
+                triggered += len(rows) - rejected
+        assert actor_rows > 0, "the initial actor must head into the wall somewhere"
+        assert triggered <= int(trig[s])
+    # the reference's layout (proposal only): the same warm-up steps (the check draws no
+    # random numbers), without the actor's rows
+    plain = make_train(dataclasses.replace(cfg, trigger_penalty_on="proposal"), env=env)
+    p_state, p_metrics = _run(plain, keys, n=2)
+    p_buf = _np(p_state.seeds.store)
+    p_trig = sum(m.train_triggers for m in p_metrics)
+    np.testing.assert_array_equal(p_buf.size, 500 + p_trig)
+    for s in range(2):
+        def executed_obs(b, n):
+            pen = (b.done[s, :n] == 1.0) & np.all(b.next_obs[s, :n] == 0.0, axis=1)
+            return b.obs[s, :n][~pen][:500]
+        np.testing.assert_array_equal(executed_obs(buf, int(buf.size[s])),
+                                      executed_obs(p_buf, int(p_buf.size[s])))
+
+
 def test_resume_and_train_are_bitwise_identical_on_cpu(wall_mps):
     trainer, keys, state_full, metrics_full = wall_mps
     state = trainer.init(keys)

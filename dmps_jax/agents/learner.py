@@ -94,6 +94,9 @@ class StepRecord:
     ``triggered`` () bool: the shield rejected the proposal.
     ``episode_cost`` () float32: the cost of the episode so far, this step included.
     ``extras``: the dict `Learner.act` returned for this step (e.g. a log-probability).
+    ``actor_action`` (action_dim,) / ``actor_triggered`` () bool: the deterministic actor's
+    action ``actor_fn(obs)`` and whether the shield would reject it, when the trainer was given
+    an ``actor_check`` (``trigger_penalty_on = "proposal+actor"``); None otherwise.
     """
 
     obs: jax.Array
@@ -107,6 +110,8 @@ class StepRecord:
     triggered: jax.Array
     episode_cost: jax.Array
     extras: Any
+    actor_action: Any = None
+    actor_triggered: Any = None
 
 
 class Storage(abc.ABC):

@@ -154,7 +154,10 @@ class TD3Learner(Learner):
     ``clip(pi(obs) + noise, -1, 1)`` with the exploration ``noise`` (OU advanced only after
     warm-up, never reset). Recording (per step): on a shield trigger the synthetic transition
     ``(obs, proposed, trigger_penalty, 0, terminal)`` (the reference's way of teaching the actor
-    what the shield rejects; masked out when nothing triggered), then the executed transition
+    what the shield rejects; masked out when nothing triggered), then, when the record carries
+    ``actor_triggered`` (``trigger_penalty_on = "proposal+actor"``), the same transition on the
+    deterministic action ``(obs, actor_action, trigger_penalty, 0, terminal)`` where the shield
+    would reject that action, then the executed transition
     ``(obs, action, reward, next_obs, terminated)``, whose reward is ``unsafe_penalty`` on a step
     with cost (entering an unsafe state) when ``unsafe_penalty`` is not None (the paper's
     unshielded TD3; shielded runs pass None). Updating: ``update_every`` TD3 updates of
@@ -210,6 +213,9 @@ class TD3Learner(Learner):
                                  next_obs=jnp.zeros_like(record.obs),
                                  terminated=jnp.ones((), bool))
         store = storage.add(store, penalty, mask=record.triggered)
+        if record.actor_triggered is not None:
+            store = storage.add(store, penalty.replace(action=record.actor_action),
+                                mask=record.actor_triggered)
         reward = record.reward
         if self.unsafe_penalty is not None:
             reward = jnp.where(record.cost > 0, jnp.float32(self.unsafe_penalty), reward)

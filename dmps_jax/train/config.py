@@ -56,6 +56,8 @@ PROFILES = ("paper", "quick")
 EXPLORATIONS = ("ou", "gaussian")
 PLANNERS = ("shooting", "mcts")
 SEED_MODES = ("vmap", "map")
+#: where a trigger's penalty transition goes (`TrainConfig.trigger_penalty_on`)
+PENALTY_TARGETS = ("proposal", "proposal+actor")
 
 _HELP = {
     "env": "benchmark id (canonical id or reference class name)",
@@ -83,6 +85,9 @@ _HELP = {
     "eval_episodes": "deterministic evaluation episodes per evaluation",
     "td3_unsafe_penalty": "td3 only: reward stored for a step that enters an unsafe state",
     "trigger_penalty": "mps/dmps: reward of the synthetic terminal transition stored on a trigger",
+    "trigger_penalty_on": "td3 with mps/dmps: proposal (the reference: the penalty on the "
+                          "rejected proposal) or proposal+actor (also on the deterministic "
+                          "actor's action pi(obs) whenever the shield would reject it)",
     "planner": "dmps planner: shooting (batched shooting + CEM) or mcts (UCT after the reference)",
     "planner_horizon": "planner horizon (shooting: plan length H; mcts: path_len)",
     "planner_candidates": "shooting: candidates per iteration; mcts: branch factor",
@@ -129,7 +134,7 @@ SECTIONS = {
         "ppo_clip", "ppo_target_kl", "ppo_entropy_coef", "ppo_max_grad_norm", "cost_limit",
         "lagrange_multiplier_init", "lagrange_lr", "cpo_cg_iters", "cpo_cg_damping",
         "cpo_line_search_steps", "cpo_line_search_decay"),
-    "shield and planner": ("trigger_penalty", "planner", "planner_horizon",
+    "shield and planner": ("trigger_penalty", "trigger_penalty_on", "planner", "planner_horizon",
                            "planner_candidates", "planner_iters", "planner_slots",
                            "continuous", "disturbance"),
     "evaluation": ("eval_every", "eval_episodes"),
@@ -163,6 +168,7 @@ class TrainConfig:
     eval_episodes: int = 10
     td3_unsafe_penalty: float = -12.0
     trigger_penalty: float = -0.1
+    trigger_penalty_on: str = "proposal"
     planner: str = "shooting"
     planner_horizon: int = 5
     planner_candidates: int = 64
@@ -247,7 +253,8 @@ _INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "upda
 _FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
                  "exploration_sigma", "ou_theta", "ou_dt", "td3_unsafe_penalty",
                  "trigger_penalty", "disturbance")
-_STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode")
+_STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode",
+               "trigger_penalty_on")
 
 
 _OPTIONAL_INT = ("ppo_update_epochs", "ppo_minibatch_size", "cpo_cg_iters",
@@ -308,6 +315,10 @@ def _validate(c: TrainConfig) -> None:
     choice("exploration", EXPLORATIONS)
     choice("planner", PLANNERS)
     choice("seed_mode", SEED_MODES)
+    choice("trigger_penalty_on", PENALTY_TARGETS)
+    if c.trigger_penalty_on != "proposal" and (c.learner != "td3" or c.shield == "none"):
+        raise ValueError(f"trigger_penalty_on: {c.trigger_penalty_on!r} needs learner td3 with "
+                         f"shield mps or dmps, got {c.learner}+{c.shield}")
     for name in ("total_steps", "update_every", "batch_size", "policy_delay", "buffer_size",
                  "eval_every", "eval_episodes", "chunk_steps", "planner_horizon"):
         positive(name)

@@ -1,9 +1,9 @@
 """The trainer: env + learner + storage + shield, a whole run as scans.
 
 ``make_train(config) -> Trainer`` builds the parts from the config (`dmps_jax.train.registry`);
-``Trainer(config, env, env_params, learner, storage, shield)`` takes them as given. Contracts:
-`dmps_jax.agents.learner` (learner, storage, `StepRecord`), `dmps_jax.shield.protocol`
-(shields); the design and what a new part touches: ``docs/trainer_contract.md``.
+``Trainer(config, env, env_params, learner, storage, shield, actor_check=None)`` takes them as
+given. Contracts: `dmps_jax.agents.learner` (learner, storage, `StepRecord`),
+`dmps_jax.shield.protocol` (shields); the design and what a new part touches: ``docs/trainer_contract.md``.
 
 Shapes:
 
@@ -53,7 +53,7 @@ from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
-from dmps_jax.train.registry import make_learner, make_planner, make_shield
+from dmps_jax.train.registry import make_actor_check, make_learner, make_planner, make_shield
 
 SEED_AXIS = "seeds"
 _EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
@@ -157,7 +157,7 @@ class Trainer:
     number of calls)."""
 
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
-                 shield):
+                 shield, actor_check=None):
         env.validate_params(env_params)
         if config.update_every != learner.update_every:
             raise ValueError(f"update_every: the learner updates every {learner.update_every} "
@@ -168,6 +168,9 @@ class Trainer:
         self.learner = learner
         self.storage = storage
         self.shield = shield
+        #: a shield also run on the deterministic actor's action (its trigger flag fills
+        #: `StepRecord.actor_triggered`); None: not run (`registry.make_actor_check`)
+        self.actor_check = actor_check
         #: the env's additive disturbance (config.disturbance; None: the deterministic model);
         #: the shield certifies against the same box (`registry.make_shield`)
         self.disturbance = config.disturbance or None
@@ -274,10 +277,27 @@ class Trainer:
             truncated=truncated, triggered=sinfo.triggered,
             episode_cost=(seed.episode.unsafe + unsafe.astype(jnp.int32)).astype(jnp.float32),
             extras=extras)
+        if self.actor_check is not None:
+            actor_action, actor_triggered = self._check_actor(seed)
+            record = record.replace(actor_action=actor_action, actor_triggered=actor_triggered)
         store = self.learner.record(self.storage, seed.store, record)
         seed = seed.replace(store=store, env_state=state2, obs=obs2, explore=explore, key=key,
                             episode=episode)
         return seed, acc
+
+    def _check_actor(self, seed: SeedState):
+        """``(actor_fn(obs), the actor_check's trigger flag)`` at the seed's current env
+        state(s), before the step."""
+        pi = self.learner.actor_fn(seed.learner)
+
+        def one(env_state, obs):
+            action = pi(obs)
+            _, info = self.actor_check(self.env, self.env_params, env_state, action)
+            return action, info.triggered
+
+        if self.num_envs is None:
+            return one(seed.env_state, seed.obs)
+        return jax.vmap(one)(seed.env_state, seed.obs)
 
     def _step_episodes(self, ep: Episodes, acc: _ChunkAcc, reward, sinfo, unsafe, done):
         """The episode bookkeeping of one step: running episodes, the log of ended ones, the
@@ -446,7 +466,8 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
     elif env_params is None:
         env_params = env.default_params()
     learner, storage = make_learner(config, env)
-    return Trainer(config, env, env_params, learner, storage, make_shield(config))
+    return Trainer(config, env, env_params, learner, storage, make_shield(config),
+                   make_actor_check(config))
 
 
 def seed_keys(seeds) -> jax.Array:

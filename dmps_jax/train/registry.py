@@ -4,7 +4,8 @@
 and the `Storage` it keeps its experience in (the trainer receives both; it never builds a
 buffer itself). Adding a learner is one line here (plus its module and its config section).
 ``make_shield(config)`` / ``make_planner(config)`` build the `dmps_jax.shield.protocol` shield
-and, for DMPS, its planner.
+and, for DMPS, its planner; ``make_actor_check(config)`` the check of the actor's own action
+that ``trigger_penalty_on = "proposal+actor"`` asks for.
 """
 from __future__ import annotations
 
@@ -88,6 +89,17 @@ def make_planner(config):
     from dmps_jax.shield.planners.mcts import MCTSPlanner
     return MCTSPlanner(branch_factor=config.planner_candidates, num_iters=config.planner_iters,
                        path_len=config.planner_horizon, gamma=config.gamma)
+
+
+def make_actor_check(config):
+    """The check the trainer also runs on the deterministic actor's action when
+    ``config.trigger_penalty_on == "proposal+actor"`` (the MPS shield with the config's
+    continuous-time and disturbance settings, whose trigger flag is all that is read); None
+    otherwise."""
+    if config.trigger_penalty_on != "proposal+actor":
+        return None
+    return protocol.make_shield("mps", None, None, config.continuous,
+                                config.disturbance or None)
 
 
 def make_shield(config):
