@@ -175,6 +175,13 @@ def test_report_last_k_evaluations(grid, tmp_path):
         report.load_cells([run], last=0)
     with pytest.raises(report.ReportError, match="final evaluations only"):
         report.load_cells([run], [out / "report" / "cells.csv"], last=2)
+    # compare_runs --last: the same window, mean over seeds
+    from experiments import compare_runs
+    rows = res["cells"][("single-gate-point", "mps")]["per_seed"]
+    mean = compare_runs.load(run, 2)["summary"]["mean"]
+    for k in ("return_mean", "triggers_per_episode"):
+        assert mean[k] == pytest.approx(np.mean([r[k] for r in rows]), rel=1e-6)
+    assert "triggers / ep (last 2 evals)" in compare_runs.markdown([compare_runs.load(run, 2)], 2)
 
 
 def test_redraw_run_picture_from_the_checkpoint(grid):
