@@ -37,6 +37,8 @@ profile's evaluation episodes where an older ``cells.csv`` has no such column). 
 episode) instead of taking its final one, for tables less at the mercy of one checkpoint's
 10 episodes; ``tables.md`` says so, ``cells.csv``'s ``return_std`` is then empty, and the totals
 (unsafe steps, triggers in training) are unchanged. Not with ``--previous``.
+``--tables-only`` writes the tables and ``cells.csv`` without curves or episode pictures (e.g.
+a ``--last`` variant beside a full report).
 """
 from __future__ import annotations
 
@@ -446,10 +448,11 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
 # main
 # ------------------------------------------------------------------------------------------
 def write_report(paths: Sequence[str | Path], out: str | Path,
-                 previous: Sequence[str | Path] = (), last: int = 1) -> dict:
-    """Write tables.md, table1.csv, table2.csv, cells.csv, curves/*.png and episodes/*.png to
-    ``out`` (``previous``: earlier reports' cells.csv; ``last``: the evaluations averaged per
-    seed; see the module docstring)."""
+                 previous: Sequence[str | Path] = (), last: int = 1,
+                 tables_only: bool = False) -> dict:
+    """Write tables.md, table1.csv, table2.csv, cells.csv and (unless ``tables_only``)
+    curves/*.png and episodes/*.png to ``out`` (``previous``: earlier reports' cells.csv;
+    ``last``: the evaluations averaged per seed; see the module docstring)."""
     from dmps_jax.envs.registry import BENCHMARKS
 
     profile, cells = load_cells(paths, previous, last)
@@ -460,6 +463,8 @@ def write_report(paths: Sequence[str | Path], out: str | Path,
     write_csv(out / "table1.csv", t1, TABLE_FIELDS)
     write_csv(out / "table2.csv", t2, TABLE_FIELDS)
     write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
+    if tables_only:
+        return {"profile": profile, "cells": cells, "figures": [], "out": out}
     figures = [p for env in BENCHMARKS
                if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
     for (env, method), c in sorted(cells.items()):
@@ -482,10 +487,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--last", type=int, default=1, metavar="K",
                    help="average each seed's last K evaluations instead of taking its final "
                         "one (default 1: the final evaluation)")
+    p.add_argument("--tables-only", action="store_true",
+                   help="write the tables and cells.csv only (no curves, no episode pictures)")
     args = p.parse_args(argv)
     try:
         res = write_report(args.paths, args.out or Path(args.paths[0]) / "report",
-                           args.previous, args.last)
+                           args.previous, args.last, args.tables_only)
     except (ReportError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
     done = sum(c["completed"] for c in res["cells"].values())
