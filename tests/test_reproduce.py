@@ -158,7 +158,7 @@ def test_report_last_k_evaluations(grid, tmp_path):
     run = out / "single-gate-point_mps"
     evals = [json.loads(line) for line in (run / "metrics" / "eval.jsonl").read_text().splitlines()]
     res = report.write_report([run], tmp_path / "rep", last=2, tables_only=True)
-    assert not (tmp_path / "rep" / "curves").exists() and not (tmp_path / "rep" / "episodes").exists()
+    assert not any((tmp_path / "rep" / d).exists() for d in ("curves", "episodes"))
     final = report.load_cells([run])[1][("single-gate-point", "mps")]["per_seed"]
     for row, fin in zip(res["cells"][("single-gate-point", "mps")]["per_seed"], final):
         mine = sorted((e for e in evals if e["seed"] == row["seed"]), key=lambda e: e["step"])[-2:]

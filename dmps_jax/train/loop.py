@@ -3,7 +3,8 @@
 ``make_train(config) -> Trainer`` builds the parts from the config (`dmps_jax.train.registry`);
 ``Trainer(config, env, env_params, learner, storage, shield, actor_check=None)`` takes them as
 given. Contracts: `dmps_jax.agents.learner` (learner, storage, `StepRecord`),
-`dmps_jax.shield.protocol` (shields); the design and what a new part touches: ``docs/trainer_contract.md``.
+`dmps_jax.shield.protocol` (shields); the design and what a new part touches:
+``docs/trainer_contract.md``.
 
 Shapes:
 
