@@ -428,7 +428,7 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
             ax.fill_between(steps, np.nanmin(vals, 0), np.nanmax(vals, 0), color=color,
                             alpha=0.18, lw=0)
             ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
-                    label=f"{_label(m)} ({len(seeds)} seeds)")
+                    label=f"{_label(m)} ({len(seeds)} seed{'s' * (len(seeds) != 1)})")
         steps_axis(ax)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
