@@ -9,8 +9,10 @@
 ``--episodes`` deterministic episodes (default: the run's ``eval_episodes``) through ``--shield``
 (default: the run's own; td3 -> none) and, for dmps, the run's planner with any of ``--planner``,
 ``--planner-horizon``, ``--planner-candidates``, ``--planner-iters`` replaced. It prints a table
-(per seed, and mean +- std over seeds) and with ``--out`` writes it as ``evaluation.md`` /
-``evaluation.csv``.
+(per seed, and mean +- std over seeds: return, episode length in env steps, triggers and unsafe
+steps per episode) and with ``--out`` writes it as ``evaluation.md`` / ``evaluation.csv``, with
+``provenance.json`` (command, commit, machine, package versions, wall time), which the
+Markdown's last line sums up.
 
 ``--ablation``: the paper's horizon ablation. It trains DMPS on double-gates+ (point) with planner
 horizon H = 1, 5 and 9 (run folders ``<out>/h1``, ``h5``, ``h9``, through
@@ -34,7 +36,8 @@ import numpy as np
 ABLATION_ENV = "double-gates+-point"
 TRAIN_HORIZONS = (1, 5, 9)
 TRUNCATED_HORIZONS = (1, 2, 5)
-METRICS = (("return_mean", "return"), ("triggers", "triggers / ep"), ("unsafe", "unsafe / ep"))
+METRICS = (("return_mean", "return"), ("length", "length / ep"), ("triggers", "triggers / ep"),
+           ("unsafe", "unsafe / ep"))
 
 
 def _planner(config, **changes):
@@ -86,7 +89,9 @@ def _planner_text(planner) -> str:
         f"{f}={getattr(planner, f)}" for f in fields if hasattr(planner, f)) + ")"
 
 
-def evaluation_markdown(run_dir, res: dict) -> str:
+def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
+    """The table of `evaluate_run`'s result; with ``prov`` (`dmps_jax.train.results.provenance`)
+    a last line naming the command, commit, machine and wall time."""
     c = res["config"]
     lines = [f"### {c.env} / {c.method} / {c.profile}: {Path(run_dir).name}", "",
              f"shield {res['shield']}, planner {_planner_text(res['planner'])}, "
@@ -98,6 +103,13 @@ def evaluation_markdown(run_dir, res: dict) -> str:
         lines.append(f"| {r['seed']} | " + " | ".join(f"{r[k]:.2f}" for k, _ in METRICS) + " |")
     lines.append("| mean +- std | " + " | ".join(
         f"{res['mean'][k]:.2f} +- {res['std'][k]:.2f}" for k, _ in METRICS) + " |")
+    if prov:
+        from experiments.report import _machine
+        git = prov.get("git") or {}
+        commit = (git.get("commit") or "?")[:10] + (" (modified checkout)" if git.get("dirty")
+                                                    else "")
+        lines += ["", f"Made by `{prov['command']}`; commit {commit}; machine: {_machine(prov)}; "
+                      f"wall time {prov['wall_time_s']:.0f} s."]
     return "\n".join(lines) + "\n"
 
 
@@ -160,8 +172,8 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
           "Each agent is evaluated from its final checkpoint with the planner it was trained "
           "with, the horizon replaced by the evaluation H; mean +- std over seeds "
           "(population std).", "",
-          "| trained H | evaluated H | return | triggers / ep | unsafe / ep |",
-          "|---|---|---|---|---|"]
+          "| trained H | evaluated H | " + " | ".join(h for _, h in METRICS) + " |",
+          "|---|---|" + "---|" * len(METRICS)]
     for r in rows:
         md.append(f"| {r['train_horizon']} | {r['eval_horizon']} | " + " | ".join(
             f"{r[f'{k}_mean']:.2f} +- {r[f'{k}_std']:.2f}" for k, _ in METRICS) + " |")
@@ -263,18 +275,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("give a RUN folder or --ablation")
     if overrides_from(args, names) or args.steps or args.report_out:
         p.error("training options belong to --ablation")
+    import time
+
+    from dmps_jax.train import results as R
+    started = time.perf_counter()
     try:
         seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",") if s]
         res = evaluate_run(args.run, seeds, args.shield, args.episodes,
                            **{f: getattr(args, f) for f in fields})
     except (ValueError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
-    md = evaluation_markdown(args.run, res)
+    prov = R.provenance(["python", "-m", "experiments.evaluate",
+                         *(sys.argv[1:] if argv is None else argv)],
+                        wall_time_s=time.perf_counter() - started)
+    md = evaluation_markdown(args.run, res, prov)
     print(md)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "evaluation.md").write_text(md)
+        R.write_json(out / "provenance.json", prov)
         with open(out / "evaluation.csv", "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(res["rows"][0]), lineterminator="\n")
             w.writeheader()

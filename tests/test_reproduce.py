@@ -267,6 +267,10 @@ def test_evaluate_under_another_shield(grid, tmp_path):
     assert "shield none, planner -, 2 deterministic episodes per seed, checkpoint step 4,000" in md
     rows = _rows(tmp_path / "evaluation.csv")
     assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["triggers"]) == 0.0
+    assert 1 <= float(rows[0]["length"]) <= 500  # single-gate (point) episodes end by step 500
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov["command"].startswith("python -m experiments.evaluate ") and prov["wall_time_s"] > 0
+    assert f"commit {prov['git']['commit'][:10]}" in md.splitlines()[-1]
     for bad in (["--seeds", "7"], ["--steps", "10"]):
         with pytest.raises(SystemExit):
             evaluate.main([str(run), *bad])
