@@ -467,6 +467,31 @@ def test_signal_during_the_last_chunk_completes(full, tmp_path):
     _assert_same_as_full(full, result)
 
 
+class _Died(BaseException):
+    """Stands for kill -9 inside the loop: the runner writes nothing after it."""
+
+
+def test_a_killed_session_keeps_its_wall_time(full, tmp_path):
+    """A session that dies without a word counts, once resumed, its wall time up to its last
+    confirmed checkpoint (run.json's record), and the resumed run ends like the full one."""
+    run_dir = tmp_path / "run"
+
+    def hook(i):
+        if i == 3:
+            raise _Died
+    with pytest.raises(_Died):
+        runner.run(full.config, 1, run_dir=run_dir, checkpoint_every=250, progress=False,
+                   trainer=_Hooked(full.trainer, hook))
+    killed = R.read_json(run_dir / "run.json")
+    assert killed["checkpoint"] == 250 and killed["session_wall_time_s"] > 0
+    assert "wall_time_s" not in R.read_json(run_dir / "provenance.json")
+    _assert_same_as_full(full, runner.resume(run_dir, progress=False, trainer=full.trainer))
+    (prev,) = R.read_json(run_dir / "provenance.json")["previous_sessions"]
+    assert prev["wall_time_s"] == killed["session_wall_time_s"] and prev["wall_time_to_checkpoint"]
+    s = R.read_json(run_dir / "summary.json")
+    assert s["wall_time_s"] == pytest.approx(prev["wall_time_s"] + s["session_wall_time_s"])
+
+
 def _saving(run_dir: Path) -> bool:
     ck = run_dir / "checkpoints"
     return ck.exists() and any(".orbax-checkpoint-tmp" in p.name for p in ck.iterdir())

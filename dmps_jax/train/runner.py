@@ -38,6 +38,10 @@ from a different history.
   `SaveError` at once (an asynchronous checkpoint is confirmed, at the latest, after the next
   chunk); ``run.json`` only ever names a confirmed checkpoint (``"checkpoint"``), and the last
   good checkpoint with the metrics up to it stays intact for a resume.
+- Wall time: ``run.json`` records, with each confirmed checkpoint, the session's wall time up to
+  it, so a session killed without a word (``kill -9``, a machine taken away) still counts, in the
+  summary's ``wall_time_s``, the time that produced the steps a resume keeps
+  (``provenance.json``'s ``previous_sessions`` marks it ``wall_time_to_checkpoint``).
 - SIGTERM / SIGINT (when `run` runs in the main thread): the chunk in flight, compilation
   included, is finished, its rows written, a checkpoint saved and confirmed, ``run.json`` and the
   summary say ``"interrupted"``, and `RunInterrupted` is raised (``exit_code`` 128 + signal
@@ -647,6 +651,10 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                                  f"{start_step} is incomplete: {R.problems_line(problems)}")
         if (run_dir / PROVENANCE_FILE).exists():
             old = R.read_json(run_dir / PROVENANCE_FILE)
+            if "wall_time_s" not in old and "session_wall_time_s" in stored_run:
+                # that session was killed: its time up to the last checkpoint, the work kept
+                old["wall_time_s"] = stored_run["session_wall_time_s"]
+                old["wall_time_to_checkpoint"] = True
             prev_sessions = old.pop("previous_sessions", []) + [old]
     run_info = {"seeds": seeds, "checkpoint_every": checkpoint_every,
                 "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
@@ -682,7 +690,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                             f"({_cause(e)}); the last good checkpoint is "
                             f"{'none' if checkpoint is None else f'step {checkpoint}'}") from None
         checkpoint = saving
-        run_info.update(step=step, checkpoint=saving)
+        run_info.update(step=step, checkpoint=saving, session_wall_time_s=time.time() - t_start)
         with _writing(run_dir / RUN_FILE):
             R.write_json(run_dir / RUN_FILE, run_info)
 
