@@ -9,7 +9,10 @@ Each cell (one benchmark and method, all seeds in one program) is an ordinary ru
 (``--jobs N`` at a time, default one per core), with the cell's log in ``<out>/<env>_<method>/
 worker.log``. The grid is resumable: a completed cell is skipped, a cell that was interrupted
 resumes from its latest checkpoint, so a second call after a kill continues where the first
-stopped and ends in the same tables (the runner resumes bit-exactly). While it runs, one progress
+stopped and ends in the same tables (the runner resumes bit-exactly). SIGTERM or Ctrl-C: every
+worker finishes its chunk in flight and saves a checkpoint before the grid exits; a second
+signal stops the workers at once (as ``kill -9`` would: they resume from their previous
+checkpoint). While it runs, one progress
 line covers the whole grid with an ETA; at the end `experiments.report` writes the tables and
 learning curves from the cells (``--report-out``, default ``<out>/report``).
 
@@ -347,13 +350,21 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                       end="" if tty else "\n", flush=True)
             time.sleep(0.2)
     except KeyboardInterrupt:
+        # each worker finishes its chunk in flight (minutes at the paper profile), saves a
+        # checkpoint and exits; a second signal stops them at once, like kill -9
         for proc in running:
             proc.terminate()
-        for proc, c in running.items():
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
+        if running:
+            print("\ninterrupted: the workers finish their chunk in flight and save a "
+                  "checkpoint; signal again to stop them at once", file=sys.stderr, flush=True)
+        try:
+            for proc in running:
+                proc.wait()
+        except KeyboardInterrupt:
+            for proc in running:
                 proc.kill()
+                proc.wait()
+        for c in running.values():
             (c.run_dir / WORKER_PID_FILE).unlink(missing_ok=True)
         print(f"\ninterrupted; run the same command again to continue the grid in {out}",
               file=sys.stderr)

@@ -222,6 +222,55 @@ def test_compare_runs_lists_differing_fields(grid, tmp_path, capsys):
     assert second.startswith("| other | 0.001 | not completed |")
 
 
+_STUB_WORKER = """
+import pathlib, signal, sys, time
+out = pathlib.Path(sys.argv[1])
+def on_term(*_):
+    if sys.argv[2] == "saves":          # a worker finishing its chunk and saving a checkpoint
+        time.sleep(2.0)
+        (out / "saved").write_text("")
+        sys.exit(143)
+signal.signal(signal.SIGTERM, on_term)
+(out / "up").write_text("")
+time.sleep(120)
+"""
+
+
+@pytest.mark.parametrize("worker", ["saves", "hangs"])
+def test_grid_signal_waits_for_the_workers_checkpoint(tmp_path, monkeypatch, worker):
+    """SIGTERM to the grid: it waits for each worker to finish and save (however long its chunk
+    takes), and a second SIGTERM stops a worker at once. The worker is a stand-in process so
+    that its chunk can take a known time."""
+    import threading
+
+    from dmps_jax.train.config import make_config
+    from experiments import reproduce
+
+    config = make_config("single-gate-point", method="td3", profile="quick")
+    cell = reproduce.Cell("single-gate-point", "td3", config, [0], tmp_path / "cell")
+    monkeypatch.setattr(reproduce, "worker_command", lambda c: [
+        sys.executable, "-c", _STUB_WORKER, str(c.run_dir), worker])
+
+    def signals():
+        deadline = time.time() + 60
+        while not (cell.run_dir / "up").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+        if worker == "hangs":
+            time.sleep(1.0)
+            os.kill(os.getpid(), signal.SIGTERM)
+    sender = threading.Thread(target=signals)
+    sender.start()
+    t0 = time.time()
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run_grid([cell], 1, tmp_path / "grid")
+    sender.join()
+    assert (cell.run_dir / "saved").exists() == (worker == "saves")
+    assert time.time() - t0 < 20                  # "hangs": killed at the second signal
+    assert not (cell.run_dir / reproduce.WORKER_PID_FILE).exists()
+    assert not (tmp_path / "grid" / reproduce.LOCK_FILE).exists()
+
+
 @pytest.mark.slow
 def test_killed_grid_restarts_to_the_same_tables(grid, tmp_path):
     out, _ = grid
