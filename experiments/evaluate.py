@@ -104,11 +104,11 @@ def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
     lines.append("| mean +- std | " + " | ".join(
         f"{res['mean'][k]:.2f} +- {res['std'][k]:.2f}" for k, _ in METRICS) + " |")
     if prov:
-        from experiments.report import _machine
+        from experiments.report import machine_text
         git = prov.get("git") or {}
         commit = (git.get("commit") or "?")[:10] + (" (modified checkout)" if git.get("dirty")
                                                     else "")
-        lines += ["", f"Made by `{prov['command']}`; commit {commit}; machine: {_machine(prov)}; "
+        lines += ["", f"Made by `{prov['command']}`; commit {commit}; machine: {machine_text(prov)}; "
                       f"wall time {prov['wall_time_s']:.0f} s."]
     return "\n".join(lines) + "\n"
 

@@ -155,11 +155,12 @@ def load_cell(run_dir: Path, last: int = 1) -> dict:
         "wall_time_s": done.get("wall_time_s"), "env_steps_per_s": done.get("env_steps_per_s"),
         "commits": sorted({(s.get("git") or {}).get("commit") or "unknown" for s in sessions}),
         "dirty": any((s.get("git") or {}).get("dirty") for s in sessions),
-        "machine": _machine(prov),
+        "machine": machine_text(prov),
     }
 
 
-def _machine(prov: dict) -> str:
+def machine_text(prov: dict) -> str:
+    """One line naming the CPU, core count, JAX devices and jax version of a provenance dict."""
     if not prov:
         return "unknown"
     dev = ",".join(prov.get("devices") or [prov.get("backend", "?")])
