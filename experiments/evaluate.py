@@ -108,8 +108,8 @@ def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
         git = prov.get("git") or {}
         commit = (git.get("commit") or "?")[:10] + (" (modified checkout)" if git.get("dirty")
                                                     else "")
-        lines += ["", f"Made by `{prov['command']}`; commit {commit}; machine: {machine_text(prov)}; "
-                      f"wall time {prov['wall_time_s']:.0f} s."]
+        lines += ["", f"Made by `{prov['command']}`; commit {commit}; machine: "
+                      f"{machine_text(prov)}; wall time {prov['wall_time_s']:.0f} s."]
     return "\n".join(lines) + "\n"
 
 
