@@ -379,7 +379,7 @@ def test_diagnose_triggers(grid, tmp_path):
 
 @pytest.mark.slow
 def test_horizon_ablation_tiny(tmp_path):
-    from experiments import evaluate
+    from experiments import evaluate, reproduce
 
     tiny = ["--steps", "1000", "--warmup-steps", "500", "--chunk-steps", "500",
             "--eval-every", "500", "--hidden", "16,16", "--buffer-size", "2000",
@@ -391,6 +391,19 @@ def test_horizon_ablation_tiny(tmp_path):
     assert all(float(r["unsafe_mean"]) == 0.0 for r in rows)
     assert (tmp_path / "abl" / "report" / "ablation.png").stat().st_size > 10_000
     assert "| 5 | 2 |" in (tmp_path / "abl" / "report" / "ablation.md").read_text()
+    # a finished H = 5 run of the same config (a grid's cell) is reused through a link to it;
+    # a link to a run of another config is refused before anything trains
+    reuse = tmp_path / "reuse"
+    reuse.mkdir()
+    (reuse / "h5").symlink_to(tmp_path / "abl" / "h5")
+    overrides = {"total_steps": 1000, "warmup_steps": 500, "chunk_steps": 500, "eval_every": 500,
+                 "hidden": (16, 16), "buffer_size": 2000, "eval_episodes": 2, "batch_size": 32}
+    cells = evaluate.ablation_cells("quick", 2, reuse, overrides)
+    assert [(c.run_dir.name, c.status) for c in cells] == [
+        ("h1", "new"), ("h5", "completed"), ("h9", "new")]
+    (reuse / "h9").symlink_to(tmp_path / "abl" / "h5")
+    with pytest.raises(reproduce.GridError, match="another config"):
+        evaluate.ablation_cells("quick", 2, reuse, overrides)
 
 
 @pytest.mark.slow
