@@ -109,7 +109,7 @@ def main():
     ap.add_argument("--calls", type=int, default=10)
     ap.add_argument("--envs", default=",".join(ENVS))
     args = ap.parse_args()
-    print(f"# continuous-time vs sample-time certification\n")
+    print("# continuous-time vs sample-time certification\n")
     print(f"- command: `python benchmarks/bench_continuous.py --steps {args.steps} --batch "
           f"{args.batch} --check-batch {args.check_batch} --repeats {args.repeats} --calls "
           f"{args.calls}`")
