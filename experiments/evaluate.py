@@ -18,11 +18,10 @@ Markdown's last line sums up.
 horizon H = 1, 5 and 9 (run folders ``<out>/h1``, ``h5``, ``h9``, through
 `experiments.reproduce`: completed runs are skipped, interrupted ones resumed; a link at ``h5``
 to a finished run of the same config, such as a grid's double-gates+ (point) DMPS cell, is reused,
-one to a run of another config refused), evaluates each at
-its own H and the H = 5 agents at H = 1, 2 and 5 (test-time truncation), and writes
-``ablation.md``, ``ablation.csv`` and ``ablation.png`` (learning curves of the three trainings,
-and return / triggers against the evaluation horizon) to ``--report-out`` (default
-``<out>/report``).
+one to a run of another config refused), evaluates each at its own H and the H = 5 agents at
+H = 1, 2 and 5 (test-time truncation), and writes ``ablation.md``, ``ablation.csv`` and
+``ablation.png`` (learning curves of the three trainings, and return / triggers against the
+evaluation horizon) to ``--report-out`` (default ``<out>/report``).
 """
 from __future__ import annotations
 
