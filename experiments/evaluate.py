@@ -144,7 +144,10 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
     cells = ablation_cells(profile, seeds, out, overrides)
     reproduce.estimate(cells, reproduce.measured_rates(out, profile))
     reproduce.print_plan(cells, jobs, profile)
-    failed = reproduce.run_grid(cells, jobs, out)
+    try:
+        failed = reproduce.run_grid(cells, jobs, out)
+    except KeyboardInterrupt:  # run_grid has saved the workers' checkpoints and said so
+        return 130
     if failed:
         return 1
     rows = []

@@ -377,6 +377,19 @@ def test_diagnose_triggers(grid, tmp_path):
     assert "The critic's view" in (tmp_path / "triggers.md").read_text()
 
 
+def test_ablation_interrupted_exits_like_the_grid(tmp_path, monkeypatch):
+    """SIGTERM / Ctrl-C during the ablation's trainings: exit status 130, no traceback (the
+    grid has let the workers save their checkpoints)."""
+    from experiments import evaluate, reproduce
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(reproduce, "run_grid", interrupted)
+    assert evaluate.main(["--ablation", "--profile", "quick", "--seeds", "1",
+                          "--out", str(tmp_path / "abl")]) == 130
+
+
 @pytest.mark.slow
 def test_horizon_ablation_tiny(tmp_path):
     from experiments import evaluate, reproduce
