@@ -12,9 +12,9 @@ resumes from its latest checkpoint, so a second call after a kill continues wher
 stopped and ends in the same tables (the runner resumes bit-exactly). SIGTERM or Ctrl-C: every
 worker finishes its chunk in flight and saves a checkpoint before the grid exits; a second
 signal stops the workers at once (as ``kill -9`` would: they resume from their previous
-checkpoint). While it runs, one progress
-line covers the whole grid with an ETA; at the end `experiments.report` writes the tables and
-learning curves from the cells (``--report-out``, default ``<out>/report``).
+checkpoint). While it runs, one progress line covers the whole grid with an ETA; at the end
+`experiments.report` writes the tables and learning curves from the cells (``--report-out``,
+default ``<out>/report``).
 
 Every `TrainConfig` field can be overridden for all cells (``--hidden 16,16``, ``--steps 2000``);
 the same overrides must be given to resume a grid. Bad input (an unknown benchmark or method, a
