@@ -12,16 +12,21 @@ weights)``, so new weights do not recompile):
 2. ``check_recoverable`` on the clipped proposal; if certified, execute it. The check uses the
    planner's ``check_horizon`` when it has one (else ``env.backup_horizon``), so proposals and
    plans are certified alike.
-3. otherwise (a trigger) run ``planner.plan`` from ``state`` and execute its first action. Every
-   planner call counts as a trigger. The planner's backup candidate guarantees a certified action
-   whenever ``state`` was reached through a shield, whatever the critic returns.
+3. otherwise (a trigger) run ``planner.plan`` from ``state``; its first action is certified again
+   by the shield's own `check_recoverable` (`recheck_plan`) and executed if it passes, else the
+   backup action runs (``plan_rejected``). Every planner call counts as a trigger. The planner's
+   backup candidate guarantees a certified action whenever ``state`` was reached through a
+   shield, whatever the critic returns.
 
-``ShieldInfo(triggered, reason, backup_steps, fallback_certified, plan)``: ``reason`` /
-``backup_steps`` describe the *proposal's* check; ``fallback_certified`` whether the backup action
-from ``state`` is certified (see `dmps_jax.shield.mps`); ``plan`` is the planner's `PlanInfo` when triggered. When not triggered, ``plan``
-is a placeholder of the same shapes and dtypes: ``plan`` zeros except ``plan[0]`` = the executed
-action, ``plan_len = 0``, ``score = 0``, ``num_certified = 0``, ``num_candidates = 0`` (no state was
-planned), ``first_certified = True`` (the executed proposal is certified).
+``ShieldInfo(triggered, reason, backup_steps, fallback_certified, plan, plan_rejected)``:
+``reason`` / ``backup_steps`` describe the *proposal's* check; ``fallback_certified`` whether the
+backup action from ``state`` is certified (see `dmps_jax.shield.mps`); ``plan`` is the planner's
+`PlanInfo` when triggered (its ``first_certified`` is the planner's own claim);
+``plan_rejected``: the planner claimed a certified first action that the shield's re-check
+rejected, so the backup ran. When not triggered, ``plan`` is a placeholder of the same shapes and
+dtypes: ``plan`` zeros except ``plan[0]`` = the executed action, ``plan_len = 0``, ``score = 0``,
+``num_certified = 0``, ``num_candidates = 0`` (no state was planned), ``first_certified = True``
+(the executed proposal is certified).
 
 Cost, and how the planner is gated
 - One call: the planner sits in ``lax.cond(triggered, plan, skip)``, so an accepted proposal pays
@@ -81,6 +86,17 @@ def planner_for(planner, continuous: bool, disturbance):
     return planner
 
 
+def recheck_plan(env, params, state, action, horizon, continuous, disturbance) -> jax.Array:
+    """Whether the planner's first ``action`` passes the shield's own `check_recoverable` (the
+    function that certifies proposals and the fallback). The planner certifies its candidates on
+    look-ahead states it computes batched; XLA may round that computation differently (a fused
+    multiply-add in one compilation, two roundings in another), so a candidate certified by a
+    margin below float32 rounding can fail here (``docs/shield_soundness.md``). The shields
+    execute a planner action only when this is True, else the backup action."""
+    return check_recoverable(env, params, state, action, horizon, continuous,
+                             disturbance).certified
+
+
 def run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance=None):
     """``planner.plan(...)``, certifying against ``disturbance`` when it is given."""
     if disturbance is None:
@@ -117,17 +133,19 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
 
     def plan_branch(_):
         a, info = run_plan()
-        return jnp.asarray(a, jnp.float32), info
+        a = jnp.asarray(a, jnp.float32)
+        return a, info, recheck_plan(env, params, state, a, horizon, continuous, disturbance)
 
     def skip_branch(_):
-        return action, placeholder
+        return action, placeholder, jnp.array(True)
 
     if axis_name is None:
         pred = triggered
     else:
         pred = jax.lax.psum(triggered.astype(jnp.int32), axis_name) > 0
-    plan_action, plan_info = jax.lax.cond(pred, plan_branch, skip_branch, None)
-    executed = jnp.where(accept, action, plan_action)
+    plan_action, plan_info, plan_ok = jax.lax.cond(pred, plan_branch, skip_branch, None)
+    backup = jnp.asarray(env.backup_action(state, params), jnp.float32)
+    executed = jnp.where(accept, action, jnp.where(plan_ok, plan_action, backup))
     plan_info = tree_select(triggered, plan_info, placeholder)
     info = ShieldInfo(
         triggered=triggered,
@@ -136,6 +154,7 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         fallback_certified=check_fallback(env, params, state, horizon, continuous,
                                           disturbance).certified,
         plan=plan_info,
+        plan_rejected=triggered & plan_info.first_certified & ~plan_ok,
     )
     return executed, info
 

@@ -20,8 +20,8 @@ as one env triggers, the psum gate of `dmps_jax.shield.dmps`). ``DMPSShield(plan
 plans instead only for the triggered envs, in ``K`` planner slots: the first ``K`` triggered
 envs (in env order, ``lax.top_k``: fixed shapes) get a slot; a triggered env without one
 executes its certified backup action, as MPS does, and reports ``ShieldInfo.no_slot``. Both are
-as safe as MPS: every executed action is a certified proposal, a plan's certified first action,
-or the backup.
+as safe as MPS: every executed action is a certified proposal, a plan's first action that the
+shield's own check certified again (`dmps_jax.shield.dmps.recheck_plan`), or the backup.
 
 Every shield returns the full `ShieldInfo`; ``ShieldInfo.plan`` is a `PlanInfo` for DMPS and
 None otherwise (``plans`` tells which, statically). ``actor_fn(obs) -> action`` and
@@ -39,7 +39,9 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import validate_action
-from dmps_jax.shield.dmps import _placeholder_info, dmps_shield, planner_for, run_planner
+from dmps_jax.shield.dmps import (
+    _placeholder_info, dmps_shield, planner_for, recheck_plan, run_planner,
+)
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_concrete_params,
@@ -146,11 +148,13 @@ class DMPSShield(_Batched):
         used = triggered[idx]
         sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
 
+        def plan_one(s, key):
+            a, info = run_planner(planner, env, params, s, critic_fn, actor_fn, key, W)
+            a = jnp.asarray(a, jnp.float32)
+            return a, info, recheck_plan(env, params, s, a, horizon, cont, W)
+
         def plan_all(_):
-            a, info = jax.vmap(lambda s, key: run_planner(planner, env, params, s, critic_fn,
-                                                          actor_fn, key, W))(sub_states,
-                                                                             keys[idx])
-            return jnp.asarray(a, jnp.float32), info
+            return jax.vmap(plan_one)(sub_states, keys[idx])
 
         shapes = jax.eval_shape(plan_all, None)
 
@@ -160,9 +164,12 @@ class DMPSShield(_Batched):
         pred = jnp.any(used)
         if axis_name is not None:
             pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
-        plan_action, plan_info = jax.lax.cond(pred, plan_all, skip, None)
+        plan_action, plan_info, plan_ok = jax.lax.cond(pred, plan_all, skip, None)
+        plan_action = jnp.where(plan_ok[:, None], plan_action, backup[idx])
         executed = jnp.where(accept[:, None], action, backup)
         executed = executed.at[idx].set(jnp.where(used[:, None], plan_action, executed[idx]))
+        rejected = jnp.zeros((n,), bool).at[idx].set(
+            used & plan_info.first_certified & ~plan_ok)
         has_slot = jnp.zeros((n,), bool).at[idx].set(used)
         one_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                            shapes[1])
@@ -175,7 +182,7 @@ class DMPSShield(_Batched):
             triggered=triggered,
             reason=jnp.where(valid, rec.reason, INVALID_ACTION).astype(jnp.int32),
             backup_steps=rec.backup_steps, fallback_certified=fallback_ok, plan=info,
-            no_slot=triggered & ~has_slot)
+            no_slot=triggered & ~has_slot, plan_rejected=rejected)
 
 
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}

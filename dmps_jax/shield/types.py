@@ -19,6 +19,9 @@ class ShieldInfo:
     own fallback carries no guarantee here (a start state that is not certified, or parameters
     outside the tested range), and the trainer and wrappers count it.
     ``plan``: the planner's diagnostics (a `PlanInfo`) for DMPS; ``None`` for MPS.
+    ``plan_rejected``: DMPS only: the planner returned a first action it had certified, the
+    shield's own check of that action (`dmps_jax.shield.dmps.recheck_plan`) rejected it, and
+    the backup action ran instead; ``None`` for the other shields.
     ``no_slot``: DMPS with planner slots only (`dmps_jax.shield.protocol.DMPSShield`): the
     proposal was rejected but no planner slot was free, so the certified backup action ran
     (as MPS would); ``None`` otherwise.
@@ -30,3 +33,4 @@ class ShieldInfo:
     fallback_certified: jax.Array
     plan: object = None
     no_slot: object = None
+    plan_rejected: object = None

@@ -51,6 +51,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
@@ -104,6 +105,8 @@ class ChunkMetrics:
     got each reason code of `dmps_jax.shield.recoverable` (the ``none`` shield checks nothing and
     counts only invalid proposals); ``train_no_slot`` (S,): triggers that found no free planner
     slot and executed the certified backup (DMPS with ``planner_slots``; else 0);
+    ``train_plan_rejected`` (S,): planner first actions the shield's re-check rejected, the
+    backup ran instead (DMPS; else 0);
     ``plan_first_certified`` (S,): the fraction of planner calls
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
@@ -124,6 +127,7 @@ class ChunkMetrics:
     train_fallback_uncertified: jax.Array
     train_reasons: jax.Array
     train_no_slot: jax.Array
+    train_plan_rejected: jax.Array
     plan_first_certified: jax.Array
     plan_score: jax.Array
     learner: dict
@@ -148,6 +152,7 @@ class _ChunkAcc:
     plan_score: jax.Array
     planned: jax.Array       # () planner results used (triggers with a planner slot)
     no_slot: jax.Array       # () triggers that found no planner slot (backup executed)
+    plan_rejected: jax.Array  # () planner actions the shield's re-check rejected (backup ran)
     losses: dict             # name -> Mean
 
 
@@ -160,6 +165,7 @@ class Trainer:
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
                  shield, actor_check=None):
         env.validate_params(env_params)
+        warn_if_contracting(stacklevel=3)
         if config.update_every != learner.update_every:
             raise ValueError(f"update_every: the learner updates every {learner.update_every} "
                              f"steps, the config says {config.update_every}")
@@ -317,6 +323,8 @@ class Trainer:
                                          dtype=jnp.int32), axis=0)
         plan_certified, plan_score = acc.plan_certified, acc.plan_score
         no_slot = (jnp.zeros_like(sinfo.triggered) if sinfo.no_slot is None else sinfo.no_slot)
+        rejected = (jnp.zeros_like(sinfo.triggered) if sinfo.plan_rejected is None
+                    else sinfo.plan_rejected)
         planned = sinfo.triggered & ~no_slot
         if sinfo.plan is not None:
             plan_certified = plan_certified + jnp.sum(
@@ -329,7 +337,8 @@ class Trainer:
             + jnp.sum((~sinfo.fallback_certified).astype(jnp.int32)),
             reasons=acc.reasons + reasons, plan_certified=plan_certified, plan_score=plan_score,
             planned=acc.planned + jnp.sum(planned.astype(jnp.int32)),
-            no_slot=acc.no_slot + jnp.sum(no_slot.astype(jnp.int32)))
+            no_slot=acc.no_slot + jnp.sum(no_slot.astype(jnp.int32)),
+            plan_rejected=acc.plan_rejected + jnp.sum(rejected.astype(jnp.int32)))
         zero = jax.tree_util.tree_map(jnp.zeros_like, ended)
         running = jax.tree_util.tree_map(lambda z, e: jnp.where(done, z, e), zero, ended)
         return running, acc
@@ -345,7 +354,7 @@ class Trainer:
                          triggers=jnp.zeros((E,), i32), unsafe=jnp.zeros((E,), i32)),
             count=i32(0), triggers=i32(0), unsafe=i32(0), fallback_uncertified=i32(0),
             reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
-            plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0),
+            plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0), plan_rejected=i32(0),
             losses={k: Mean.zero() for k in learner.metric_names})
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
@@ -398,7 +407,7 @@ class Trainer:
             episode_mask=jnp.arange(E) < acc.count, episode_count=acc.count,
             train_triggers=acc.triggers, train_unsafe=acc.unsafe,
             train_fallback_uncertified=acc.fallback_uncertified, train_reasons=acc.reasons,
-            train_no_slot=acc.no_slot,
+            train_no_slot=acc.no_slot, train_plan_rejected=acc.plan_rejected,
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},

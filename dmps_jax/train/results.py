@@ -18,10 +18,12 @@ the row, so rows can be cut back to a checkpoint on resume):
 - eval: ``step, seed, return_mean, return_std, length, triggers_per_episode,
   unsafe_per_episode`` (means over the evaluation episodes)
 - episodes: ``step, seed, return, length, triggers, unsafe``
-- train: ``step, seed, triggers, unsafe, fallback_uncertified, no_slot, episodes, episode_cost,
-  reasons, plan_first_certified, plan_score, learner`` (counts in the chunk;
+- train: ``step, seed, triggers, unsafe, fallback_uncertified, no_slot, plan_rejected, episodes,
+  episode_cost, reasons, plan_first_certified, plan_score, learner`` (counts in the chunk;
   ``fallback_uncertified``: steps whose shield fallback was not certified, 0 whenever the
   guarantee holds; ``no_slot``: triggers that found no free planner slot and ran the backup;
+  ``plan_rejected`` (absent in rows written before it existed, read as 0): planner first
+  actions the shield's re-check rejected, the backup ran instead;
   ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
@@ -122,10 +124,16 @@ ROW_FIELDS = {
 }
 
 
+#: fields added to a file's rows after runs were already written: a row may lack them (an older
+#: run's row, read as 0 by the summary), and has them when a current trainer wrote it
+OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int}}
+
+
 def _row_fields(path: Path) -> dict | None:
     for name, fields in ROW_FIELDS.items():
         if path.name == Path(name).name:
-            return fields
+            return {**fields, **{k: (tp, "optional")
+                                 for k, tp in OPTIONAL_ROW_FIELDS.get(name, {}).items()}}
     return None
 
 
@@ -135,11 +143,15 @@ def _row_problem(row: Any, fields: dict | None) -> str | None:
         return f"not a JSON object ({type(row).__name__})"
     if fields is None:
         return None
-    if set(row) != set(fields):
-        missing, extra = sorted(set(fields) - set(row)), sorted(set(row) - set(fields))
+    required = {k for k, tp in fields.items() if not isinstance(tp, tuple)}
+    if not required <= set(row) <= set(fields):
+        missing, extra = sorted(required - set(row)), sorted(set(row) - set(fields))
         return ("fields " + (f"missing {missing}" if missing else "")
                 + (" and " if missing and extra else "") + (f"unexpected {extra}" if extra else ""))
     for k, tp in fields.items():
+        if k not in row:
+            continue
+        tp = tp[0] if isinstance(tp, tuple) else tp
         v = row[k]
         if tp is int:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -168,7 +180,8 @@ class JsonlScan:
 
 def scan_jsonl(path: str | os.PathLike) -> JsonlScan:
     """Read a ``.jsonl`` metrics file and validate every line (a JSON object; for the three
-    metrics files exactly the fields of `ROW_FIELDS` with their types). A missing file is empty.
+    metrics files exactly the fields of `ROW_FIELDS` with their types, plus any of
+    `OPTIONAL_ROW_FIELDS`). A missing file is empty.
     An unterminated last line is reported as a problem *and* flagged ``torn_tail``."""
     path = Path(path)
     if not path.exists():
@@ -413,6 +426,7 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
             "unsafe": int(np.asarray(metrics.train_unsafe[i])),
             "fallback_uncertified": int(np.asarray(metrics.train_fallback_uncertified[i])),
             "no_slot": int(np.asarray(metrics.train_no_slot[i])),
+            "plan_rejected": int(np.asarray(metrics.train_plan_rejected[i])),
             "episodes": int(mask[i].sum()),
             "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
             "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},
@@ -471,6 +485,7 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
         row["train_unsafe_total"] = int(sum(r["unsafe"] for r in tr))
         row["train_triggers_total"] = int(sum(r["triggers"] for r in tr))
         row["train_fallback_uncertified_total"] = int(sum(r["fallback_uncertified"] for r in tr))
+        row["train_plan_rejected_total"] = int(sum(r.get("plan_rejected", 0) for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
         costs = [(r["episode_cost"], r["episodes"]) for r in tr if r["episode_cost"] is not None]
         n_ep = sum(n for _, n in costs)
@@ -693,14 +708,18 @@ def _load_average() -> list[float] | None:
 
 
 def device_info() -> dict[str, Any]:
-    """JAX backend and devices (imports jax)."""
+    """JAX backend and devices, and whether the backend contracts multiply-adds
+    (`dmps_jax.rounding.fma_contraction`; imports jax)."""
     import jax
+
+    from dmps_jax.rounding import fma_contraction
     devs = jax.devices()
     return {
         "backend": jax.default_backend(),
         "device_count": len(devs),
         "devices": sorted({f"{d.platform}:{getattr(d, 'device_kind', '?')}" for d in devs}),
         "x64": bool(jax.config.read("jax_enable_x64")),
+        "fma_contraction": fma_contraction(),
     }
 
 

@@ -1,0 +1,81 @@
+"""One float32 rounding of the model in every compilation: the premise of the shields' guarantee.
+
+A shield certifies the successor ``dynamics(s, a)`` it computes itself (in its check, or in the
+planner's batched look-ahead), and the env then executes ``dynamics(s, a)`` again, in another
+compilation. XLA's CPU backend contracts a multiply feeding an add into one fused multiply-add
+(one rounding instead of two) wherever its code generator chooses, and the choice differs
+between compilations of the same function; so the certified and the executed successor can
+differ in the last bit, and a certificate whose margin is below float32 rounding fails on the
+executed state (``docs/shield_soundness.md`` has the case that showed it). Without contraction,
+every XLA CPU elementwise operation is rounded once, as IEEE specifies, in every compilation,
+so the certified trajectory is the executed one, bit for bit.
+
+`configure_xla_flags` (called when `dmps_jax` is imported, before any computation) caps XLA's
+CPU instruction set at AVX, the last x86 level without FMA instructions, by appending
+``--xla_cpu_max_isa=AVX`` to ``XLA_FLAGS``. It leaves ``XLA_FLAGS`` alone when it already names
+``xla_cpu_max_isa``, on a machine that is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set
+(the user's choice; the guarantee then rests on a premise this module cannot check). The flag
+only acts if no JAX computation ran before `dmps_jax` was imported. Measured on the project's
+2-core AMD EPYC: a paper-profile DMPS training chunk ran as fast with it (42.1 s) as without it
+(43.3 s) (``docs/shield_soundness.md``).
+
+`fma_contraction()` tests the running backend: True when it contracts (the flag came too late,
+was overridden, or the backend is a GPU, whose compiler always contracts). The trainer warns
+with `RoundingWarning` then, and ``provenance.json`` records the result.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import platform
+import warnings
+
+FLAG = "--xla_cpu_max_isa=AVX"
+OPT_OUT = "DMPS_JAX_ALLOW_FMA"
+
+
+class RoundingWarning(UserWarning):
+    """The backend contracts multiply-adds: certified and executed successors may differ in
+    the last bit, so the shields' zero-violation guarantee does not hold exactly."""
+
+
+def configure_xla_flags(environ=None) -> bool:
+    """Append `FLAG` to ``environ["XLA_FLAGS"]`` (default ``os.environ``) unless it names
+    ``xla_cpu_max_isa`` already, the machine is not x86-64, or `OPT_OUT` is ``"1"``. Returns
+    whether it appended."""
+    environ = os.environ if environ is None else environ
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get(OPT_OUT) == "1" or "xla_cpu_max_isa" in flags:
+        return False
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
+    return True
+
+
+@functools.lru_cache(maxsize=None)
+def fma_contraction() -> bool:
+    """Whether the default JAX backend contracts ``v + a * c`` into one rounding (compiles one
+    tiny probe once per process; imports jax)."""
+    import jax
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    v = rng.uniform(-1.0, 1.0, 1024).astype(np.float32)
+    a = rng.uniform(-1.0, 1.0, 1024).astype(np.float32)
+    c = np.float32(0.1)
+    got = np.asarray(jax.jit(lambda v, a: v + a * c)(v, a))
+    return bool(np.any(got != v + a * c))
+
+
+def warn_if_contracting(stacklevel: int = 2) -> bool:
+    """`fma_contraction()`, with a `RoundingWarning` when True."""
+    contracting = fma_contraction()
+    if contracting:
+        warnings.warn(
+            "the JAX backend contracts multiply-adds (FMA), so a shield's certified successor "
+            "and the executed one can differ in the last bit and the zero-violation guarantee "
+            "does not hold exactly; on CPU import dmps_jax before any JAX computation, or set "
+            f"XLA_FLAGS={FLAG} (docs/shield_soundness.md)", RoundingWarning,
+            stacklevel=stacklevel)
+    return contracting

@@ -1,0 +1,158 @@
+"""One float32 rounding of the model in every compilation (`dmps_jax.rounding`).
+
+(a) importing dmps_jax caps XLA's CPU code generation below FMA, so this process does not
+contract multiply-adds; with the opt-out it does, and the trainer warns;
+(b) the soundness hole this closes, on its own state: the paper-profile DMPS training with
+H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action on a
+look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
+roundings; the two differ in the last bit of one speed, and only the planner's one is
+certified. Without contraction the look-ahead is the executed step, bit for bit;
+(c) on every benchmark, the planner's batched look-ahead equals the executed steps bit for bit.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmps_jax.envs import BENCHMARKS, make
+from dmps_jax.rounding import FLAG, OPT_OUT, configure_xla_flags, fma_contraction
+from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.recoverable import certify_state
+from selection import benchmarks
+
+X86 = platform.machine().lower() in ("x86_64", "amd64")
+
+
+def _cpu_has_fma() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " fma" in line for line in f)
+    except OSError:
+        return False
+
+
+def _bits(values) -> np.ndarray:
+    return np.asarray(values, np.uint32).view(np.float32)
+
+
+# the incident (runs/hole_h1, seed 1, step 144,266), as float32 bit patterns
+INCIDENT_POS = _bits([1059272450, 1063606815])
+INCIDENT_VEL = _bits([1053858143, 3180933151])
+INCIDENT_HAZARD = _bits([1069380118, 3204901852])
+INCIDENT_ACTION = _bits([1065350390, 1065353216])     # (0.99983156, 1.0), the planner's
+
+
+# ================================================================== (a) the flag
+def test_configure_xla_flags_appends_once_and_respects_the_user():
+    env = {}
+    assert configure_xla_flags(env) == X86
+    if X86:
+        assert env["XLA_FLAGS"] == FLAG
+        assert not configure_xla_flags(env) and env["XLA_FLAGS"] == FLAG   # not twice
+        env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        assert configure_xla_flags(env)
+        assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {FLAG}"
+    env = {"XLA_FLAGS": "--xla_cpu_max_isa=AVX2"}                          # the user's choice
+    assert not configure_xla_flags(env) and env["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
+    env = {OPT_OUT: "1"}
+    assert not configure_xla_flags(env) and "XLA_FLAGS" not in env
+
+
+@pytest.mark.skipif(not X86 or jax.default_backend() != "cpu", reason="x86-64 CPU only")
+def test_this_process_does_not_contract():
+    if os.environ.get(OPT_OUT) == "1" or FLAG not in os.environ.get("XLA_FLAGS", ""):
+        pytest.skip("the flag was overridden for this test run")
+    assert not fma_contraction()
+
+
+@pytest.mark.skipif(not X86 or not _cpu_has_fma(), reason="needs an x86-64 CPU with FMA")
+def test_opt_out_contracts_and_the_trainer_warns():
+    code = textwrap.dedent("""
+        import warnings
+        import dmps_jax
+        from dmps_jax.rounding import RoundingWarning, fma_contraction
+        from dmps_jax.train.config import make_config
+        from dmps_jax.train.loop import make_train
+        from dmps_jax.train.results import device_info
+        assert fma_contraction()
+        assert device_info()["fma_contraction"] is True
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            make_train(make_config("single-gate-point", total_steps=500, warmup_steps=250,
+                                   chunk_steps=250, eval_every=250))
+        assert any(issubclass(w.category, RoundingWarning) for w in caught), caught
+        print("ok")
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env[OPT_OUT] = "1"
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
+# ================================================================== (b) the incident
+def test_incident_lookahead_is_the_executed_step():
+    env, params = make("double-gates+-point")
+    state = env.reset(jax.random.PRNGKey(0), params)[1].replace(
+        pos=jnp.asarray(INCIDENT_POS), vel=jnp.asarray(INCIDENT_VEL),
+        hazard=jnp.asarray(INCIDENT_HAZARD), steps=jnp.int32(245))
+    action = jnp.asarray(INCIDENT_ACTION)
+    # the planner's look-ahead: 128 open-loop candidates, the incident's action at index 116
+    planner = ShootingPlanner(horizon=1)
+    rng = np.random.default_rng(0)
+    seqs = rng.uniform(-1, 1, (128, 1, 2)).astype(np.float32)
+    seqs[116, 0] = INCIDENT_ACTION
+    traj = jax.jit(lambda s, q: planner._rollout_open_loop(env, params, s, q))(
+        state, jnp.asarray(seqs))
+    looked = jax.tree_util.tree_map(lambda x: x[116, 1], traj)
+    executed = jax.jit(lambda k, s, a: env.step(k, s, a, params))(
+        jax.random.PRNGKey(1), state, action)[5]["final_state"]
+    # both are the two-rounding value of v + a dt (numpy float32: one rounding per operation)
+    dt = np.float32(params.dt)
+    two_roundings = INCIDENT_VEL + INCIDENT_ACTION * dt
+    np.testing.assert_array_equal(np.asarray(looked.vel), two_roundings)
+    np.testing.assert_array_equal(np.asarray(executed.vel), two_roundings)
+    np.testing.assert_array_equal(np.asarray(looked.pos), np.asarray(executed.pos))
+    # the executed successor is not certified: its backup reaches the outer wall of ring 1 ...
+    check = jax.jit(lambda s: certify_state(env, params, s))
+    assert not bool(check(executed).certified)
+    # ... while the one-rounding successor the trainer's planner computed was, by 1e-7
+    one_rounding = (INCIDENT_VEL.astype(np.float64)
+                    + INCIDENT_ACTION.astype(np.float64) * np.float64(dt)).astype(np.float32)
+    assert not np.array_equal(one_rounding, two_roundings)
+    assert np.max(np.abs(one_rounding - two_roundings)) < 1e-7
+    assert bool(check(executed.replace(vel=jnp.asarray(one_rounding))).certified)
+
+
+# ================================================================== (c) every benchmark
+@pytest.mark.parametrize("name", benchmarks(BENCHMARKS))
+def test_batched_lookahead_equals_the_executed_steps(name):
+    env, params = make(name)
+    H, N = 3, 64
+    planner = ShootingPlanner(horizon=H, num_candidates=N)
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    step = jax.jit(lambda k, s, a: env.step(k, s, a, params)[5]["final_state"])
+    rollout = jax.jit(lambda s, q: planner._rollout_open_loop(env, params, s, q))
+    mismatches = 0
+    for i, key in enumerate(keys):
+        state = env.reset(key, params)[1]
+        seqs = jax.random.uniform(jax.random.fold_in(key, i), (N, H, env.action_dim),
+                                  jnp.float32, -1.0, 1.0)
+        traj = rollout(state, seqs)
+        for n in range(0, N, 8):
+            s = state
+            for h in range(H):
+                s = step(key, s, seqs[n, h])
+                looked = jax.tree_util.tree_map(lambda x: x[n, h + 1], traj)
+                for a, b in zip(jax.tree_util.tree_leaves(looked), jax.tree_util.tree_leaves(s)):
+                    mismatches += int(not np.array_equal(np.asarray(a), np.asarray(b)))
+    assert mismatches == 0
