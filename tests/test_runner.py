@@ -45,6 +45,7 @@ def _chunk_metrics(step, S=2, E=3, eval_ran=True, seed_offset=0.0):
         "train_fallback_uncertified": np.array([0, 0][:S], np.int32),
         "episode_count": mask.sum(1).astype(np.int32),
         "train_no_slot": np.array([0, 2][:S], np.int32),
+        "train_plan_rejected": np.array([1, 0][:S], np.int32),
         "train_reasons": np.array([[5, 2, 1, 0, 0], [4, 3, 0, 1, 0]][:S], np.int32),
         "plan_first_certified": np.array([1.0, np.nan][:S], np.float32),
         "plan_score": np.array([2.5, np.nan][:S], np.float32),
@@ -76,10 +77,32 @@ def test_rows_from_chunk_metrics():
     assert tr[0]["reasons"] == {"certified": 5, "unsafe_next": 2, "unsafe_backup": 1,
                                 "horizon_exhausted": 0, "invalid_action": 0}
     assert tr[0]["plan_first_certified"] == 1.0 and tr[0]["plan_score"] == 2.5
+    assert [r["plan_rejected"] for r in tr] == [1, 0]
     assert tr[0]["episode_cost"] == 0.0 and tr[0]["learner"]["critic_loss"] == 0.5
     # NaN becomes null in JSON
     row = json.loads(json.dumps(R.to_jsonable(tr[1])))
     assert row["learner"]["actor_loss"] is None and row["plan_score"] is None
+
+
+def test_train_rows_of_older_runs_lack_plan_rejected(tmp_path):
+    """``plan_rejected`` came after runs were written: a row without it is valid and counts 0,
+    a row with a bad value is refused, an unknown field still is."""
+    m = _chunk_metrics(500)
+    new = R.train_rows(m, [0, 1])
+    old = [{k: v for k, v in r.items() if k != "plan_rejected"} for r in new]
+    p = tmp_path / "metrics" / "train.jsonl"
+    with R.JsonlWriter(p) as w:
+        w.write(old + [{**r, "step": 1000} for r in new])
+    rows = R.read_jsonl(p)
+    assert len(rows) == 4
+    s = R.summarize([], rows, [0, 1], eval_episodes=4)
+    assert [r["train_plan_rejected_total"] for r in s["per_seed"]] == [1, 0]
+    for bad, match in ((dict(plan_rejected=-1), "plan_rejected=-1"),
+                       (dict(plan_rejected=1.5), "plan_rejected=1.5"),
+                       (dict(surprise=1), "unexpected")):
+        p.write_text(json.dumps(R.to_jsonable({**new[0], **bad})) + "\n")
+        with pytest.raises(R.MetricsError, match=match):
+            R.read_jsonl(p)
 
 
 def test_jsonl_writer_torn_line_and_truncate(tmp_path):
