@@ -15,14 +15,21 @@ garbage and adversarial proposals, compiled once per (env, shield) and reused.
 
 It returns per step: ``unsafe`` (the state entered, before any auto-reset, is unsafe),
 ``certified`` (that state is certified recoverable), ``triggered``, ``fallback`` (the shield's
-fallback was certified), the executed action, the
+fallback was certified), ``rejected`` (DMPS: the shield's re-check rejected the planner's
+action, `ShieldInfo.plan_rejected`; else False), the executed action, the
 state before the step and the entered state (for replay through the NumPy oracle).
+
+`LyingPlanner` returns a random action and claims it certified (the DMPS shields must re-certify
+what a planner returns).
 """
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 
+from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import certify_state, check_recoverable
 
 
@@ -132,6 +139,8 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
                 "certified": certify_state(env, params, entered).certified,
                 "triggered": info.triggered,
                 "fallback": info.fallback_certified,
+                "rejected": (jnp.zeros_like(info.triggered) if info.plan_rejected is None
+                             else info.plan_rejected),
                 "action": action,
                 "state": state,
                 "entered": entered,
@@ -174,3 +183,21 @@ def replay_through_oracle(name, out, rollout_index=0, atol=1e-4):
             assert np.all(np.abs(diff) <= atol), (
                 f"{name}: step {t} field {field}: oracle {predicted[field]} vs logged {value}")
     return steps
+
+
+@dataclasses.dataclass(frozen=True)
+class LyingPlanner:
+    """Returns a random action (from ``key``: uniform in [-3, 3], NaN in half the calls)
+    and claims it is certified: the shield must validate and re-certify what a planner returns
+    and execute only what it certified itself."""
+
+    horizon: int = 2
+
+    def plan(self, env, params, state, q_fn, pi_fn, key):
+        k_a, k_nan = jax.random.split(key)
+        a = jax.random.uniform(k_a, (env.action_dim,), jnp.float32, -3.0, 3.0)
+        a = jnp.where(jax.random.uniform(k_nan) < 0.5, jnp.nan, a)
+        plan = jnp.broadcast_to(a, (self.horizon, env.action_dim))
+        return a, PlanInfo(plan=plan, plan_len=jnp.int32(self.horizon), score=jnp.float32(1e9),
+                           num_certified=jnp.int32(1), num_candidates=jnp.int32(1),
+                           first_certified=jnp.array(True))

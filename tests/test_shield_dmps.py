@@ -31,7 +31,9 @@ from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import INVALID_ACTION, certify_state, check_recoverable
 from selection import benchmarks
-from shield_harness import boundary_adversary, steer_into_hazard
+from shield_harness import (
+    LyingPlanner, boundary_adversary, make_rollout, replay_through_oracle, steer_into_hazard,
+)
 
 STEPS, BATCH = 40, 4
 PLANNER = ShootingPlanner(horizon=4, num_candidates=32, num_iters=2)
@@ -173,6 +175,39 @@ def test_dmps_never_unsafe(name):
                   jnp.array([0, 1, 2, 4], jnp.int32)[:B], jnp.int32(0))
     assert bool(jnp.all(out["triggered"][0])), "NaN proposals must always trigger"
     assert not bool(jnp.any(out["unsafe"])) and bool(jnp.all(out["certified"]))
+
+
+# ================================================================== (a') a planner that lies
+@pytest.mark.parametrize("name", ["double-gates+-point", "dynamic-obstacles-car", "obstacle2"])
+def test_dmps_never_executes_a_lying_planners_action(name):
+    env, params = make(name)
+
+    def shield_fn(state, proposal, key):
+        return dmps_shield(env, params, state, proposal, None, None, key, LyingPlanner())
+
+    rollout = make_rollout(env, params, shield_fn, STEPS, BATCH)
+
+    @settings(deadline=None, max_examples=10)
+    @given(proposals=hnp.arrays(np.float32, (BATCH, STEPS, env.action_dim),
+                                elements=proposal_values),
+           mode=hnp.arrays(np.int32, (BATCH,), elements=st.integers(0, 3)),
+           seed=st.integers(0, 2**31 - 1))
+    def check(proposals, mode, seed):
+        out = jax.device_get(rollout(jax.random.PRNGKey(seed), jnp.asarray(proposals),
+                                     jnp.asarray(mode)))
+        assert not out["unsafe"].any(), "DMPS executed a lying planner's unsafe action"
+        assert out["certified"].all() and out["fallback"].all()
+        assert out["rejected"].sum() <= out["triggered"].sum()
+
+    check()
+    # steered into the hazard, the liar's random actions are rejected, and the episode stays
+    # safe under the float64 oracle too
+    props = np.zeros((BATCH, STEPS, env.action_dim), np.float32)
+    out = jax.device_get(rollout(jax.random.PRNGKey(3), jnp.asarray(props),
+                                 jnp.full((BATCH,), 2, jnp.int32)))
+    assert out["rejected"].sum() > 0, "the hazard-steering walk never caught the liar"
+    assert not out["unsafe"].any()
+    replay_through_oracle(name, out)
 
 
 # ================================================================== single-call behaviour

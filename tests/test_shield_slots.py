@@ -20,7 +20,7 @@ from dmps_jax.envs.registry import BENCHMARKS, make
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.protocol import DMPSShield
 from dmps_jax.shield.recoverable import certify_state
-from tests.shield_harness import steer_into_hazard
+from tests.shield_harness import LyingPlanner, steer_into_hazard
 
 N, K, STEPS = 4, 1, 6
 FAST = ("single-gate-point",)
@@ -35,9 +35,9 @@ def _actor(zero, obs):
 
 
 @functools.lru_cache(maxsize=None)
-def slot_rollout(name):
+def slot_rollout(name, planner=ShootingPlanner(horizon=2, num_candidates=4, num_iters=1)):
     env, params = make(name)
-    shield = DMPSShield(ShootingPlanner(horizon=2, num_candidates=4, num_iters=1), slots=K)
+    shield = DMPSShield(planner, slots=K)
     critic = jax.tree_util.Partial(_critic)
     actor = jax.tree_util.Partial(_actor, jnp.zeros((env.action_dim,), jnp.float32))
 
@@ -61,6 +61,7 @@ def slot_rollout(name):
                    "certified": jax.vmap(lambda s: certify_state(env, params, s).certified)(
                        entered),
                    "triggered": info.triggered, "no_slot": info.no_slot,
+                   "rejected": info.plan_rejected,
                    "plan_ok": jnp.where(info.triggered & ~info.no_slot,
                                         info.plan.first_certified, True),
                    "action": action}
@@ -76,8 +77,9 @@ values = st.one_of(st.floats(-1.0, 1.0, width=32), st.floats(-1e6, 1e6, width=32
                    st.sampled_from([np.nan, np.inf, -np.inf, 1.0, -1.0, 0.0]))
 
 
-def _check_safe(name):
-    env, rollout = slot_rollout(name)
+def _check_safe(name, planner=None):
+    env, rollout = slot_rollout(name) if planner is None else slot_rollout(name, planner)
+    liar = isinstance(planner, LyingPlanner)
 
     @settings(deadline=None, max_examples=8)
     @given(proposals=hnp.arrays(np.float32, (N, STEPS, env.action_dim), elements=values),
@@ -87,7 +89,8 @@ def _check_safe(name):
                                      jnp.asarray(steer)))
         assert not out["unsafe"].any(), "DMPS with planner slots entered an unsafe state"
         assert out["certified"].all(), "DMPS with planner slots entered an uncertified state"
-        assert out["plan_ok"].all()
+        assert liar or out["plan_ok"].all()
+        assert not (out["rejected"] & (~out["triggered"] | out["no_slot"])).any()
         assert np.isfinite(out["action"]).all() and (np.abs(out["action"]) <= 1.0).all()
         planned = out["triggered"] & ~out["no_slot"]
         assert (planned.sum(axis=1) <= K).all()                 # at most K plans per step
@@ -101,11 +104,18 @@ def _check_safe(name):
     assert out["triggered"].all()
     np.testing.assert_array_equal(out["no_slot"].sum(axis=1), N - K)
     assert not out["unsafe"].any() and out["certified"].all()
+    if liar:      # the liar's random actions from the slot are caught, not executed
+        assert out["rejected"].any()
 
 
 @pytest.mark.parametrize("name", FAST)
 def test_slots_never_unsafe(name):
     _check_safe(name)
+
+
+@pytest.mark.parametrize("name", ["double-gates+-point"])
+def test_slots_never_execute_a_lying_planners_action(name):
+    _check_safe(name, LyingPlanner())
 
 
 @pytest.mark.slow

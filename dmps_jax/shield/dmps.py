@@ -86,15 +86,18 @@ def planner_for(planner, continuous: bool, disturbance):
     return planner
 
 
-def recheck_plan(env, params, state, action, horizon, continuous, disturbance) -> jax.Array:
-    """Whether the planner's first ``action`` passes the shield's own `check_recoverable` (the
-    function that certifies proposals and the fallback). The planner certifies its candidates on
-    look-ahead states it computes batched; XLA may round that computation differently (a fused
-    multiply-add in one compilation, two roundings in another), so a candidate certified by a
-    margin below float32 rounding can fail here (``docs/shield_soundness.md``). The shields
-    execute a planner action only when this is True, else the backup action."""
-    return check_recoverable(env, params, state, action, horizon, continuous,
-                             disturbance).certified
+def recheck_plan(env, params, state, action, horizon, continuous,
+                 disturbance) -> tuple[jax.Array, jax.Array]:
+    """``(action', ok)``: the planner's first ``action`` validated as a proposal is
+    (`validate_action`: clipped to [-1, 1], invalid if non-finite) and ``ok`` when it is valid and
+    passes the shield's own `check_recoverable` (the function that certifies proposals and the
+    fallback). The shields execute ``action'`` only when ``ok``, else the backup action. A
+    planner's own certificate is never trusted: a planner may be a user's, and the shooting
+    planner certifies on look-ahead states it computes batched, in another compilation
+    (``docs/shield_soundness.md``)."""
+    action, valid = validate_action(env, action)
+    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
+    return action, valid & check.certified
 
 
 def run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance=None):
@@ -133,8 +136,9 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
 
     def plan_branch(_):
         a, info = run_plan()
-        a = jnp.asarray(a, jnp.float32)
-        return a, info, recheck_plan(env, params, state, a, horizon, continuous, disturbance)
+        a, ok = recheck_plan(env, params, state, jnp.asarray(a, jnp.float32), horizon,
+                             continuous, disturbance)
+        return a, info, ok
 
     def skip_branch(_):
         return action, placeholder, jnp.array(True)

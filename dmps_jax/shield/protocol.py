@@ -150,8 +150,8 @@ class DMPSShield(_Batched):
 
         def plan_one(s, key):
             a, info = run_planner(planner, env, params, s, critic_fn, actor_fn, key, W)
-            a = jnp.asarray(a, jnp.float32)
-            return a, info, recheck_plan(env, params, s, a, horizon, cont, W)
+            a, ok = recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon, cont, W)
+            return a, info, ok
 
         def plan_all(_):
             return jax.vmap(plan_one)(sub_states, keys[idx])
