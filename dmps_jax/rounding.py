@@ -6,7 +6,7 @@ compilation. XLA's CPU backend contracts a multiply feeding an add into one fuse
 (one rounding instead of two) wherever its code generator chooses, and the choice differs
 between compilations of the same function; so the certified and the executed successor can
 differ in the last bit, and a certificate whose margin is below float32 rounding fails on the
-executed state (``docs/shield_soundness.md`` has the case that showed it). Without contraction,
+executed state (``docs/safety.md`` has the case that showed it). Without contraction,
 every XLA CPU elementwise operation is rounded once, as IEEE specifies, in every compilation,
 so the certified trajectory is the executed one, bit for bit.
 
@@ -17,7 +17,7 @@ CPU instruction set at AVX, the last x86 level without FMA instructions, by appe
 (the user's choice; the guarantee then rests on a premise this module cannot check). The flag
 only acts if no JAX computation ran before `dmps_jax` was imported. Measured on the project's
 2-core AMD EPYC: a paper-profile DMPS training chunk ran as fast with it (42.1 s) as without it
-(43.3 s) (``docs/shield_soundness.md``).
+(43.3 s) (``docs/safety.md``).
 
 `fma_contraction()` tests the running backend: True when it contracts (the flag came too late,
 was overridden, or the backend is a GPU, whose compiler always contracts). The trainer warns
@@ -76,6 +76,6 @@ def warn_if_contracting(stacklevel: int = 2) -> bool:
             "the JAX backend contracts multiply-adds (FMA), so a shield's certified successor "
             "and the executed one can differ in the last bit and the zero-violation guarantee "
             "does not hold exactly; on CPU import dmps_jax before any JAX computation, or set "
-            f"XLA_FLAGS={FLAG} (docs/shield_soundness.md)", RoundingWarning,
+            f"XLA_FLAGS={FLAG} (docs/safety.md)", RoundingWarning,
             stacklevel=stacklevel)
     return contracting

@@ -8,12 +8,17 @@ recorded on the trainer *before* it became a composition of learner, shield and 
 (``python tests/test_trainer_regression.py --write`` on that code); the test asserts that the
 refactored trainer reproduces them bit for bit on CPU (the arithmetic and the PRNG key
 derivation are unchanged, see ``docs/trainer_contract.md``). On another backend the floating
-point results may differ in the last bits; there the test is skipped.
+point results may differ in the last bits; there the test is skipped. The values were recorded
+with XLA's fused multiply-adds, before importing `dmps_jax` capped XLA's CPU code below FMA
+(`dmps_jax.rounding`), so each case is compared in a subprocess that opts out
+(``DMPS_JAX_ALLOW_FMA=1``), where the trainer's arithmetic is the recorded one.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -99,16 +104,22 @@ def _state_parts(state):
             s.episode.ret, s.episode.length, s.episode.triggers, s.episode.unsafe)
 
 
-@pytest.fixture(scope="module")
-def golden():
-    return json.loads(GOLDEN.read_text())
-
-
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="bitwise golden values are CPU's")
 @pytest.mark.parametrize("case", [c if c == DEFAULT_CASE else pytest.param(
     c, marks=pytest.mark.slow) for c in CASES], ids=_case_id)
-def test_same_seeds_give_the_same_metrics(case, golden):
-    want = golden[_case_id(case)]
+def test_same_seeds_give_the_same_metrics(case):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    root = str(Path(__file__).resolve().parents[1])
+    env.update(DMPS_JAX_ALLOW_FMA="1", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p))
+    out = subprocess.run([sys.executable, __file__, "--check", _case_id(case)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and out.stdout.strip().endswith("same"), (
+        out.stdout[-3000:] + out.stderr[-3000:])
+
+
+def compare(case, want) -> None:
+    """Assert that ``case`` reproduces the golden values ``want`` bit for bit."""
     got = fingerprint(case)
     assert len(got["chunks"]) == len(want["chunks"])
     for i, (g, w) in enumerate(zip(got["chunks"], want["chunks"])):
@@ -119,8 +130,15 @@ def test_same_seeds_give_the_same_metrics(case, golden):
 
 
 if __name__ == "__main__":
-    if "--write" not in sys.argv:
-        sys.exit("usage: python tests/test_trainer_regression.py --write")
-    out = {_case_id(c): fingerprint(c) for c in CASES}
-    GOLDEN.write_text(json.dumps(out, indent=1) + "\n")
-    print(f"wrote {GOLDEN}")
+    from dmps_jax.rounding import fma_contraction
+    assert fma_contraction(), "the golden values need FMA contraction (DMPS_JAX_ALLOW_FMA=1)"
+    if sys.argv[1:2] == ["--check"]:
+        case = next(c for c in CASES if _case_id(c) == sys.argv[2])
+        compare(case, json.loads(GOLDEN.read_text())[sys.argv[2]])
+        print("same")
+    elif "--write" in sys.argv:
+        out = {_case_id(c): fingerprint(c) for c in CASES}
+        GOLDEN.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {GOLDEN}")
+    else:
+        sys.exit("usage: python tests/test_trainer_regression.py --write | --check CASE")

@@ -94,7 +94,7 @@ def recheck_plan(env, params, state, action, horizon, continuous,
     fallback). The shields execute ``action'`` only when ``ok``, else the backup action. A
     planner's own certificate is never trusted: a planner may be a user's, and the shooting
     planner certifies on look-ahead states it computes batched, in another compilation
-    (``docs/shield_soundness.md``)."""
+    (``docs/safety.md``)."""
     action, valid = validate_action(env, action)
     check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
     return action, valid & check.certified
