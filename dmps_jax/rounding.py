@@ -20,8 +20,9 @@ only acts if no JAX computation ran before `dmps_jax` was imported. Measured on 
 (43.3 s) (``docs/safety.md``).
 
 `fma_contraction()` tests the running backend: True when it contracts (the flag came too late,
-was overridden, or the backend is a GPU, whose compiler always contracts). The trainer warns
-with `RoundingWarning` then, and ``provenance.json`` records the result.
+was overridden, or the backend is a GPU, whose compiler always contracts). The shields warn
+with `RoundingWarning` then (once per place, when they are traced), and ``provenance.json``
+records the result.
 """
 from __future__ import annotations
 
@@ -56,7 +57,8 @@ def configure_xla_flags(environ=None) -> bool:
 @functools.lru_cache(maxsize=None)
 def fma_contraction() -> bool:
     """Whether the default JAX backend contracts ``v + a * c`` into one rounding (compiles one
-    tiny probe once per process; imports jax)."""
+    tiny probe once per process, eagerly even when called while a function is being traced;
+    imports jax)."""
     import jax
     import numpy as np
 
@@ -64,7 +66,8 @@ def fma_contraction() -> bool:
     v = rng.uniform(-1.0, 1.0, 1024).astype(np.float32)
     a = rng.uniform(-1.0, 1.0, 1024).astype(np.float32)
     c = np.float32(0.1)
-    got = np.asarray(jax.jit(lambda v, a: v + a * c)(v, a))
+    with jax.ensure_compile_time_eval():
+        got = np.asarray(jax.jit(lambda v, a: v + a * c)(v, a))
     return bool(np.any(got != v + a * c))
 
 

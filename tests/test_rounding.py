@@ -1,7 +1,7 @@
 """One float32 rounding of the model in every compilation (`dmps_jax.rounding`).
 
 (a) importing dmps_jax caps XLA's CPU code generation below FMA, so this process does not
-contract multiply-adds; with the opt-out it does, and the trainer warns;
+contract multiply-adds; with the opt-out it does, and the shields warn;
 (b) the soundness hole this closes, on its own state: the paper-profile DMPS training with
 H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action on a
 look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
@@ -74,21 +74,24 @@ def test_this_process_does_not_contract():
 
 
 @pytest.mark.skipif(not X86 or not _cpu_has_fma(), reason="needs an x86-64 CPU with FMA")
-def test_opt_out_contracts_and_the_trainer_warns():
+def test_opt_out_contracts_and_the_shields_warn():
     code = textwrap.dedent("""
         import warnings
         import dmps_jax
         from dmps_jax.rounding import RoundingWarning, fma_contraction
-        from dmps_jax.train.config import make_config
-        from dmps_jax.train.loop import make_train
         from dmps_jax.train.results import device_info
-        assert fma_contraction()
-        assert device_info()["fma_contraction"] is True
+        import jax, jax.numpy as jnp
+        from dmps_jax.envs import make
+        from dmps_jax.shield.mps import mps_shield
+        env, params = make("single-gate-point")
+        state = env.reset(jax.random.PRNGKey(0), params)[1]
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            make_train(make_config("single-gate-point", total_steps=500, warmup_steps=250,
-                                   chunk_steps=250, eval_every=250))
+            jax.jit(lambda s, a: mps_shield(env, params, s, a))(state, jnp.zeros(2))
         assert any(issubclass(w.category, RoundingWarning) for w in caught), caught
+        # the shield probed first, while it was traced; the probe's answer is the same after
+        assert fma_contraction()
+        assert device_info()["fma_contraction"] is True
         print("ok")
     """)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}

@@ -56,6 +56,7 @@ import jax.numpy as jnp
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
 )
@@ -122,6 +123,7 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
     validate_concrete_params(env, params)
     horizon = getattr(planner, "check_horizon", None)
     continuous = bool(continuous)
+    warn_if_contracting(stacklevel=3)
     planner = planner_for(planner, continuous, disturbance)
     action, valid = validate_action(env, proposed)
     check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)

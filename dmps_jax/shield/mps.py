@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, validate_action
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
 )
@@ -36,6 +37,7 @@ def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
     disturbance box (may be traced): the proposal and the fallback are certified for every
     disturbance sequence in ``W`` (`check_recoverable`, ``docs/robust.md``)."""
     validate_concrete_params(env, params)
+    warn_if_contracting(stacklevel=3)
     action, valid = validate_action(env, proposed)
     check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
     accept = valid & check.certified

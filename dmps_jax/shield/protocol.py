@@ -42,6 +42,7 @@ from dmps_jax.envs.base import validate_action
 from dmps_jax.shield.dmps import (
     _placeholder_info, dmps_shield, planner_for, recheck_plan, run_planner,
 )
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_concrete_params,
@@ -128,6 +129,7 @@ class DMPSShield(_Batched):
 
     def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name):
         validate_concrete_params(env, params)
+        warn_if_contracting(stacklevel=3)
         cont, W = self.continuous, self.disturbance
         horizon = getattr(self.planner, "check_horizon", None)
         planner = planner_for(self.planner, cont, W)

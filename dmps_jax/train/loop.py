@@ -51,7 +51,6 @@ import jax.numpy as jnp
 from flax import struct
 
 from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
-from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
@@ -165,7 +164,6 @@ class Trainer:
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
                  shield, actor_check=None):
         env.validate_params(env_params)
-        warn_if_contracting(stacklevel=3)
         if config.update_every != learner.update_every:
             raise ValueError(f"update_every: the learner updates every {learner.update_every} "
                              f"steps, the config says {config.update_every}")
