@@ -15,9 +15,8 @@ CPU instruction set at AVX, the last x86 level without FMA instructions, by appe
 ``--xla_cpu_max_isa=AVX`` to ``XLA_FLAGS``. It leaves ``XLA_FLAGS`` alone when it already names
 ``xla_cpu_max_isa``, on a machine that is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set
 (the user's choice; the guarantee then rests on a premise this module cannot check). The flag
-only acts if no JAX computation ran before `dmps_jax` was imported. Measured on the project's
-2-core AMD EPYC: a paper-profile DMPS training chunk ran as fast with it (42.1 s) as without it
-(43.3 s) (``docs/safety.md``).
+only acts if no JAX computation ran before `dmps_jax` was imported. Its cost is measured by
+``benchmarks/bench_rounding.py`` (``benchmarks/results/rounding_cpu.md``).
 
 `fma_contraction()` tests the running backend: True when it contracts (the flag came too late,
 was overridden, or the backend is a GPU, whose compiler always contracts). The shields warn

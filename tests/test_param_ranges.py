@@ -20,7 +20,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
+import platform
+import subprocess
+import sys
 import zlib
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -272,28 +277,57 @@ def test_mount_car_outside_the_box_fails_and_the_shield_reports_it():
     assert safe.all() and fallback.all()
 
 
-def test_obstacle_creep_without_rest_snap_is_reported():
-    """rest_snap = 0 (the reference update, refused by validate_params): from the certified
-    state (-1e-9, 2.5, 0, 0) next to the box, the braked point creeps in; the shield reports its
-    fallback uncertified no later than the step before it enters."""
-    env, params = make("obstacle")
-    p0 = params.replace(rest_snap=0.0)
-    s0 = StaticState(x=jnp.asarray([-1e-9, 2.5, 0.0, 0.0], jnp.float32), steps=jnp.int32(0))
-    assert bool(certify_state(env, p0, s0).certified)
+_CREEP = """
+import jax, jax.numpy as jnp, numpy as np
+import dmps_jax
+from dmps_jax.envs import make
+from dmps_jax.envs.static import StaticState
+from dmps_jax.rounding import fma_contraction
+from dmps_jax.shield import mps_shield
+from dmps_jax.shield.recoverable import certify_state
+env, params = make("obstacle")
+p0 = params.replace(rest_snap=0.0)
+s0 = StaticState(x=jnp.asarray([-1e-9, 2.5, 0.0, 0.0], jnp.float32), steps=jnp.int32(0))
+assert bool(certify_state(env, p0, s0).certified)
 
-    def rollout(p):
-        def step(s, _):
-            a, info = mps_shield(env, p, s, jnp.ones(2))        # into the box, always
-            n = env.dynamics(s, a, p)
-            return n, (env.is_safe(n, p), info.fallback_certified)
-        _, out = jax.lax.scan(step, s0, None, length=200)
-        return out
+def rollout(p):
+    def step(s, _):
+        a, info = mps_shield(env, p, s, jnp.ones(2))        # into the box, always
+        n = env.dynamics(s, a, p)
+        return n, (env.is_safe(n, p), info.fallback_certified)
+    _, out = jax.lax.scan(step, s0, None, length=200)
+    return out
 
-    safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(p0))
+safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(p0))
+if fma_contraction():
     assert not safe.all(), "the reference update no longer creeps: revisit the rest_snap bound"
     assert int(np.argmin(fallback)) <= int(np.argmin(safe))
-    safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(params))
-    assert safe.all() and fallback.all()
+else:
+    assert safe.all()
+safe, fallback = (np.asarray(a) for a in jax.jit(rollout)(params))
+assert safe.all() and fallback.all()
+print("creeps" if fma_contraction() else "holds")
+"""
+
+
+@pytest.mark.parametrize("allow_fma", ["1", "0"])
+def test_obstacle_creep_without_rest_snap_is_reported(allow_fma):
+    """rest_snap = 0 (the reference update, refused by validate_params): from the certified
+    state (-1e-9, 2.5, 0, 0) next to the box, the braked point creeps in where XLA contracts
+    multiply-adds (``DMPS_JAX_ALLOW_FMA=1`` on an FMA CPU; a GPU), and the shield reports its
+    fallback uncertified no later than the step before it enters; with one rounding per
+    operation (the default, `dmps_jax.rounding`) it stays out. The default rest_snap holds in
+    both. Each in its own process (the rounding is fixed when XLA starts)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    root = str(Path(__file__).resolve().parents[1])
+    env.update(DMPS_JAX_ALLOW_FMA=allow_fma, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p))
+    out = subprocess.run([sys.executable, "-c", _CREEP], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    verdict = out.stdout.strip().splitlines()[-1]
+    if allow_fma == "0" and platform.machine().lower() in ("x86_64", "amd64"):
+        assert verdict == "holds"
 
 
 # ------------------------------------------------------------------------- step counter

@@ -115,7 +115,8 @@ class StaticEnv(SafeEnv):
     "stopped" point creeps by up to ~7e-11 per backup step (obstacle; ~1.3e-6 in 20k steps;
     the exact bits depend on how XLA compiles the map and its inverse). Where |p| is large the
     creep is absorbed by rounding, but next to obstacle's ``px = 0`` edge it is not: measured
-    (jax 0.10.2, CPU), the `SafeEnv.is_stable` states ``(-1e-9, 2.5, 0, 0)`` and
+    (jax 0.10.2, CPU, with fused multiply-adds; `dmps_jax.rounding` turns them off, and then
+    these states hold, but a backend that contracts creeps), the `SafeEnv.is_stable` states ``(-1e-9, 2.5, 0, 0)`` and
     ``(-1e-7, 2.5, 0, 0)`` enter the box after 19 and 1679 backup steps, so the stable set
     would not be closed under the backup there. ``rest_snap = 1e-7`` (the point tasks'
     default) zeroes any velocity component below 1e-7 after the update, which makes every braked
