@@ -7,7 +7,8 @@ H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action
 look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
 roundings; the two differ in the last bit of one speed, and only the planner's one is
 certified. Without contraction the look-ahead is the executed step, bit for bit;
-(c) on every benchmark, the planner's batched look-ahead equals the executed steps bit for bit.
+(c) on every benchmark, the planner's batched look-ahead equals the executed steps bit for bit
+(which also needs the hazard angle's sum rounded before its wrap, `advance_hazard`).
 """
 from __future__ import annotations
 
@@ -140,9 +141,9 @@ def test_incident_lookahead_is_the_executed_step():
 @pytest.mark.parametrize("name", benchmarks(BENCHMARKS))
 def test_batched_lookahead_equals_the_executed_steps(name):
     env, params = make(name)
-    H, N = 3, 64
+    H, N = 8, 64       # 8 steps from 6 random starts: the hazards wrap at +-pi in most
     planner = ShootingPlanner(horizon=H, num_candidates=N)
-    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    keys = jax.random.split(jax.random.PRNGKey(7), 6)
     step = jax.jit(lambda k, s, a: env.step(k, s, a, params)[5]["final_state"])
     rollout = jax.jit(lambda s, q: planner._rollout_open_loop(env, params, s, q))
     mismatches = 0
@@ -151,7 +152,7 @@ def test_batched_lookahead_equals_the_executed_steps(name):
         seqs = jax.random.uniform(jax.random.fold_in(key, i), (N, H, env.action_dim),
                                   jnp.float32, -1.0, 1.0)
         traj = rollout(state, seqs)
-        for n in range(0, N, 8):
+        for n in range(0, N, 4):
             s = state
             for h in range(H):
                 s = step(key, s, seqs[n, h])

@@ -3,22 +3,20 @@
 ``tests/golden/trainer_metrics.json`` holds, for six small runs (TD3, MPS and DMPS on
 double-gates-point and obstacle; 16-16 nets, 500 env steps of which 250 warm-up, one update
 phase of 250 updates, two evaluations of 2 episodes, seeds 0 and 1), every chunk metric and a
-SHA-256 of the final learner parameters, replay buffer, observations and keys. They were
-recorded on the trainer *before* it became a composition of learner, shield and storage
-(``python tests/test_trainer_regression.py --write`` on that code); the test asserts that the
-refactored trainer reproduces them bit for bit on CPU (the arithmetic and the PRNG key
-derivation are unchanged, see ``docs/trainer_contract.md``). On another backend the floating
-point results may differ in the last bits; there the test is skipped. The values were recorded
-with XLA's fused multiply-adds, before importing `dmps_jax` capped XLA's CPU code below FMA
-(`dmps_jax.rounding`), so each case is compared in a subprocess that opts out
-(``DMPS_JAX_ALLOW_FMA=1``), where the trainer's arithmetic is the recorded one.
+SHA-256 of the final learner parameters, replay buffer, observations and keys. First recorded on
+the trainer *before* it became a composition of learner, shield and storage, and reproduced bit
+for bit by the composed trainer (``docs/trainer_contract.md``) until the arithmetic changed on
+purpose: one rounding per operation (`dmps_jax.rounding`: no fused multiply-adds) and the
+hazard angle's sum rounded before its wrap (`dmps_jax.envs.dynamics.advance_hazard`). The
+values were then recorded again (``python tests/test_trainer_regression.py --write``); the
+trainer just before the hazard change (commit 872b525, shields re-certifying planner actions)
+still matched the first recording under FMA on all six cases. On another backend, or where XLA contracts multiply-adds, the floating point results may
+differ in the last bits; there the test is skipped.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -26,6 +24,7 @@ import jax
 import numpy as np
 import pytest
 
+from dmps_jax.rounding import fma_contraction
 from dmps_jax.train.config import make_config
 from dmps_jax.train.loop import make_train
 
@@ -108,14 +107,9 @@ def _state_parts(state):
 @pytest.mark.parametrize("case", [c if c == DEFAULT_CASE else pytest.param(
     c, marks=pytest.mark.slow) for c in CASES], ids=_case_id)
 def test_same_seeds_give_the_same_metrics(case):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    root = str(Path(__file__).resolve().parents[1])
-    env.update(DMPS_JAX_ALLOW_FMA="1", JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p))
-    out = subprocess.run([sys.executable, __file__, "--check", _case_id(case)], env=env,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0 and out.stdout.strip().endswith("same"), (
-        out.stdout[-3000:] + out.stderr[-3000:])
+    if fma_contraction():
+        pytest.skip("the golden values are one rounding per operation's (dmps_jax.rounding)")
+    compare(case, json.loads(GOLDEN.read_text())[_case_id(case)])
 
 
 def compare(case, want) -> None:
@@ -130,15 +124,9 @@ def compare(case, want) -> None:
 
 
 if __name__ == "__main__":
-    from dmps_jax.rounding import fma_contraction
-    assert fma_contraction(), "the golden values need FMA contraction (DMPS_JAX_ALLOW_FMA=1)"
-    if sys.argv[1:2] == ["--check"]:
-        case = next(c for c in CASES if _case_id(c) == sys.argv[2])
-        compare(case, json.loads(GOLDEN.read_text())[sys.argv[2]])
-        print("same")
-    elif "--write" in sys.argv:
-        out = {_case_id(c): fingerprint(c) for c in CASES}
-        GOLDEN.write_text(json.dumps(out, indent=1) + "\n")
-        print(f"wrote {GOLDEN}")
-    else:
-        sys.exit("usage: python tests/test_trainer_regression.py --write | --check CASE")
+    if "--write" not in sys.argv:
+        sys.exit("usage: python tests/test_trainer_regression.py --write")
+    assert not fma_contraction(), "record the golden values with one rounding per operation"
+    out = {_case_id(c): fingerprint(c) for c in CASES}
+    GOLDEN.write_text(json.dumps(out, indent=1) + "\n")
+    print(f"wrote {GOLDEN}")

@@ -110,9 +110,12 @@ def advance_hazard(theta: Array, rate, dt, double_update: bool = False) -> Array
     """Move hazard angles by ``rate dt`` [rad] and wrap (`wrap_angle`). With ``double_update``
     (the reference ObstaclesCar), ``rate dt`` is added a second time *after* the wrap, so the
     returned angle can exceed pi by up to ``rate dt`` and the effective rate is ``2 rate``.
-    ``rate dt`` is computed in float32."""
+    ``rate dt`` is computed in float32. The sum is rounded before the wrap in every
+    compilation: without the barrier XLA may fold ``(theta + step) - 2 pi`` into ``theta +
+    (step - 2 pi)`` in one compiled function and not in another (one ulp apart, seen between the
+    planner's look-ahead and `step` on single-gate; ``docs/safety.md``)."""
     step = f32(rate) * f32(dt)
-    theta = wrap_angle(theta + step)
+    theta = wrap_angle(jax.lax.optimization_barrier(theta + step))
     if double_update:
         theta = theta + step
     return theta
