@@ -7,8 +7,9 @@ H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action
 look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
 roundings; the two differ in the last bit of one speed, and only the planner's one is
 certified. Without contraction the look-ahead is the executed step, bit for bit;
-(c) on every benchmark, the planner's batched look-ahead equals the executed steps bit for bit
-(which also needs the hazard angle's sum rounded before its wrap, `advance_hazard`).
+(c) on every benchmark, the planner's batched look-ahead, open loop and the backup's closed
+loop, equals the executed steps bit for bit (which also needs the hazard angle's sum rounded
+before its wrap, `advance_hazard`).
 """
 from __future__ import annotations
 
@@ -159,4 +160,40 @@ def test_batched_lookahead_equals_the_executed_steps(name):
                 looked = jax.tree_util.tree_map(lambda x: x[n, h + 1], traj)
                 for a, b in zip(jax.tree_util.tree_leaves(looked), jax.tree_util.tree_leaves(s)):
                     mismatches += int(not np.array_equal(np.asarray(a), np.asarray(b)))
+    assert mismatches == 0
+
+
+def _zero_actor(d, obs):
+    return jnp.zeros((d,), jnp.float32)
+
+
+@pytest.mark.parametrize("name", benchmarks(BENCHMARKS))
+def test_batched_backup_rollout_equals_the_executed_backup(name):
+    """The planner's closed-loop backup candidate (batched with the actor's and the uniform
+    ones) against the backup policy executed by `step`, from states 8 random steps into an
+    episode: the backup's branches (brake, move out) round alike too."""
+    from jax.tree_util import Partial
+
+    from dmps_jax.shield.planners.shooting import _seed_words
+    env, params = make(name)
+    H = 12
+    planner = ShootingPlanner(horizon=H, num_candidates=16)
+    pi = Partial(_zero_actor, env.action_dim)
+    step = jax.jit(lambda k, s, a: env.step(k, s, a, params)[5]["final_state"])
+    backup = jax.jit(lambda s: env.backup_action(s, params))
+    initial = jax.jit(lambda s, k: planner._initial_candidates(env, params, s, pi,
+                                                               _seed_words(k)))
+    mismatches = 0
+    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(11), 6)):
+        state = env.reset(key, params)[1]
+        for t in range(8):
+            state = step(key, state, jax.random.uniform(jax.random.fold_in(key, t),
+                                                        (env.action_dim,), jnp.float32, -1, 1))
+        _, traj = initial(state, key)
+        s = state
+        for h in range(H):
+            s = step(key, s, backup(s))
+            looked = jax.tree_util.tree_map(lambda x: x[0, h + 1], traj)
+            for a, b in zip(jax.tree_util.tree_leaves(looked), jax.tree_util.tree_leaves(s)):
+                mismatches += int(not np.array_equal(np.asarray(a), np.asarray(b)))
     assert mismatches == 0
