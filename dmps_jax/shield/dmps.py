@@ -54,9 +54,9 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
-from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
 )
@@ -89,10 +89,10 @@ def planner_for(planner, continuous: bool, disturbance):
 
 def recheck_plan(env, params, state, action, horizon, continuous,
                  disturbance) -> tuple[jax.Array, jax.Array]:
-    """``(action', ok)``: the planner's first ``action`` validated as a proposal is
-    (`validate_action`: clipped to [-1, 1], invalid if non-finite) and ``ok`` when it is valid and
-    passes the shield's own `check_recoverable` (the function that certifies proposals and the
-    fallback). The shields execute ``action'`` only when ``ok``, else the backup action. A
+    """``(action', ok)``: ``action'`` is the planner's first ``action`` validated like a proposal
+    (`validate_action`: clipped to [-1, 1]; invalid if non-finite), ``ok`` whether it is valid
+    and passes the shield's own `check_recoverable` (the function that certifies proposals and
+    the fallback). The shields execute ``action'`` only when ``ok``, else the backup action. A
     planner's own certificate is never trusted: a planner may be a user's, and the shooting
     planner certifies on look-ahead states it computes batched, in another compilation
     (``docs/safety.md``)."""

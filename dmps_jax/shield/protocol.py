@@ -39,10 +39,10 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import validate_action
+from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.dmps import (
     _placeholder_info, dmps_shield, planner_for, recheck_plan, run_planner,
 )
-from dmps_jax.rounding import warn_if_contracting
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.recoverable import (
     INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_concrete_params,
