@@ -116,12 +116,12 @@ class StaticEnv(SafeEnv):
     the exact bits depend on how XLA compiles the map and its inverse). Where |p| is large the
     creep is absorbed by rounding, but next to obstacle's ``px = 0`` edge it is not: measured
     (jax 0.10.2, CPU, with fused multiply-adds; `dmps_jax.rounding` turns them off, and then
-    these states hold, but a backend that contracts creeps), the `SafeEnv.is_stable` states ``(-1e-9, 2.5, 0, 0)`` and
-    ``(-1e-7, 2.5, 0, 0)`` enter the box after 19 and 1679 backup steps, so the stable set
-    would not be closed under the backup there. ``rest_snap = 1e-7`` (the point tasks'
-    default) zeroes any velocity component below 1e-7 after the update, which makes every braked
-    state an exact fixed point (tested), at a model difference below 1e-7 in velocity. Set it to
-    0 for the reference update exactly."""
+    these states hold, but a backend that contracts creeps), the `SafeEnv.is_stable` states
+    ``(-1e-9, 2.5, 0, 0)`` and ``(-1e-7, 2.5, 0, 0)`` enter the box after 19 and 1679 backup
+    steps, so the stable set would not be closed under the backup there. ``rest_snap = 1e-7``
+    (the point tasks' default) zeroes any velocity component below 1e-7 after the update, which
+    makes every braked state an exact fixed point (tested), at a model difference below 1e-7 in
+    velocity. Set it to 0 for the reference update exactly."""
 
     obs_low: ClassVar[tuple]
     obs_high: ClassVar[tuple]
