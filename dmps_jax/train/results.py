@@ -129,29 +129,30 @@ ROW_FIELDS = {
 OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int}}
 
 
-def _row_fields(path: Path) -> dict | None:
+def _row_fields(path: Path) -> tuple[dict, dict] | None:
+    """``(fields, optional_fields)`` of a metrics file's rows, None for another file."""
     for name, fields in ROW_FIELDS.items():
         if path.name == Path(name).name:
-            return {**fields, **{k: (tp, "optional")
-                                 for k, tp in OPTIONAL_ROW_FIELDS.get(name, {}).items()}}
+            return fields, OPTIONAL_ROW_FIELDS.get(name, {})
     return None
 
 
-def _row_problem(row: Any, fields: dict | None) -> str | None:
-    """Why ``row`` is not a valid row of a file with ``fields`` (None if it is)."""
+def _row_problem(row: Any, fields: tuple[dict, dict] | None) -> str | None:
+    """Why ``row`` is not a valid row of a file with ``fields`` = ``(required, optional)``
+    (`_row_fields`; None if it is)."""
     if not isinstance(row, dict):
         return f"not a JSON object ({type(row).__name__})"
     if fields is None:
         return None
-    required = {k for k, tp in fields.items() if not isinstance(tp, tuple)}
-    if not required <= set(row) <= set(fields):
-        missing, extra = sorted(required - set(row)), sorted(set(row) - set(fields))
+    required, optional = fields
+    fields = {**required, **optional}
+    if not set(required) <= set(row) <= set(fields):
+        missing, extra = sorted(set(required) - set(row)), sorted(set(row) - set(fields))
         return ("fields " + (f"missing {missing}" if missing else "")
                 + (" and " if missing and extra else "") + (f"unexpected {extra}" if extra else ""))
     for k, tp in fields.items():
         if k not in row:
             continue
-        tp = tp[0] if isinstance(tp, tuple) else tp
         v = row[k]
         if tp is int:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
