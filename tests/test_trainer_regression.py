@@ -122,9 +122,9 @@ FLOAT_METRICS = ("critic_loss", "actor_loss", "episode_return", "eval_return_mea
 
 def compare(case, want) -> None:
     """Assert that ``case`` reproduces the golden values ``want``: counts, lengths and steps
-    exactly, the float metrics bit for bit on the recording's CPU and within 1e-5 (relative)
-    on another CPU model, whose matmul blocking (cache sizes) may round a sum differently;
-    the final state's digest only where every float metric matched bit for bit."""
+    exactly, the float metrics within 1e-5 (relative; another CPU model's matmul blocking may
+    round a sum differently), and the final state's digest wherever every float metric
+    matched bit for bit (the recording's CPU model)."""
     got = fingerprint(case)
     assert len(got["chunks"]) == len(want["chunks"])
     bitwise = True
