@@ -474,11 +474,25 @@ def test_bad_configs_raise():
         PPO(obs_dim=1, action_dim=1, clip=1.5)
     with pytest.raises(ValueError, match="gamma"):
         CPO(obs_dim=1, action_dim=1, gamma=1.5)
-    agent = PPO(obs_dim=1, action_dim=1, minibatch_size=48)
+    agent = PPO(obs_dim=1, action_dim=1, minibatch_size=128)
     state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
     ro = jax.eval_shape(lambda: R.init_rollout(8, 8, 1, 1))
-    with pytest.raises(ValueError, match="multiple of minibatch_size"):
+    with pytest.raises(ValueError, match="at least minibatch_size"):
         jax.eval_shape(agent.update, state, ro, jax.random.PRNGKey(1))
+
+
+def test_minibatches_leave_out_a_fresh_remainder():
+    """A rollout that is no multiple of the minibatch size: each epoch's minibatches are
+    distinct samples, ``n % m`` left out, a different set in another epoch; when ``m``
+    divides ``n`` the minibatches are the whole permutation, as before."""
+    agent = PPO(obs_dim=1, action_dim=1, minibatch_size=64)
+    idx = [np.asarray(agent._minibatches(jax.random.PRNGKey(k), 2_000)) for k in range(2)]
+    for i in idx:
+        assert i.shape == (31, 64) and len(np.unique(i)) == 31 * 64 and i.max() < 2_000
+    left = [set(range(2_000)) - set(i.ravel().tolist()) for i in idx]
+    assert [len(x) for x in left] == [16, 16] and left[0] != left[1]
+    full = np.asarray(agent._minibatches(jax.random.PRNGKey(0), 1_984))
+    assert sorted(full.ravel().tolist()) == list(range(1_984))
 
 
 @pytest.mark.parametrize("algo", [PPO(**SMALL), PPO(lagrangian=True, **SMALL),

@@ -282,9 +282,9 @@ class OnPolicy:
     def _prepare(self, state: OnPolicyState, rollout: Rollout):
         """Values, GAE and normalised advantages, flattened to ``B = T * N`` samples."""
         n = rollout.reward.shape[0] * rollout.reward.shape[1]
-        if n % self.minibatch_size:
+        if n < self.minibatch_size:
             raise ValueError(f"{type(self).__name__}: the rollout's T * N = {n} samples must be "
-                             f"a multiple of minibatch_size = {self.minibatch_size}")
+                             f"at least minibatch_size = {self.minibatch_size}")
         obs, next_obs = self._norm(state, rollout.obs), self._norm(state, rollout.next_obs)
         vals = self._values(state.critics, jnp.stack([obs, next_obs]))   # (K, 2, T, N)
         v, nv = vals[:, 0], vals[:, 1]                                    # V(s), V(s') per critic
@@ -319,9 +319,14 @@ class OnPolicy:
         return state.replace(critics=critics, critics_opt=opt), mse[0], closs
 
     def _minibatches(self, key, n: int):
-        """A random partition of ``range(n)`` into minibatches, ``(n // m, m)`` indices."""
+        """``(n // m, m)`` indices: a random permutation of ``range(n)`` cut into minibatches of
+        ``m``; when ``m`` does not divide ``n``, the permutation's last ``n % m`` samples sit
+        this epoch out (a fresh permutation every epoch, so every sample is equally likely to;
+        OmniSafe's DataLoader keeps them as a smaller last minibatch instead, which fixed
+        shapes cannot). When ``m`` divides ``n`` this is the whole permutation."""
         m = self.minibatch_size
-        return jnp.reshape(jnp.argsort(jax.random.uniform(key, (n,))), (n // m, m))
+        perm = jnp.argsort(jax.random.uniform(key, (n,)))
+        return jnp.reshape(perm[:(n // m) * m], (n // m, m))
 
     def _finish(self, state: OnPolicyState, rollout: Rollout, ep_cost, seen) -> OnPolicyState:
         stats = update_stats(state.obs_stats, rollout.obs) if self.obs_normalize \
@@ -481,10 +486,10 @@ class OnPolicyLearner(Learner):
         if int(self.num_envs) < 1 or int(self.num_steps) < 1:
             raise ValueError(f"OnPolicyLearner: num_envs and num_steps must be >= 1, got "
                              f"{self.num_envs}, {self.num_steps}")
-        if (int(self.num_envs) * int(self.num_steps)) % self.algo.minibatch_size:
+        if int(self.num_envs) * int(self.num_steps) < self.algo.minibatch_size:
             raise ValueError(
                 f"OnPolicyLearner: num_envs * num_steps = {self.num_envs * self.num_steps} "
-                f"must be a multiple of minibatch_size = {self.algo.minibatch_size}")
+                f"must be at least minibatch_size = {self.algo.minibatch_size}")
         if int(self.warmup_steps) != 0:
             raise ValueError("OnPolicyLearner: warmup_steps must be 0 (every rollout is "
                              "on-policy)")

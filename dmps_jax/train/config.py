@@ -17,7 +17,11 @@ Profiles
   and noise as ``paper``, a smaller shooting planner (64 candidates x 2 iterations, H = 5)
   (what it reaches: ``tests/test_train_loop.py::test_dmps_quick_single_gate_point_improves``).
 - on-policy learners (ppo, ppo-lag, cpo) take the profile's benchmark but their own schedule
-  (`_on_policy_schedule`): rollouts of 128 steps of 64 (paper) / 16 (quick) envs per seed.
+  (`_on_policy_schedule`), 16 envs per seed, where one trainer step is 16 env steps: paper:
+  the TD3 family's env steps exactly (``total_steps`` = that budget / 16), rollouts of 125
+  steps (2,000 env steps per update), an evaluation every TD3 evaluation period; quick:
+  rollouts of 128 steps, 81,920 env steps. Hyper-parameters: OmniSafe's (``docs/learners.md``),
+  cost limit 1 per episode.
 
 ``chunk_steps`` (how many env steps one ``run_chunk`` call advances) must be a multiple of
 ``update_every`` and divide ``eval_every`` and ``total_steps``; checkpoints can only be taken at
@@ -476,16 +480,31 @@ def default_seed_mode() -> str:
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
-def _on_policy_schedule(bench_total: int, profile: str) -> dict:
-    """The on-policy schedule: rollouts of 128 steps of ``num_envs`` envs (paper: 64 envs,
-    8,192 env steps per update, about the TD3 budget of env steps rounded down to whole
-    evaluation periods of 1,280 steps per env; quick: 16 envs, 2,048 env steps per update,
-    81,920 env steps), MLPs 64-64 (OmniSafe's), no warm-up. A rollout holds a whole number of
-    PPO (64) and CPO (128) minibatches."""
+#: the on-policy paper schedule: ``_ON_POLICY_ENVS`` envs per seed, rollouts of
+#: ``_ON_POLICY_ROLLOUT`` steps each (2,000 env steps per update)
+_ON_POLICY_ENVS, _ON_POLICY_ROLLOUT = 16, 125
+
+
+def _on_policy_schedule(bench: dict, profile: str) -> dict:
+    """The on-policy schedule (MLPs 64-64, OmniSafe's; no warm-up). ``total_steps`` and
+    ``eval_every`` count trainer steps, each ``num_envs`` env steps.
+
+    - paper: the TD3 family's budget in env steps exactly: 16 envs per seed, rollouts of 125
+      steps (2,000 env steps per update, the largest size dividing every benchmark's budget
+      and evaluation period), ``total_steps = bench total / 16`` (210,000 env steps: 13,125
+      steps, 105 updates) and an evaluation every TD3 evaluation period (10,000 env steps;
+      road, road2d 4,000). 2,000 is no multiple of PPO's 64 or CPO's 128 minibatches: each
+      epoch leaves out a fresh random 16 / 80 samples (`dmps_jax.agents.ppo`).
+    - quick: 16 envs, rollouts of 128 steps (2,048 env steps per update), 81,920 env steps."""
     if profile == "paper":
-        total = max(1, bench_total // (64 * 1_280)) * 1_280
-        return dict(num_envs=64, update_every=128, warmup_steps=0, total_steps=total,
-                    eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
+        n, t = _ON_POLICY_ENVS, _ON_POLICY_ROLLOUT
+        total, period = bench["total_steps"], bench["eval_every"]
+        if total % (n * t) or period % (n * t):
+            raise ValueError(f"the on-policy paper schedule needs the budget ({total:,}) and "
+                             f"evaluation period ({period:,}) in multiples of {n * t:,} env steps")
+        return dict(num_envs=n, update_every=t, warmup_steps=0, total_steps=total // n,
+                    eval_every=period // n, hidden=(64, 64),
+                    chunk_steps=_default_chunk(total // n, period // n, t, cap=period // n))
     return dict(num_envs=16, update_every=128, warmup_steps=0, total_steps=5_120,
                 eval_every=1_280, chunk_steps=1_280, hidden=(64, 64))
 
@@ -515,7 +534,7 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
     preset_learner, shield = resolve_method(method)
     learner = preset_learner if learner is None else learner
     if learner in ON_POLICY:
-        d.update(_on_policy_schedule(bench["total_steps"], profile))
+        d.update(_on_policy_schedule(bench, profile))
     d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d
 
