@@ -96,4 +96,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from dmps_jax import configure_cpu_rounding
+    configure_cpu_rounding()   # before the first JAX computation
     main()

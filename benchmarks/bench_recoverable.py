@@ -139,4 +139,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from dmps_jax import configure_cpu_rounding
+    configure_cpu_rounding()   # before the first JAX computation
     main()

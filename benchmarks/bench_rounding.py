@@ -30,7 +30,8 @@ MODES = {"one rounding (default)": "0", "FMA allowed": "1"}
 
 
 def _worker(spec: dict, allow_fma: str, timeout: float) -> dict:
-    code = ("import json, sys; import dmps_jax; from dmps_jax.rounding import fma_contraction; "
+    code = ("import json, sys; import dmps_jax; dmps_jax.configure_cpu_rounding(); "
+            "from dmps_jax.rounding import fma_contraction; "
             "sys.path.insert(0, 'benchmarks'); import bench_train; "
             "spec = json.loads(sys.argv[1]); spec.pop('kind'); "
             "out = bench_train.worker_train(**spec); out['fma_contraction'] = fma_contraction(); "
@@ -107,4 +108,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from dmps_jax import configure_cpu_rounding
+    configure_cpu_rounding()   # before the first JAX computation
     sys.exit(main())

@@ -1,14 +1,16 @@
 """dmps_jax: provably safe RL by Dynamic Model Predictive Shielding in JAX.
 
-Importing the package first caps XLA's CPU code generation below FMA (`dmps_jax.rounding`: the
-shields need one float32 rounding of the model in every compilation), then registers the 13
-benchmarks with gymnasium (ids in `dmps_jax.wrappers.registration.GYM_IDS`, e.g.
-``dmps_jax/single-gate-point-v0``).
+Importing the package registers the 13 benchmarks with gymnasium (ids in
+`dmps_jax.wrappers.registration.GYM_IDS`, e.g. ``dmps_jax/single-gate-point-v0``) and changes
+nothing else outside it: no environment variable, no attribute of ``jax``.
+
+`configure_cpu_rounding()` (from `dmps_jax.rounding`) is the one process-wide setting, made
+explicitly, before the program's first JAX computation: it caps XLA's CPU code generation below
+FMA (``--xla_cpu_max_isa=AVX`` appended to ``XLA_FLAGS``) so that every compilation rounds the
+model once per float32 operation, as the shields' certificates assume. The package's own entry
+points (``experiments``, ``benchmarks``, ``examples``, the notebooks, the test session) call it.
 """
-from dmps_jax.rounding import configure_xla_flags as _configure_xla_flags
-
-_configure_xla_flags()
-
-from dmps_jax.wrappers.registration import register_envs as _register_envs  # noqa: E402
+from dmps_jax.rounding import configure_cpu_rounding  # noqa: F401  (re-exported)
+from dmps_jax.wrappers.registration import register_envs as _register_envs
 
 _register_envs()

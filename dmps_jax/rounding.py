@@ -10,24 +10,30 @@ executed state (``docs/safety.md`` has the case that showed it). Without contrac
 every XLA CPU elementwise operation is rounded once, as IEEE specifies, in every compilation,
 so the certified trajectory is the executed one, bit for bit.
 
-`configure_xla_flags` (called when `dmps_jax` is imported, before any computation) caps XLA's
-CPU instruction set at AVX, the last x86 level without FMA instructions, by appending
-``--xla_cpu_max_isa=AVX`` to ``XLA_FLAGS``. It leaves ``XLA_FLAGS`` alone when it already names
-``xla_cpu_max_isa``, on a machine that is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set
-(the user's choice; the guarantee then rests on a premise this module cannot check). The flag
-only acts if no JAX computation ran before `dmps_jax` was imported. Its cost is measured by
+`configure_cpu_rounding()` (also `dmps_jax.configure_cpu_rounding`) caps XLA's CPU instruction
+set at AVX, the last x86 level without FMA instructions, by appending ``--xla_cpu_max_isa=AVX``
+to ``os.environ["XLA_FLAGS"]``. It is an explicit call, like numpyro's
+``set_host_device_count``: importing `dmps_jax` changes nothing outside the package. XLA reads
+the flag when JAX starts its first backend (the first computation, not ``import jax``), so call
+it first thing in a program; this package's entry points do (``experiments``, ``benchmarks``,
+``examples``, the notebooks' first cell, ``tests/conftest.py``), and child processes inherit
+it. It leaves ``XLA_FLAGS`` alone when it already names ``xla_cpu_max_isa``, on a machine that
+is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set (the user's choice; the guarantee then
+rests on a premise this module cannot check), and raises ``RuntimeError`` when a JAX backend
+is already running (the flag could no longer act). Its cost is measured by
 ``benchmarks/bench_rounding.py`` (``benchmarks/results/rounding_cpu.md``).
 
-`fma_contraction()` tests the running backend: True when it contracts (the flag came too late,
-was overridden, or the backend is a GPU, whose compiler always contracts). The shields warn
-with `RoundingWarning` then (once per place, when they are traced), and ``provenance.json``
-records the result.
+`fma_contraction()` tests the running backend: True when it contracts (the flag was not set
+before JAX started, was overridden, or the backend is a GPU, whose compiler always contracts).
+The shields warn with `RoundingWarning` then (once per place, when they are traced), and
+``provenance.json`` records the result.
 """
 from __future__ import annotations
 
 import functools
 import os
 import platform
+import sys
 import warnings
 
 FLAG = "--xla_cpu_max_isa=AVX"
@@ -39,16 +45,44 @@ class RoundingWarning(UserWarning):
     the last bit, so the shields' zero-violation guarantee does not hold exactly."""
 
 
-def configure_xla_flags(environ=None) -> bool:
-    """Append `FLAG` to ``environ["XLA_FLAGS"]`` (default ``os.environ``) unless it names
-    ``xla_cpu_max_isa`` already, the machine is not x86-64, or `OPT_OUT` is ``"1"``. Returns
-    whether it appended."""
-    environ = os.environ if environ is None else environ
+def _backend_started() -> bool:
+    """Whether JAX has started a backend in this process (then XLA has read its flags). Never
+    imports jax nor starts a backend itself."""
+    if "jax" not in sys.modules:
+        return False
+    bridge = sys.modules.get("jax._src.xla_bridge")
+    if bridge is None:
+        return False
+    started = getattr(bridge, "backends_are_initialized", None)
+    if callable(started):
+        return bool(started())
+    return bool(getattr(bridge, "_backends", None))
+
+
+def configure_cpu_rounding(environ=None) -> bool:
+    """One float32 rounding per operation on XLA's CPU backend: append `FLAG` to
+    ``environ["XLA_FLAGS"]`` (default ``os.environ``, read when JAX starts its first backend)
+    unless `OPT_OUT` is ``"1"``, ``XLA_FLAGS`` names ``xla_cpu_max_isa`` already, or the machine
+    is not x86-64. Returns whether it appended.
+
+    Call it before the process's first JAX computation (importing jax and dmps_jax first is
+    fine). With the default ``environ``, if a JAX backend is already running it raises
+    ``RuntimeError`` instead (the flag could no longer act; restart the process, or set
+    ``XLA_FLAGS`` before it starts). Another mapping (e.g. the environment of a child process
+    about to be started) is only edited."""
+    own = environ is None
+    environ = os.environ if own else environ
     flags = environ.get("XLA_FLAGS", "")
     if environ.get(OPT_OUT) == "1" or "xla_cpu_max_isa" in flags:
         return False
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return False
+    if own and _backend_started():
+        raise RuntimeError(
+            "dmps_jax.configure_cpu_rounding() was called after JAX started a backend in this "
+            f"process, so {FLAG} can no longer take effect: call it before the first JAX "
+            f"computation, or start the process with XLA_FLAGS={FLAG} (or {OPT_OUT}=1 to allow "
+            "FMA contraction knowingly)")
     environ["XLA_FLAGS"] = f"{flags} {FLAG}".strip()
     return True
 
@@ -77,7 +111,7 @@ def warn_if_contracting(stacklevel: int = 2) -> bool:
         warnings.warn(
             "the JAX backend contracts multiply-adds (FMA), so a shield's certified successor "
             "and the executed one can differ in the last bit and the zero-violation guarantee "
-            "does not hold exactly; on CPU import dmps_jax before any JAX computation, or set "
-            f"XLA_FLAGS={FLAG} (docs/safety.md)", RoundingWarning,
+            "does not hold exactly; on CPU call dmps_jax.configure_cpu_rounding() before any "
+            f"JAX computation, or set XLA_FLAGS={FLAG} (docs/safety.md)", RoundingWarning,
             stacklevel=stacklevel)
     return contracting

@@ -15,7 +15,8 @@ import time
 
 from brax.training.agents.ppo import train as ppo
 
-from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper
+import dmps_jax
+from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat
 
 
 def main() -> None:
@@ -35,11 +36,13 @@ def main() -> None:
               f"cost {metrics['eval/episode_cost']:.0f}  "
               f"triggers {metrics['eval/episode_shield_triggered']:.1f}", flush=True)
 
-    ppo.train(env, num_timesteps=args.timesteps, episode_length=args.episode_length,
-              num_envs=16, batch_size=16, num_minibatches=4, unroll_length=20,
-              num_updates_per_batch=2, num_evals=5, num_eval_envs=16, seed=0,
-              progress_fn=progress)
+    with brax_compat():     # brax 0.14 under jax 0.10 (dmps_jax.wrappers.brax)
+        ppo.train(env, num_timesteps=args.timesteps, episode_length=args.episode_length,
+                  num_envs=16, batch_size=16, num_minibatches=4, unroll_length=20,
+                  num_updates_per_batch=2, num_evals=5, num_eval_envs=16, seed=0,
+                  progress_fn=progress)
 
 
 if __name__ == "__main__":
+    dmps_jax.configure_cpu_rounding()   # before the first JAX computation
     main()

@@ -53,4 +53,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    dmps_jax.configure_cpu_rounding()   # before the first JAX computation
     main()

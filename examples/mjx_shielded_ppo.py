@@ -21,9 +21,10 @@ from brax.envs.base import Wrapper
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import train as ppo
 
+import dmps_jax
 from dmps_jax.envs.mjx_reacher import MjxReacher
 from dmps_jax.shield.planners.shooting import ShootingPlanner
-from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper
+from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat
 
 
 class CostCounter(Wrapper):
@@ -65,11 +66,12 @@ def train(shield: str, timesteps: int, episode_length: int, seed: int) -> dict:
     networks = functools.partial(ppo_networks.make_ppo_networks,
                                  policy_hidden_layer_sizes=(32, 32),
                                  value_hidden_layer_sizes=(32, 32))
-    _, _, metrics = ppo.train(
-        env, num_timesteps=timesteps, episode_length=episode_length, num_envs=8,
-        batch_size=8, num_minibatches=4, unroll_length=10, num_updates_per_batch=4,
-        num_evals=2, num_eval_envs=8, learning_rate=3e-4, entropy_cost=1e-3, seed=seed,
-        network_factory=networks)
+    with brax_compat():     # brax 0.14 under jax 0.10 (dmps_jax.wrappers.brax)
+        _, _, metrics = ppo.train(
+            env, num_timesteps=timesteps, episode_length=episode_length, num_envs=8,
+            batch_size=8, num_minibatches=4, unroll_length=10, num_updates_per_batch=4,
+            num_evals=2, num_eval_envs=8, learning_rate=3e-4, entropy_cost=1e-3, seed=seed,
+            network_factory=networks)
     return {
         "shield": shield, "seconds": time.perf_counter() - start, "steps": env.steps,
         "unsafe": env.unsafe, "eval_cost": float(metrics["eval/episode_cost"]),
@@ -98,4 +100,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    dmps_jax.configure_cpu_rounding()   # before the first JAX computation
     main()

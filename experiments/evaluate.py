@@ -307,4 +307,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from dmps_jax import configure_cpu_rounding
+    configure_cpu_rounding()   # before the first JAX computation
     sys.exit(main())

@@ -1,8 +1,11 @@
-"""Shared test configuration: hypothesis profiles (derandomized on CI), and XLA's persistent
+"""Shared test configuration: hypothesis profiles (derandomized on CI), XLA's persistent
 compilation cache, so that a program compiled once (by another xdist worker, or by the many
-subprocesses of the runner and grid tests) is loaded rather than compiled again. The cache is
-keyed by the program and the compiler's flags, so it never serves another program; set
-``JAX_COMPILATION_CACHE_DIR`` to move it, or to an empty string to turn it off."""
+subprocesses of the runner and grid tests) is loaded rather than compiled again, and one float32
+rounding per operation on the CPU (`dmps_jax.configure_cpu_rounding`, before any test starts
+JAX: the golden trainer values were recorded under it, and the subprocesses inherit the flag
+through ``XLA_FLAGS``; ``DMPS_JAX_ALLOW_FMA=1`` or an explicit ``xla_cpu_max_isa`` overrides
+it). The cache is keyed by the program and the compiler's flags, so it never serves another
+program; set ``JAX_COMPILATION_CACHE_DIR`` to move it, or to an empty string to turn it off."""
 import os
 import tempfile
 
@@ -10,6 +13,11 @@ import tempfile
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "dmps_jax_test_xla_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+from dmps_jax import configure_cpu_rounding  # noqa: E402
+
+# the test session is an entry point: before any JAX computation (XLA reads XLA_FLAGS then)
+configure_cpu_rounding()
 
 from hypothesis import HealthCheck, settings  # noqa: E402
 

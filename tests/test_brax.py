@@ -20,7 +20,8 @@ from brax.training.agents.sac import train as sac  # noqa: E402
 
 from dmps_jax.shield import REASONS  # noqa: E402
 from dmps_jax.shield.planners.shooting import ShootingPlanner  # noqa: E402
-from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper  # noqa: E402
+from dmps_jax.wrappers.brax import (  # noqa: E402
+    BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat)
 
 
 class CountUnsafe(Wrapper):
@@ -106,6 +107,20 @@ def test_property_dmps_wrapper_never_unsafe_under_brax_training_wrappers(actions
     assert float(costs.sum()) == 0.0 and float(episode["cost"].sum()) == 0.0
 
 
+def test_brax_compat_only_inside_its_block():
+    """`brax_compat` gives jax 0.10 a ``device_put_replicated`` for the ``with`` block only
+    (nested blocks too), and leaves ``jax`` as it was after."""
+    before = vars(jax).get("device_put_replicated")
+    with brax_compat():
+        with brax_compat():
+            pass
+        devices = jax.local_devices()
+        x = jax.device_put_replicated({"a": jnp.arange(3.0)}, devices)
+        assert x["a"].shape == (len(devices), 3)
+        np.testing.assert_array_equal(np.asarray(x["a"][0]), np.arange(3.0))
+    assert vars(jax).get("device_put_replicated") is before
+
+
 def _tiny_ppo(obs_size, action_size, preprocess_observations_fn=None):
     return ppo_networks.make_ppo_networks(
         obs_size, action_size, preprocess_observations_fn=preprocess_observations_fn,
@@ -115,11 +130,12 @@ def _tiny_ppo(obs_size, action_size, preprocess_observations_fn=None):
 def test_brax_ppo_trains_through_the_mps_shield():
     env = CountUnsafe(MPSShieldWrapper(BraxEnv("road")))
     log = []
-    _, _, metrics = ppo.train(
-        env, num_timesteps=640, episode_length=50, num_envs=4, batch_size=4,
-        num_minibatches=2, unroll_length=8, num_updates_per_batch=1, num_evals=2,
-        num_eval_envs=2, network_factory=_tiny_ppo, seed=0,
-        progress_fn=lambda step, m: log.append(m))
+    with brax_compat():
+        _, _, metrics = ppo.train(
+            env, num_timesteps=640, episode_length=50, num_envs=4, batch_size=4,
+            num_minibatches=2, unroll_length=8, num_updates_per_batch=1, num_evals=2,
+            num_eval_envs=2, network_factory=_tiny_ppo, seed=0,
+            progress_fn=lambda step, m: log.append(m))
     assert env.counts["steps"] >= 640 and env.counts["unsafe"] == 0
     assert metrics["eval/episode_cost"] == 0.0 and np.isfinite(metrics["eval/episode_reward"])
     assert len(log) == 2
@@ -131,18 +147,19 @@ def test_brax_trainers_on_single_gate(algo, kind):
     inner = BraxEnv("single-gate-point")
     env = CountUnsafe(MPSShieldWrapper(inner) if kind == "mps" else DMPSShieldWrapper(
         inner, planner=ShootingPlanner(horizon=3, num_candidates=32, num_iters=1)))
-    if algo == "ppo":
-        _, _, metrics = ppo.train(
-            env, num_timesteps=4000, episode_length=200, num_envs=8, batch_size=8,
-            num_minibatches=2, unroll_length=10, num_updates_per_batch=2, num_evals=2,
-            num_eval_envs=4, network_factory=_tiny_ppo, seed=0)
-    else:
-        _, _, metrics = sac.train(
-            env, num_timesteps=2000, episode_length=200, num_envs=4, batch_size=32,
-            min_replay_size=200, max_replay_size=4000, grad_updates_per_step=1, num_evals=2,
-            num_eval_envs=4, seed=0,
-            network_factory=functools.partial(sac_networks.make_sac_networks,
-                                              hidden_layer_sizes=(16, 16)))
+    with brax_compat():
+        if algo == "ppo":
+            _, _, metrics = ppo.train(
+                env, num_timesteps=4000, episode_length=200, num_envs=8, batch_size=8,
+                num_minibatches=2, unroll_length=10, num_updates_per_batch=2, num_evals=2,
+                num_eval_envs=4, network_factory=_tiny_ppo, seed=0)
+        else:
+            _, _, metrics = sac.train(
+                env, num_timesteps=2000, episode_length=200, num_envs=4, batch_size=32,
+                min_replay_size=200, max_replay_size=4000, grad_updates_per_step=1,
+                num_evals=2, num_eval_envs=4, seed=0,
+                network_factory=functools.partial(sac_networks.make_sac_networks,
+                                                  hidden_layer_sizes=(16, 16)))
     assert env.counts["steps"] >= 2000 and env.counts["unsafe"] == 0
     assert metrics["eval/episode_cost"] == 0.0
 

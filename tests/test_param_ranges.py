@@ -280,6 +280,7 @@ def test_mount_car_outside_the_box_fails_and_the_shield_reports_it():
 _CREEP = """
 import jax, jax.numpy as jnp, numpy as np
 import dmps_jax
+dmps_jax.configure_cpu_rounding()       # nothing under DMPS_JAX_ALLOW_FMA=1
 from dmps_jax.envs import make
 from dmps_jax.envs.static import StaticState
 from dmps_jax.rounding import fma_contraction

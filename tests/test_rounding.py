@@ -1,7 +1,8 @@
 """One float32 rounding of the model in every compilation (`dmps_jax.rounding`).
 
-(a) importing dmps_jax caps XLA's CPU code generation below FMA, so this process does not
-contract multiply-adds; with the opt-out it does, and the shields warn;
+(a) `configure_cpu_rounding()` (called by ``conftest.py`` for this session) caps XLA's CPU code
+generation below FMA, so this process does not contract multiply-adds; with the opt-out it
+does, and the shields warn;
 (b) the soundness hole this closes, on its own state: the paper-profile DMPS training with
 H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action on a
 look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
@@ -25,7 +26,7 @@ import numpy as np
 import pytest
 
 from dmps_jax.envs import BENCHMARKS, make
-from dmps_jax.rounding import FLAG, OPT_OUT, configure_xla_flags, fma_contraction
+from dmps_jax.rounding import FLAG, OPT_OUT, configure_cpu_rounding, fma_contraction
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.recoverable import certify_state
 from selection import benchmarks
@@ -53,19 +54,19 @@ INCIDENT_ACTION = _bits([1065350390, 1065353216])     # (0.99983156, 1.0), the p
 
 
 # ================================================================== (a) the flag
-def test_configure_xla_flags_appends_once_and_respects_the_user():
+def test_configure_cpu_rounding_appends_once_and_respects_the_user():
     env = {}
-    assert configure_xla_flags(env) == X86
+    assert configure_cpu_rounding(env) == X86
     if X86:
         assert env["XLA_FLAGS"] == FLAG
-        assert not configure_xla_flags(env) and env["XLA_FLAGS"] == FLAG   # not twice
+        assert not configure_cpu_rounding(env) and env["XLA_FLAGS"] == FLAG   # not twice
         env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-        assert configure_xla_flags(env)
+        assert configure_cpu_rounding(env)
         assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {FLAG}"
     env = {"XLA_FLAGS": "--xla_cpu_max_isa=AVX2"}                          # the user's choice
-    assert not configure_xla_flags(env) and env["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
+    assert not configure_cpu_rounding(env) and env["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
     env = {OPT_OUT: "1"}
-    assert not configure_xla_flags(env) and "XLA_FLAGS" not in env
+    assert not configure_cpu_rounding(env) and "XLA_FLAGS" not in env
 
 
 @pytest.mark.skipif(not X86 or jax.default_backend() != "cpu", reason="x86-64 CPU only")

@@ -1,15 +1,19 @@
 """brax adapters: any benchmark as a brax ``Env``, and the MPS / DMPS shields as brax ``Wrapper``s.
 
     from brax.training.agents.ppo import train as ppo
-    from dmps_jax.wrappers.brax import BraxEnv, MPSShieldWrapper
+    from dmps_jax.wrappers.brax import BraxEnv, MPSShieldWrapper, brax_compat
     env = MPSShieldWrapper(BraxEnv("single-gate-point"))
-    make_policy, params, metrics = ppo.train(env, num_timesteps=..., episode_length=500, ...)
+    with brax_compat():
+        make_policy, params, metrics = ppo.train(env, num_timesteps=..., episode_length=500, ...)
     metrics["eval/episode_cost"]      # summed per-step cost of the evaluation episodes
 
 Needs the ``[brax]`` extra (``brax>=0.14,<0.15``). brax 0.14's trainers call
-``jax.device_put_replicated``, which jax 0.10 removed; importing this module reinstates it (only
-if it is missing) as the replacement jax documents: ``jax.device_put`` of the stacked copies
-with a ``NamedSharding`` over the devices (`_device_put_replicated`).
+``jax.device_put_replicated``, which jax 0.10 removed. Importing this module leaves ``jax``
+alone; `brax_compat()` is a context manager that puts the replacement jax documents
+(``jax.device_put`` of the stacked copies with a ``NamedSharding`` over the devices,
+`_device_put_replicated`) on ``jax`` for the duration of its ``with`` block only, and takes it
+away after; where jax still has the function it does nothing. Wrap the trainer's call in it
+(the policy it returns does not need it).
 
 `BraxEnv` (one unbatched copy; brax's training wrappers add ``vmap``, the time limit and the
 auto-reset):
@@ -34,8 +38,9 @@ planner's ``cond`` becomes a ``select``: DMPS pays one planner call per copy and
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from typing import Any
+from typing import Any, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -57,10 +62,20 @@ def _device_put_replicated(x, devices):
         lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
 
 
-try:
-    jax.device_put_replicated
-except AttributeError:
+@contextlib.contextmanager
+def brax_compat() -> Iterator[None]:
+    """``jax.device_put_replicated`` (`_device_put_replicated`) inside the ``with`` block, for
+    brax 0.14's trainers under jax 0.10; nothing if jax has it already (a jax that still does,
+    or an enclosing ``brax_compat``). Afterwards ``jax`` is as it was."""
+    if hasattr(jax, "device_put_replicated"):
+        yield
+        return
     jax.device_put_replicated = _device_put_replicated
+    try:
+        yield
+    finally:
+        if vars(jax).get("device_put_replicated") is _device_put_replicated:
+            del jax.device_put_replicated
 
 
 class BraxEnv(Env):
