@@ -26,7 +26,9 @@ SHIELDS = {"none": make_shield("none"), "mps": make_shield("mps"),
            "dmps": make_shield("dmps", PLANNER)}
 
 values = st.one_of(st.floats(-3.0, 3.0, width=32, allow_subnormal=False),  # XLA: FTZ
-                   st.sampled_from([np.nan, np.inf, -np.inf, 1e30, -3e38, 1.0, -1.0, 0.0]))
+                   # float32 values: hypothesis 6.177 refuses an element float32 cannot represent
+                   st.sampled_from([float(np.float32(v)) for v in (np.nan, np.inf, -np.inf, 1e30,
+                                                                   -3e38, 1.0, -1.0, 0.0)]))
 
 
 def reference_clamp(a):

@@ -26,6 +26,7 @@ from hypothesis.extra import numpy as hnp
 from jax.tree_util import Partial
 
 from dmps_jax.envs import make
+from dmps_jax.shield.certificate import certificate_of
 from dmps_jax.shield.dmps import dmps_shield, dmps_shield_batch
 from dmps_jax.shield.mps import mps_shield
 from dmps_jax.shield.planners.shooting import ShootingPlanner
@@ -94,9 +95,10 @@ def dmps_rollout(name, planner=PLANNER):
         q_fn, pi_fn = nets(critic_mode, net_seed, env.action_dim)
         key, reset_key = jax.random.split(key)
         _, state = env.reset(reset_key, params)
+        cert = certificate_of(env, params, state, getattr(planner, "check_horizon", None))[1]
 
         def step(carry, given_action):
-            state, key = carry
+            state, cert, key = carry
             key, k_adv, k_shield, k_env = jax.random.split(key, 4)
             proposal = jnp.select(
                 [mode == 0, mode == 1, mode == 2],
@@ -104,8 +106,9 @@ def dmps_rollout(name, planner=PLANNER):
                  steer_into_hazard(env, params, state)],
                 pi_fn(env.observation(state, params)))
             action, info = dmps_shield(env, params, state, proposal, q_fn, pi_fn, k_shield,
-                                       planner, axis_name=AXIS)
-            _, next_state, _, _, _, env_info = env.step(k_env, state, action, params)
+                                       planner, axis_name=AXIS, certificate=cert)
+            _, next_state, _, _, _, env_info = env.commit(k_env, state, action,
+                                                          info.next_state, params)
             entered = env_info["final_state"]
             out = {
                 "unsafe": env_info["unsafe"] | ~env.is_safe(entered, params),
@@ -117,9 +120,9 @@ def dmps_rollout(name, planner=PLANNER):
                 # the real state moves only by the executed action (planning changes nothing)
                 "consistent": tree_close(entered, env.dynamics(state, action, params)),
             }
-            return (next_state, key), out
+            return (next_state, info.certificate, key), out
 
-        _, outs = jax.lax.scan(step, (state, key), proposals)
+        _, outs = jax.lax.scan(step, (state, cert, key), proposals)
         return outs
 
     @functools.partial(jax.jit, compiler_options=compile_options(env))
@@ -140,7 +143,9 @@ def rkey(seed):
 proposal_values = st.one_of(
     st.floats(-1.0, 1.0, width=32),
     st.floats(-1e6, 1e6, width=32),
-    st.sampled_from([np.nan, np.inf, -np.inf, 1e30, -1e30, 1.0, -1.0, 0.0]),
+    # float32 values (hypothesis 6.177 refuses an element float32 cannot represent)
+    st.sampled_from([float(np.float32(v)) for v in (np.nan, np.inf, -np.inf, 1e30, -1e30,
+                                                    1.0, -1.0, 0.0)]),
 )
 
 
@@ -182,8 +187,9 @@ def test_dmps_never_unsafe(name):
 def test_dmps_never_executes_a_lying_planners_action(name):
     env, params = make(name)
 
-    def shield_fn(state, proposal, key):
-        return dmps_shield(env, params, state, proposal, None, None, key, LyingPlanner())
+    def shield_fn(state, proposal, key, cert):
+        return dmps_shield(env, params, state, proposal, None, None, key, LyingPlanner(),
+                           certificate=cert)
 
     rollout = make_rollout(env, params, shield_fn, STEPS, BATCH)
 

@@ -27,14 +27,17 @@ STEPS, BATCH = 80, 6
 proposal_values = st.one_of(
     st.floats(-1.0, 1.0, width=32),
     st.floats(-1e6, 1e6, width=32),
-    st.sampled_from([np.nan, np.inf, -np.inf, 1e30, -1e30, 1.0, -1.0, 0.0]),
+    # float32 values (hypothesis 6.177 refuses an element float32 cannot represent)
+    st.sampled_from([float(np.float32(v)) for v in (np.nan, np.inf, -np.inf, 1e30, -1e30,
+                                                    1.0, -1.0, 0.0)]),
 )
 
 
 @functools.lru_cache(maxsize=None)
 def mps_rollout(name):
     env, params = make(name)
-    shield = lambda state, proposal, key: mps_shield(env, params, state, proposal)
+    shield = lambda state, proposal, key, cert: mps_shield(env, params, state, proposal,
+                                                          certificate=cert)
     return env, params, make_rollout(env, params, shield, STEPS, BATCH)
 
 
