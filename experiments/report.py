@@ -20,17 +20,27 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
   seeds, status).
 - ``cells.csv``: one row per cell and seed (final values, totals, wall time, rate, commit,
   machine); `experiments.reproduce` estimates times from it.
-- ``curves/<benchmark>.png``: evaluation return, shield triggers (mps, dmps) and unsafe steps per
-  episode against env steps, all methods on one figure (mean over seeds, min-max band).
+- ``curves.csv``: every cell's evaluation history (benchmark, method, seed, env step, return,
+  triggers and unsafe steps per episode), so that a later report can draw its curves from
+  ``--previous``.
+- ``curves/<benchmark>.png``: evaluation return, shield triggers (shielded methods) and unsafe
+  steps (= safety cost) per episode against env steps, all methods on one figure (mean over
+  seeds, min-max band); a cell known only from a ``cells.csv`` without its ``curves.csv`` is
+  drawn as its final evaluation (mean +- std over seeds) at its last env step.
+
+Steps: a TD3-family cell runs one env per seed, an on-policy cell (ppo-lag, cpo, ...)
+``num_envs`` (one trainer step = ``num_envs`` env steps); tables, ``cells.csv``'s ``env_steps``
+and the curves count env steps (``cells.csv``'s ``steps`` stays the trainer's, which
+`experiments.reproduce` estimates times from).
 - ``episodes/<benchmark>_<method>.png``: the run folder's picture of one episode of its final agent
   (first seed) through its shield, where the run has one (``plots/episode.png``).
 
 ``--previous CELLS_CSV`` (repeatable) adds the cells of an earlier report's ``cells.csv`` for
 every benchmark / method that no run folder given here provides (a run folder wins): their
 final numbers, commit, machine and wall time enter the tables and the new ``cells.csv``
-unchanged. A ``cells.csv`` holds no learning curves, episodes or config: those cells are left
-out of the curves (the figure names them), their episode pictures are whatever ``--out``
-already holds, and of their config only the row's steps and evaluation episodes are known (the
+unchanged, and their learning curves come from the ``curves.csv`` beside it when there is one
+(else only their final evaluation is drawn, and the figure says so). A ``cells.csv`` holds no
+episodes or config: their episode pictures are whatever ``--out`` already holds, and of their config only the row's steps and evaluation episodes are known (the
 profile's evaluation episodes where an older ``cells.csv`` has no such column). ``tables.md`` names the cells that came from a ``cells.csv``.
 
 ``--last K`` averages each seed's last K evaluations (return, triggers and unsafe steps per
@@ -62,10 +72,16 @@ TABLE1_METRIC = {"td3": "unsafe_per_episode", "mps": "triggers_per_episode",
 _TABLE1_WORD = {"unsafe_per_episode": "unsafe steps", "triggers_per_episode": "triggers"}
 
 
+#: the paper's unshielded baselines, listed after the three methods when they have a cell
+BASELINES = ("ppo-lag", "cpo")
+
+
 def methods_of(cells: dict) -> tuple[str, ...]:
-    """The paper's three methods, then the other methods that have a cell, sorted."""
-    extra = sorted({m for (_, m) in cells} - set(METHODS))
-    return METHODS + tuple(extra)
+    """The paper's three methods, its baselines PPO-Lag and CPO that have a cell, then the
+    other methods that have a cell, sorted."""
+    present = {m for (_, m) in cells}
+    baselines = tuple(m for m in BASELINES if m in present)
+    return METHODS + baselines + tuple(sorted(present - set(METHODS) - set(baselines)))
 
 
 def _label(m: str) -> str:
@@ -80,8 +96,22 @@ def _table1_metric(m: str) -> str:
     return "unsafe_per_episode" if resolve_method(m)[1] == "none" else "triggers_per_episode"
 CURVE_PANELS = (("return_mean", "evaluation return"),
                 ("triggers_per_episode", "shield triggers / episode"),
-                ("unsafe_per_episode", "unsafe steps / episode"))
-METHOD_COLOR = {"td3": "tab:red", "mps": "tab:orange", "dmps": "tab:blue"}
+                ("unsafe_per_episode", "unsafe steps (= cost) / episode"))
+METHOD_COLOR = {"td3": "tab:red", "mps": "tab:orange", "dmps": "tab:blue",
+                "ppo-lag": "tab:green", "cpo": "tab:purple"}
+#: the evaluation history's columns (``curves.csv``)
+CURVE_FIELDS = ("benchmark", "method", "seed", "env_step", "return_mean",
+                "triggers_per_episode", "unsafe_per_episode")
+
+
+def num_envs(cell: dict) -> int:
+    """Envs per seed of a cell (1 for the TD3 family; one trainer step = this many env steps)."""
+    return int(getattr(cell["config"], "num_envs", 1) or 1)
+
+
+def env_steps(cell: dict) -> int:
+    """A cell's budget in env steps per seed."""
+    return int(cell["config"].total_steps) * num_envs(cell)
 
 
 class ReportError(ValueError):
@@ -155,7 +185,7 @@ def load_cell(run_dir: Path, last: int = 1) -> dict:
         "wall_time_s": done.get("wall_time_s"), "env_steps_per_s": done.get("env_steps_per_s"),
         "commits": sorted({(s.get("git") or {}).get("commit") or "unknown" for s in sessions}),
         "dirty": any((s.get("git") or {}).get("dirty") for s in sessions),
-        "machine": machine_text(prov),
+        "machine": machine_text(prov), "curve_step_scale": int(config.num_envs),
     }
 
 
@@ -181,7 +211,8 @@ def previous_cells(csv_path: str | Path) -> dict:
         raise ReportError(f"--previous {path}: no such file")
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    missing = sorted(set(CELL_FIELDS) - {"eval_episodes"} - set(rows[0] if rows else CELL_FIELDS))
+    missing = sorted(set(CELL_FIELDS) - set(OPTIONAL_CELL_FIELDS)
+                     - set(rows[0] if rows else CELL_FIELDS))
     if missing:
         raise ReportError(f"--previous {path}: not a report's cells.csv (no {', '.join(missing)})")
     cells: dict = {}
@@ -193,17 +224,28 @@ def previous_cells(csv_path: str | Path) -> dict:
                 "run_dir": Path(r["run"]), "env": r["benchmark"], "method": r["method"],
                 "config": SimpleNamespace(
                     total_steps=int(r["steps"]),
+                    num_envs=int(r["num_envs"]) if r.get("num_envs") else 1,
                     eval_episodes=int(r["eval_episodes"]) if r.get("eval_episodes") else
                     profile_defaults(r["benchmark"], r["method"], r["profile"])["eval_episodes"]),
                 "profile": r["profile"], "seeds": [], "status": "completed",
                 "step": int(r["steps"]), "evals": [], "per_seed": [], "completed": True,
                 "wall_time_s": num("wall_time_s"), "env_steps_per_s": num("env_steps_per_s"),
                 "commits": r["commit"].split(), "dirty": False, "machine": r["machine"],
-                "previous": str(path)}
+                "previous": str(path), "curve_step_scale": 1}
         seed_row = {k: float(r[k]) for k in _PER_SEED_FLOATS}
         seed_row.update({k: int(float(r[k])) for k in _PER_SEED_INTS})
         cells[key]["per_seed"].append(seed_row)
         cells[key]["seeds"].append(seed_row["seed"])
+    curves = path.parent / "curves.csv"
+    if curves.is_file():
+        with open(curves, newline="") as fh:
+            for r in csv.DictReader(fh):
+                c = cells.get((r["benchmark"], r["method"]))
+                if c is None:
+                    continue
+                c["evals"].append({"seed": int(r["seed"]), "step": int(r["env_step"]),
+                                   **{k: float(r[k]) if r[k] not in ("", None) else None
+                                      for k in WINDOWED}})
     return cells
 
 
@@ -243,7 +285,8 @@ def _stat(cell: dict | None, key: str) -> dict:
     if cell is None:
         return {"status": "missing"}
     if not cell["completed"]:
-        return {"status": f"incomplete (step {cell['step']:,} of {cell['config'].total_steps:,})"}
+        n = num_envs(cell)
+        return {"status": f"incomplete (env step {cell['step'] * n:,} of {env_steps(cell):,})"}
     vals = [r[key] for r in cell["per_seed"] if r.get(key) is not None]
     if not vals:
         return {"status": "no evaluation"}
@@ -290,7 +333,8 @@ def provenance_line(cells: dict) -> str:
     done = [c for c in cells.values() if c["completed"]]
     if not done:
         return "no completed cells"
-    steps = sorted({c["config"].total_steps for c in done})
+    steps = sorted({env_steps(c) for c in done})
+    envs = sorted({num_envs(c) for c in done} - {1})
     seeds = sorted({tuple(c["seeds"]) for c in done})
     commits = sorted({x[:10] for c in done for x in c["commits"]})
     dirty = " (some from a modified checkout)" if any(c["dirty"] for c in done) else ""
@@ -298,7 +342,8 @@ def provenance_line(cells: dict) -> str:
     machines = sorted({c["machine"] for c in done})
     episodes = sorted({c["config"].eval_episodes for c in done})
     return (f"profile {done[0]['profile']}; {len(done)} completed cells; "
-            f"{'/'.join(f'{s:,}' for s in steps)} env steps per seed; "
+            f"{'/'.join(f'{s:,}' for s in steps)} env steps per seed"
+            f"{''.join(f' (on-policy cells: {n} envs per seed)' for n in envs)}; "
             f"seeds {' / '.join(','.join(map(str, s)) for s in seeds)}; "
             f"{'/'.join(map(str, episodes))} evaluation episodes per seed; "
             f"commit {', '.join(commits)}{dirty}; wall time {sum(walls) / 3600:.2f} h in all "
@@ -334,8 +379,12 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
              f"seeds (population std) of {_what(cells, last)} (deterministic episodes). "
-             "`missing`: no run; `incomplete`: the run has not finished.", "", *from_csv,
-             "## Table 1: shield triggers (MPS, DMPS) and unsafe steps (TD3) per episode", "",
+             "`missing`: no run; `incomplete`: the run has not finished. REVEL, the paper's "
+             "other shielded baseline, is not run here: its verifier needs Z3, Julia and a "
+             "commercial solver.", "", *from_csv,
+             "## Table 1: shield triggers (shielded methods) and unsafe steps (unshielded: "
+             + ", ".join(_label(m) for m in methods if _table1_metric(m) == "unsafe_per_episode")
+             + ") per episode", "",
              prov, "",
              "| benchmark | " + " | ".join(
                  [f"{_label(m)} {_TABLE1_WORD[_table1_metric(m)]} / ep" for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
@@ -377,7 +426,9 @@ CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "eval
                "return_mean",
                "return_std", "triggers_per_episode", "unsafe_per_episode", "train_triggers_total",
                "train_unsafe_total", "eval_unsafe_total", "wall_time_s", "env_steps_per_s",
-               "commit", "machine", "run")
+               "commit", "machine", "run", "num_envs", "env_steps")
+#: columns an older ``cells.csv`` may lack
+OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps")
 
 
 def cell_rows(cells: dict) -> list[dict]:
@@ -396,7 +447,25 @@ def cell_rows(cells: dict) -> list[dict]:
                              "wall_time_s": c["wall_time_s"],
                              "env_steps_per_s": c["env_steps_per_s"],
                              "commit": " ".join(x[:10] for x in c["commits"]),
-                             "machine": c["machine"], "run": c["run_dir"].name})
+                             "machine": c["machine"], "run": c["run_dir"].name,
+                             "num_envs": num_envs(c), "env_steps": env_steps(c)})
+    return rows
+
+
+def curve_rows(cells: dict) -> list[dict]:
+    """Every completed cell's evaluation history (`CURVE_FIELDS`), steps in env steps."""
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    rows = []
+    for env in BENCHMARKS:
+        for m in methods_of(cells):
+            c = cells.get((env, m))
+            if c is None or not c["completed"]:
+                continue
+            for e in sorted(c["evals"], key=lambda e: (e["seed"], e["step"])):
+                rows.append({"benchmark": env, "method": m, "seed": e["seed"],
+                             "env_step": int(e["step"]) * c.get("curve_step_scale", 1),
+                             **{k: e.get(k) for k in WINDOWED}})
     return rows
 
 
@@ -404,41 +473,58 @@ def cell_rows(cells: dict) -> list[dict]:
 # learning curves
 # ------------------------------------------------------------------------------------------
 def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | None:
-    """One figure for ``env``: return, triggers and unsafe steps per episode against env steps,
-    each method's mean over seeds with a min-max band. None if no completed cell."""
+    """One figure for ``env``: return, triggers and unsafe steps (= safety cost) per episode
+    against env steps, each method's mean over seeds with a min-max band; a cell with no
+    evaluation history (from a ``cells.csv`` without its ``curves.csv``) as its final
+    evaluation, mean +- std over seeds, at its last env step. None if no completed cell has a
+    history."""
     from matplotlib.figure import Figure
 
     from dmps_jax.train.results import steps_axis
     from dmps_jax.train.results import _curves as seed_curves
 
-    have = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]
-            and "previous" not in cells[(env, m)]]
-    earlier = [_label(m) for m in methods_of(cells) if "previous" in cells.get((env, m), {})]
+    done = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]]
+    have = [m for m in done if cells[(env, m)]["evals"]]
+    finals = [m for m in done if m not in have]
     if not have:
         return None
-    fig = Figure(figsize=(15, 4), dpi=90)
+    fig = Figure(figsize=(15, 4.4), dpi=90)
     axes = fig.subplots(1, 3)
     for ax, (key, label) in zip(axes, CURVE_PANELS):
-        for m in have:
+        for m in done:
             if key == "triggers_per_episode" and _table1_metric(m) == "unsafe_per_episode":
                 continue                      # no shield, nothing to trigger
-            steps, vals, seeds = seed_curves(cells[(env, m)]["evals"], key)
+            c, color = cells[(env, m)], METHOD_COLOR.get(m)
+            if m in finals:
+                vals = [r[key] for r in c["per_seed"] if r.get(key) is not None]
+                if vals:
+                    ax.errorbar([env_steps(c)], [np.mean(vals)], yerr=[np.std(vals)],
+                                color=color, marker="D", ms=6, capsize=4, ls="none",
+                                label=f"{_label(m)} ({len(vals)} seeds, final evaluation only)")
+                continue
+            steps, vals, seeds = seed_curves(c["evals"], key)
             if len(steps) == 0:
                 continue
-            color = METHOD_COLOR.get(m)
+            steps = steps * c.get("curve_step_scale", 1)
             ax.fill_between(steps, np.nanmin(vals, 0), np.nanmax(vals, 0), color=color,
                             alpha=0.18, lw=0)
             ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
                     label=f"{_label(m)} ({len(seeds)} seed{'s' * (len(seeds) != 1)})")
         steps_axis(ax)
+        ax.set_xlim(left=0)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=8)
-    missing = [_label(m) for m in METHODS if m not in have and _label(m) not in earlier]
+    handles = {}
+    for ax in axes:                           # every method once, from whichever panel has it
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    axes[0].legend(list(handles.values()), list(handles), loc="best", fontsize=8)
+    missing = [_label(m) for m in methods_of(cells) if m not in done]
     fig.suptitle(f"{env}, {profile} profile: mean over seeds, band = min-max"
                  + (f"  (missing: {', '.join(missing)})" if missing else "")
-                 + (f"  (no curves: {', '.join(earlier)}, from an earlier report's cells.csv)"
-                    if earlier else ""), fontsize=10)
+                 + (f"\n(diamonds: {', '.join(_label(m) for m in finals)} from an earlier "
+                    "report's cells.csv, final evaluation mean +- std, no curve)"
+                    if finals else ""), fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -464,6 +550,7 @@ def write_report(paths: Sequence[str | Path], out: str | Path,
     write_csv(out / "table1.csv", t1, TABLE_FIELDS)
     write_csv(out / "table2.csv", t2, TABLE_FIELDS)
     write_csv(out / "cells.csv", cell_rows(cells), CELL_FIELDS)
+    write_csv(out / "curves.csv", curve_rows(cells), CURVE_FIELDS)
     if tables_only:
         return {"profile": profile, "cells": cells, "figures": [], "out": out}
     figures = [p for env in BENCHMARKS

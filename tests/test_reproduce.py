@@ -185,6 +185,61 @@ def test_report_last_k_evaluations(grid, tmp_path):
     assert "triggers / ep (last 2 evals)" in compare_runs.markdown([compare_runs.load(run, 2)], 2)
 
 
+#: a tiny on-policy cell: 16 envs per seed, so 512 trainer steps are 8,192 env steps
+TINY_ON_POLICY = ["--envs", "single-gate-point", "--methods", "ppo-lag", "--seeds", "2",
+                  "--steps", "512", "--chunk-steps", "128", "--eval-every", "256",
+                  "--hidden", "16,16", "--ppo-update-epochs", "1", "--eval-episodes", "2",
+                  "--jobs", "1"]
+
+
+@pytest.fixture(scope="module")
+def on_policy_grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grid_on_policy")
+    assert reproduce.main(["--out", str(out), *TINY_ON_POLICY]) == 0
+    return out
+
+
+def test_report_baseline_columns_env_steps_and_curves(grid, on_policy_grid, tmp_path):
+    """PPO-Lag beside the paper's three methods: its Table 1 / Table 2 / cost columns, steps
+    counted in env steps (16 per trainer step), its history in curves.csv; merged with the
+    other grid's cells through --previous, from whose curves.csv that cell's curves come back,
+    or, without it, as its final evaluation only."""
+    out, _ = grid
+    on = on_policy_grid
+    rep = report.write_report([on], tmp_path / "on")
+    md = (tmp_path / "on" / "tables.md").read_text()
+    assert "8,192 env steps per seed (on-policy cells: 16 envs per seed)" in md
+    assert "unsafe steps (unshielded: TD3, PPO-Lag) per episode" in md
+    assert "| PPO-Lag unsafe steps / ep |" in md and "REVEL" in md
+    header = next(ln for ln in md.splitlines() if ln.startswith("| benchmark | TD3 unsafe"))
+    assert header.count("PPO-Lag") == 2                      # per episode, train + eval
+    line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
+    cols = [c.strip() for c in line.strip("|").split("|")]
+    assert "+-" in cols[4] and cols[8].isdigit()          # PPO-Lag per episode and in all
+    cells = _rows(tmp_path / "on" / "cells.csv")
+    assert {(c["steps"], c["num_envs"], c["env_steps"]) for c in cells} == {("512", "16", "8192")}
+    curves = _rows(tmp_path / "on" / "curves.csv")
+    evals = rep["cells"][("single-gate-point", "ppo-lag")]["evals"]
+    assert len(curves) == len(evals) > 2
+    assert sorted({int(r["env_step"]) for r in curves}) == [4096, 8192]
+    # the mps grid's report, then the on-policy grid with it as --previous
+    report.write_report([out], tmp_path / "mps")
+    merged = report.write_report([on], tmp_path / "both", [tmp_path / "mps" / "cells.csv"])
+    mps = merged["cells"][("single-gate-point", "mps")]
+    assert "previous" in mps and len(mps["evals"]) == len(
+        _rows(tmp_path / "mps" / "curves.csv")) > 0
+    assert report.methods_of(merged["cells"]) == ("td3", "mps", "dmps", "ppo-lag")
+    assert len(_rows(tmp_path / "both" / "curves.csv")) == len(curves) + len(mps["evals"])
+    png = tmp_path / "both" / "curves" / "single-gate-point.png"
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 10_000
+    (tmp_path / "mps" / "curves.csv").unlink()           # an older report: no curves.csv
+    merged = report.write_report([on], tmp_path / "final", [tmp_path / "mps" / "cells.csv"])
+    assert merged["cells"][("single-gate-point", "mps")]["evals"] == []
+    assert (tmp_path / "final" / "curves" / "single-gate-point.png").stat().st_size > 10_000
+    assert report.methods_of({("a", "cpo+dmps"): 0, ("a", "cpo"): 0, ("b", "ppo-lag"): 0}) == (
+        "td3", "mps", "dmps", "ppo-lag", "cpo", "cpo+dmps")
+
+
 def test_redraw_run_picture_from_the_checkpoint(grid):
     """A finished run's episode picture drawn again from its checkpoint, in its place."""
     from PIL import Image
