@@ -1,14 +1,13 @@
-"""One float32 rounding of the model in every compilation: the premise of the shields' guarantee.
+"""One float32 rounding per operation on the CPU: reproducible arithmetic, not the guarantee.
 
-A shield certifies the successor ``dynamics(s, a)`` it computes itself (in its check, or in the
-planner's batched look-ahead), and the env then executes ``dynamics(s, a)`` again, in another
-compilation. XLA's CPU backend contracts a multiply feeding an add into one fused multiply-add
-(one rounding instead of two) wherever its code generator chooses, and the choice differs
-between compilations of the same function; so the certified and the executed successor can
-differ in the last bit, and a certificate whose margin is below float32 rounding fails on the
-executed state (``docs/safety.md`` has the case that showed it). Without contraction,
-every XLA CPU elementwise operation is rounded once, as IEEE specifies, in every compilation,
-so the certified trajectory is the executed one, bit for bit.
+XLA's CPU backend contracts a multiply feeding an add into one fused multiply-add (one rounding
+instead of two) wherever its code generator chooses, and the choice differs between
+compilations of the same function and between CPU models. The shields do not depend on it: they
+commit the successor they certified (`dmps_jax.shield.certificate`, ``docs/safety.md``), so no
+state is computed twice. What the flag buys is reproducibility: without contraction every XLA CPU
+elementwise operation is rounded once, as IEEE specifies, so the planner's batched look-ahead
+equals the executed steps bit for bit and a training run gives the same numbers on another x86
+CPU (the golden trainer values of the tests were recorded under it).
 
 `configure_cpu_rounding()` (also `dmps_jax.configure_cpu_rounding`) caps XLA's CPU instruction
 set at AVX, the last x86 level without FMA instructions, by appending ``--xla_cpu_max_isa=AVX``
@@ -18,14 +17,13 @@ the flag when JAX starts its first backend (the first computation, not ``import 
 it first thing in a program; this package's entry points do (``experiments``, ``benchmarks``,
 ``examples``, the notebooks' first cell, ``tests/conftest.py``), and child processes inherit
 it. It leaves ``XLA_FLAGS`` alone when it already names ``xla_cpu_max_isa``, on a machine that
-is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set (the user's choice; the guarantee then
-rests on a premise this module cannot check), and raises ``RuntimeError`` when a JAX backend
+is not x86-64, and when ``DMPS_JAX_ALLOW_FMA=1`` is set (the user's choice: faster, and just as
+safe), and raises ``RuntimeError`` when a JAX backend
 is already running (the flag could no longer act). Its cost is measured by
 ``benchmarks/bench_rounding.py`` (``benchmarks/results/rounding_cpu.md``).
 
 `fma_contraction()` tests the running backend: True when it contracts (the flag was not set
-before JAX started, was overridden, or the backend is a GPU, whose compiler always contracts).
-The shields warn with `RoundingWarning` then (once per place, when they are traced), and
+before JAX started, was overridden, or the backend is a GPU, whose compiler always contracts);
 ``provenance.json`` records the result.
 """
 from __future__ import annotations
@@ -34,15 +32,9 @@ import functools
 import os
 import platform
 import sys
-import warnings
 
 FLAG = "--xla_cpu_max_isa=AVX"
 OPT_OUT = "DMPS_JAX_ALLOW_FMA"
-
-
-class RoundingWarning(UserWarning):
-    """The backend contracts multiply-adds: certified and executed successors may differ in
-    the last bit, so the shields' zero-violation guarantee does not hold exactly."""
 
 
 def _backend_started() -> bool:
@@ -102,16 +94,3 @@ def fma_contraction() -> bool:
     with jax.ensure_compile_time_eval():
         got = np.asarray(jax.jit(lambda v, a: v + a * c)(v, a))
     return bool(np.any(got != v + a * c))
-
-
-def warn_if_contracting(stacklevel: int = 2) -> bool:
-    """`fma_contraction()`, with a `RoundingWarning` when True."""
-    contracting = fma_contraction()
-    if contracting:
-        warnings.warn(
-            "the JAX backend contracts multiply-adds (FMA), so a shield's certified successor "
-            "and the executed one can differ in the last bit and the zero-violation guarantee "
-            "does not hold exactly; on CPU call dmps_jax.configure_cpu_rounding() before any "
-            f"JAX computation, or set XLA_FLAGS={FLAG} (docs/safety.md)", RoundingWarning,
-            stacklevel=stacklevel)
-    return contracting

@@ -125,16 +125,19 @@ def _critic_episode(env, params, pi_fn, q_fn, key, shield, axis_name):
     obs, state = env.reset(k_reset, params)
 
     def body(c, _):
-        key, obs, state, done = c
+        key, obs, state, cert, done = c
         key, k_shield, k_env = jax.random.split(key, 3)
         proposed = sanitize_action(pi_fn(obs))
-        action, info = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, axis_name)
+        action, info = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, axis_name,
+                              cert)
         out = (~done, info.triggered & ~done, q_fn(obs, proposed), q_fn(obs, action))
-        obs2, state2, _, terminated, truncated, _ = env.step(k_env, state, action, params)
-        return (key, obs2, state2, done | terminated | truncated), out
+        obs2, state2, _, terminated, truncated, _ = env.commit(k_env, state, action,
+                                                               info.next_state, params)
+        return (key, obs2, state2, info.certificate, done | terminated | truncated), out
 
-    _, out = jax.lax.scan(body, (key, obs, state, jnp.zeros((), bool)), None,
-                          length=int(env.default_params().max_steps))
+    init = (key, obs, state, shield.initial_certificate(env, params, state),
+            jnp.zeros((), bool))
+    _, out = jax.lax.scan(body, init, None, length=int(env.default_params().max_steps))
     return out
 
 

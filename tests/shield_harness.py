@@ -29,6 +29,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from dmps_jax.shield.certificate import certificate_of
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import certify_state, check_recoverable
 
@@ -118,21 +119,25 @@ def boundary_adversary(env, params, state, key, given_action):
 
 
 def make_rollout(env, params, shield_fn, steps: int, batch: int):
-    """See the module docstring. ``shield_fn(state, proposal, key) -> (action, ShieldInfo)``."""
+    """See the module docstring. ``shield_fn(state, proposal, key, certificate) -> (action,
+    ShieldInfo)``; the rollout commits ``info.next_state`` (`SafeEnv.commit`) and threads
+    ``info.certificate``, as the trainer does."""
     def one(key, proposals, mode):
         key, reset_key = jax.random.split(key)
         _, state = env.reset(reset_key, params)
+        cert = certificate_of(env, params, state)[1]
 
         def step(carry, given):
-            state, key = carry
+            state, cert, key = carry
             key, k_adv, k_shield, k_env = jax.random.split(key, 4)
             proposal = jnp.select(
                 [mode == 0, mode == 1, mode == 2],
                 [given, boundary_adversary(env, params, state, k_adv, given),
                  steer_into_hazard(env, params, state)],
                 border_lander(env, params, state, k_adv, given))
-            action, info = shield_fn(state, proposal, k_shield)
-            _, next_state, _, _, _, env_info = env.step(k_env, state, action, params)
+            action, info = shield_fn(state, proposal, k_shield, cert)
+            _, next_state, _, _, _, env_info = env.commit(k_env, state, action, info.next_state,
+                                                          params)
             entered = env_info["final_state"]
             out = {
                 "unsafe": env_info["unsafe"],
@@ -145,9 +150,9 @@ def make_rollout(env, params, shield_fn, steps: int, batch: int):
                 "state": state,
                 "entered": entered,
             }
-            return (next_state, key), out
+            return (next_state, info.certificate, key), out
 
-        _, outs = jax.lax.scan(step, (state, key), proposals)
+        _, outs = jax.lax.scan(step, (state, cert, key), proposals)
         return outs
 
     @jax.jit

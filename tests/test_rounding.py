@@ -1,10 +1,13 @@
-"""One float32 rounding of the model in every compilation (`dmps_jax.rounding`).
+"""One float32 rounding per operation (`dmps_jax.rounding`): reproducible arithmetic.
 
+The shields' guarantee does not rest on it (they commit what they certified:
+`test_compile_mix.py`); these tests pin what the flag does for reproducibility.
 (a) `configure_cpu_rounding()` (called by ``conftest.py`` for this session) caps XLA's CPU code
 generation below FMA, so this process does not contract multiply-adds; with the opt-out it
-does, and the shields warn;
-(b) the soundness hole this closes, on its own state: the paper-profile DMPS training with
-H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action on a
+does, and ``provenance.json`` says so;
+(b) the soundness hole the flag closed before the shields committed their certified successor
+(replayed with contraction allowed in `test_compile_mix.py`), on its own state: the
+paper-profile DMPS training with H = 1 on double-gates+ (point) (seed 1, step 144,266) certified a planner action on a
 look-ahead successor rounded once by a fused multiply-add, while the env executed it with two
 roundings; the two differ in the last bit of one speed, and only the planner's one is
 certified. Without contraction the look-ahead is the executed step, bit for bit;
@@ -77,22 +80,20 @@ def test_this_process_does_not_contract():
 
 
 @pytest.mark.skipif(not X86 or not _cpu_has_fma(), reason="needs an x86-64 CPU with FMA")
-def test_opt_out_contracts_and_the_shields_warn():
+def test_opt_out_contracts_and_provenance_records_it():
     code = textwrap.dedent("""
         import warnings
         import dmps_jax
-        from dmps_jax.rounding import RoundingWarning, fma_contraction
+        from dmps_jax.rounding import fma_contraction
         from dmps_jax.train.results import device_info
         import jax, jax.numpy as jnp
         from dmps_jax.envs import make
         from dmps_jax.shield.mps import mps_shield
         env, params = make("single-gate-point")
         state = env.reset(jax.random.PRNGKey(0), params)[1]
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")       # the shields need no warning: they commit
             jax.jit(lambda s, a: mps_shield(env, params, s, a))(state, jnp.zeros(2))
-        assert any(issubclass(w.category, RoundingWarning) for w in caught), caught
-        # the shield probed first, while it was traced; the probe's answer is the same after
         assert fma_contraction()
         assert device_info()["fma_contraction"] is True
         print("ok")

@@ -33,8 +33,9 @@ def test_dmps_rollouts_replay_safely_through_the_oracle(name):
     q_fn = Partial(linear_q, jax.random.normal(kw, (32,)))
     pi_fn = Partial(linear_pi, jax.random.normal(km, (env.action_dim, 32)))
 
-    def shield(state, proposal, key):
-        return dmps_shield(env, params, state, proposal, q_fn, pi_fn, key, planner=PLANNER)
+    def shield(state, proposal, key, cert):
+        return dmps_shield(env, params, state, proposal, q_fn, pi_fn, key, planner=PLANNER,
+                           certificate=cert)
 
     rollout = make_rollout(env, params, shield, STEPS, BATCH)
     proposals = jnp.asarray(np.random.default_rng(0).uniform(

@@ -31,7 +31,9 @@ Provided here:
   safety guarantee is tested; ``ValueError`` naming the field and its range otherwise.
 - ``reset(key, params) -> (obs, state)``
 - ``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``
-  = sanitise the action + ``dynamics`` + ``reward`` + auto-reset.  ``terminated`` is success,
+  = sanitise the action + ``dynamics`` + ``commit``.
+- ``commit(key, state, action, next_state, params)``: ``step`` with the successor given (a
+  shield's certified ``info.next_state``): ``reward`` + time limit + auto-reset.  ``terminated`` is success,
   ``truncated`` is the time limit without success. On either, the returned ``obs``/``state`` are
   those of a new episode and ``info["final_obs"]``/``info["final_state"]`` hold the true last ones
   (bootstrap time-outs from ``final_obs``). ``info["unsafe"]`` says whether the state reached by
@@ -69,10 +71,24 @@ def tree_select(pred: Array, on_true: Any, on_false: Any) -> Any:
 
 
 def all_finite(tree: Any) -> Array:
-    """True iff every floating leaf of ``tree`` is finite everywhere."""
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+    """True iff every floating and complex leaf of ``tree`` is finite everywhere (a complex
+    value only when both its parts are); integer and bool leaves are finite by construction.
+    Any other leaf (a PRNG key, a string, an object or void array) is refused with a
+    ``TypeError`` naming its dtype: finiteness is not defined for it, and a safety check must
+    not pass it silently."""
+    checks = []
+    for x in jax.tree_util.tree_leaves(tree):
+        dtype = getattr(x, "dtype", None)
+        if dtype is None:
+            import numpy as np
+            dtype = np.asarray(x).dtype
+        if jnp.issubdtype(dtype, jnp.inexact):
+            checks.append(jnp.all(jnp.isfinite(x)))
+        elif not (jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.bool_)):
+            raise TypeError(f"all_finite: a state leaf of dtype {dtype} is neither floating, "
+                            "complex, integer nor bool; its finiteness is undefined (keep "
+                            "such values out of the state)")
+    return jnp.all(jnp.stack(checks)) if checks else jnp.array(True)
 
 
 #: the step counter saturates here instead of wrapping (int32)
@@ -331,10 +347,22 @@ class SafeEnv:
         """One environment step with auto-reset (see the module docstring). ``disturbance``:
         None (the deterministic model), or the half widths ``W`` of an additive disturbance box
         (`disturb`; a scalar or ``(disturbance_dim,)``): the state reached gets ``w ~ U[-W, W]``
-        drawn from ``key`` (the disturbed system that robust certification covers)."""
+        drawn from ``key`` (the disturbed system that robust certification covers).
+        ``commit(key, state, action, dynamics(state, action, params), params, disturbance)``
+        with the action clamped (`sanitize_action`)."""
         self.check_action_shape(action)
         action = sanitize_action(action)
-        next_state = self.dynamics(state, action, params)
+        return self.commit(key, state, action, self.dynamics(state, action, params), params,
+                           disturbance)
+
+    def commit(self, key: Array, state: Any, action: Array, next_state: Any, params: EnvParams,
+               disturbance=None):
+        """`step` with the model's successor given: ``next_state`` (a shield's
+        ``info.next_state``, the successor it certified for ``action``) is the state reached,
+        with no second ``dynamics``; reward, time limit, ``info`` and auto-reset as in `step`.
+        So the state a shield certified is the state executed, bit for bit, however the shield
+        and this function were compiled (``docs/safety.md``). ``action`` is the executed action
+        (in range; it enters the reward)."""
         if disturbance is not None:
             from dmps_jax.envs.robust import disturbance_box
             key, k_w = jax.random.split(key)

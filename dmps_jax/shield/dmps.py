@@ -54,12 +54,10 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
-from dmps_jax.rounding import warn_if_contracting
+from dmps_jax.shield.certificate import Certificate, certify_successor, fallback
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
-from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
-)
+from dmps_jax.shield.recoverable import INVALID_ACTION, validate_concrete_params
 from dmps_jax.shield.types import ShieldInfo
 
 _BATCH_AXIS = "_dmps_shield_batch"
@@ -87,18 +85,20 @@ def planner_for(planner, continuous: bool, disturbance):
     return planner
 
 
-def recheck_plan(env, params, state, action, horizon, continuous,
-                 disturbance) -> tuple[jax.Array, jax.Array]:
-    """``(action', ok)``: ``action'`` is the planner's first ``action`` validated like a proposal
-    (`validate_action`: clipped to [-1, 1]; invalid if non-finite), ``ok`` whether it is valid
-    and passes the shield's own `check_recoverable` (the function that certifies proposals and
-    the fallback). The shields execute ``action'`` only when ``ok``, else the backup action. A
-    planner's own certificate is never trusted: a planner may be a user's, and the shooting
+def recheck_plan(env, params, state, action, horizon, continuous, disturbance):
+    """``(action', ok, next_state, certificate)``: ``action'`` is the planner's first
+    ``action`` validated like a proposal (`validate_action`: clipped to [-1, 1]; invalid if
+    non-finite), ``ok`` whether it is valid and passes the shield's own check
+    (`dmps_jax.shield.certificate.certify_successor`, the function that certifies proposals),
+    ``next_state`` / ``certificate`` the successor that check certified and its roll-out. The
+    shields execute ``action'`` (committing ``next_state``) only when ``ok``, else the backup.
+    A planner's own certificate is never trusted: a planner may be a user's, and the shooting
     planner certifies on look-ahead states it computes batched, in another compilation
     (``docs/safety.md``)."""
     action, valid = validate_action(env, action)
-    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
-    return action, valid & check.certified
+    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
+                                         disturbance)
+    return action, valid & check.certified, nxt, cert
 
 
 def run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance=None):
@@ -111,7 +111,8 @@ def run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance=None)
 def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn, pi_fn,
                 key: jax.Array, planner=ShootingPlanner(),
                 axis_name: str | None = None,
-                continuous: bool = False, disturbance=None) -> tuple[jax.Array, ShieldInfo]:
+                continuous: bool = False, disturbance=None,
+                certificate: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
     """One DMPS-shielded decision (see the module docstring). ``axis_name``: the name of an
     enclosing ``vmap`` axis to gate the planner on "anybody in the batch triggered".
     ``continuous`` (a static Python bool): certify in continuous time (`check_recoverable`);
@@ -119,14 +120,16 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
     field; ``TypeError`` for a planner without one). ``disturbance``: None or the half widths
     ``W`` of an additive disturbance box (may be traced): the proposal, the fallback and the
     planner's candidates are certified for every disturbance sequence in ``W`` (the planner's
-    ``plan(..., disturbance=W)``; ``TypeError`` for a planner without robust certification)."""
+    ``plan(..., disturbance=W)``; ``TypeError`` for a planner without robust certification).
+    ``certificate``: the previous call's ``info.certificate`` (as in `mps_shield`); commit
+    ``info.next_state`` (`SafeEnv.commit`)."""
     validate_concrete_params(env, params)
     horizon = getattr(planner, "check_horizon", None)
     continuous = bool(continuous)
-    warn_if_contracting(stacklevel=3)
     planner = planner_for(planner, continuous, disturbance)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
+    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
+                                         disturbance)
     accept = valid & check.certified
     triggered = ~accept
 
@@ -138,29 +141,34 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
 
     def plan_branch(_):
         a, info = run_plan()
-        a, ok = recheck_plan(env, params, state, jnp.asarray(a, jnp.float32), horizon,
-                             continuous, disturbance)
-        return a, info, ok
+        a, ok, p_nxt, p_cert = recheck_plan(env, params, state, jnp.asarray(a, jnp.float32),
+                                            horizon, continuous, disturbance)
+        return a, info, ok, p_nxt, p_cert
 
     def skip_branch(_):
-        return action, placeholder, jnp.array(True)
+        return action, placeholder, jnp.array(True), nxt, cert
 
     if axis_name is None:
         pred = triggered
     else:
         pred = jax.lax.psum(triggered.astype(jnp.int32), axis_name) > 0
-    plan_action, plan_info, plan_ok = jax.lax.cond(pred, plan_branch, skip_branch, None)
-    backup = jnp.asarray(env.backup_action(state, params), jnp.float32)
-    executed = jnp.where(accept, action, jnp.where(plan_ok, plan_action, backup))
+    plan_action, plan_info, plan_ok, plan_nxt, plan_cert = jax.lax.cond(
+        pred, plan_branch, skip_branch, None)
+    back = fallback(env, params, state, certificate, horizon, continuous, disturbance)
+    use_plan = triggered & plan_ok
+    executed = jnp.where(accept, action, jnp.where(plan_ok, plan_action, back.action))
     plan_info = tree_select(triggered, plan_info, placeholder)
     info = ShieldInfo(
         triggered=triggered,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon, continuous,
-                                          disturbance).certified,
+        fallback_certified=back.certified,
+        fallback_time_limited=back.time_limited,
         plan=plan_info,
         plan_rejected=triggered & plan_info.first_certified & ~plan_ok,
+        next_state=tree_select(accept, nxt, tree_select(use_plan, plan_nxt, back.next_state)),
+        certificate=tree_select(accept, cert, tree_select(use_plan, plan_cert,
+                                                          back.certificate)),
     )
     return executed, info
 
@@ -168,13 +176,14 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
 def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array, q_fn,
                       pi_fn, keys: jax.Array, planner=ShootingPlanner(),
                       continuous: bool = False,
-                      disturbance=None) -> tuple[jax.Array, ShieldInfo]:
-    """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (``params``,
-    ``q_fn``, ``pi_fn`` and ``disturbance`` shared). The planner runs (for the whole batch) only
-    if some element triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real
-    ``cond``."""
-    def one(s, a, k):
+                      disturbance=None,
+                      certificates: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (and
+    ``certificates``, the previous call's ``info.certificate``; ``params``, ``q_fn``, ``pi_fn``
+    and ``disturbance`` shared). The planner runs (for the whole batch) only if some element
+    triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real ``cond``."""
+    def one(s, a, k, c):
         return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS,
-                           continuous=continuous, disturbance=disturbance)
+                           continuous=continuous, disturbance=disturbance, certificate=c)
 
-    return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys)
+    return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys, certificates)

@@ -5,10 +5,14 @@ vmaps over states and proposals (``jax.vmap(mps_shield, in_axes=(None, None, 0, 
 static. A proposal with a non-finite component is invalid (``reason = INVALID_ACTION``, a trigger;
 `dmps_jax.envs.base.validate_action`); finite proposals are clipped to [-1, 1] and the clipped
 action is the one checked and executed.
-The fallback, ``env.backup_action(state)``, is certified whenever ``state`` was reached through the
-shield (the stable set is closed under the backup), which makes the shielded rollout safe forever;
-``ShieldInfo.fallback_certified`` reports it on every step (one more recoverability check), so a
-start state that is not certified, or parameters outside the tested range, do not go unnoticed.
+The shield returns the successor it certified (``info.next_state``) and its certified backup
+roll-out (``info.certificate``): commit that state (`SafeEnv.commit`) rather than stepping the
+model again, and pass the certificate to the next call, so that the executed trajectory is the
+certified one bit for bit however each part was compiled (`dmps_jax.shield.certificate`). The
+fallback, the backup action, then commits the next state of that roll-out: it is certified
+whenever ``state`` was reached through the shield, which makes the shielded rollout safe
+forever; ``ShieldInfo.fallback_certified`` reports it on every step, so a start state that is
+not certified, or parameters outside the tested range, do not go unnoticed.
 Concrete out-of-range params are refused at trace time (`SafeEnv.validate_params`).
 """
 from __future__ import annotations
@@ -18,35 +22,39 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import EnvParams, SafeEnv, validate_action
-from dmps_jax.rounding import warn_if_contracting
-from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, check_fallback, check_recoverable, validate_concrete_params,
-)
+from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
+from dmps_jax.shield.certificate import Certificate, certify_successor, fallback
+from dmps_jax.shield.recoverable import INVALID_ACTION, validate_concrete_params
 from dmps_jax.shield.types import ShieldInfo
 
 
 def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
                horizon: int | None = None,
-               continuous: bool = False, disturbance=None) -> tuple[jax.Array, ShieldInfo]:
+               continuous: bool = False, disturbance=None,
+               certificate: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
     """One MPS-shielded decision (see the module docstring); ``horizon`` overrides
     ``env.backup_horizon`` for the recoverability check. ``continuous`` (a static Python bool):
     certify in continuous time (`check_recoverable`): the proposal's step, every backup step
     and the fallback's are safe along the whole motion between samples, not only at them.
     ``disturbance``: None (the deterministic model) or the half widths ``W`` of an additive
     disturbance box (may be traced): the proposal and the fallback are certified for every
-    disturbance sequence in ``W`` (`check_recoverable`, ``docs/robust.md``)."""
+    disturbance sequence in ``W`` (`check_recoverable`, ``docs/robust.md``).
+    ``certificate``: the previous call's ``info.certificate`` (None: none); the fallback then
+    follows that certified roll-out (`dmps_jax.shield.certificate`). Commit
+    ``info.next_state``, the successor certified for the returned action (`SafeEnv.commit`)."""
     validate_concrete_params(env, params)
-    warn_if_contracting(stacklevel=3)
     action, valid = validate_action(env, proposed)
-    check = check_recoverable(env, params, state, action, horizon, continuous, disturbance)
+    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
+                                         disturbance)
+    back = fallback(env, params, state, certificate, horizon, continuous, disturbance)
     accept = valid & check.certified
-    executed = jnp.where(accept, action, env.backup_action(state, params))
     info = ShieldInfo(
         triggered=~accept,
         reason=jnp.where(valid, check.reason, INVALID_ACTION).astype(jnp.int32),
         backup_steps=check.backup_steps,
-        fallback_certified=check_fallback(env, params, state, horizon, continuous,
-                                          disturbance).certified,
+        fallback_certified=back.certified,
+        fallback_time_limited=back.time_limited,
+        next_state=tree_select(accept, nxt, back.next_state),
+        certificate=tree_select(accept, cert, back.certificate),
     )
-    return executed, info
+    return jnp.where(accept, action, back.action), info

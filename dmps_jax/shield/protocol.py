@@ -38,15 +38,14 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import validate_action
-from dmps_jax.rounding import warn_if_contracting
+from dmps_jax.envs.base import tree_select, validate_action
+from dmps_jax.shield.certificate import certificate_of, certify_successor, empty_certificate, \
+    fallback
 from dmps_jax.shield.dmps import (
     _placeholder_info, dmps_shield, planner_for, recheck_plan, run_planner,
 )
 from dmps_jax.shield.mps import mps_shield
-from dmps_jax.shield.recoverable import (
-    INVALID_ACTION, REASONS, check_fallback, check_recoverable, validate_concrete_params,
-)
+from dmps_jax.shield.recoverable import INVALID_ACTION, REASONS, validate_concrete_params
 from dmps_jax.shield.types import ShieldInfo
 
 BATCH_AXIS = "shield_batch"
@@ -59,12 +58,28 @@ def _names(axis_name, inner):
 
 
 class _Batched:
-    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None):
+    #: the recoverability check's horizon (None: ``env.backup_horizon``)
+    horizon = None
+
+    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None,
+              certificates=None):
         """The per-env call over a leading batch axis (see the module docstring)."""
         names = _names(axis_name, BATCH_AXIS)
         return jax.vmap(
-            lambda s, p, k: self(env, params, s, p, actor_fn, critic_fn, k, names),
-            axis_name=BATCH_AXIS)(states, proposed, keys)
+            lambda s, p, k, c: self(env, params, s, p, actor_fn, critic_fn, k, names, c),
+            axis_name=BATCH_AXIS)(states, proposed, keys, certificates)
+
+    def initial_certificate(self, env, params, state):
+        """The certificate of an episode's first ``state`` (one env; vmap it for a batch), to
+        pass as the first call's ``certificate``; later calls pass ``info.certificate``."""
+        if getattr(self, "disturbance", None) is not None:
+            return empty_certificate(env, state, self.horizon)
+        return certificate_of(env, params, state, self.horizon,
+                              getattr(self, "continuous", False))[1]
+
+    def describe(self) -> str:
+        """A readable, stable description of this shield and all its options (`describe`)."""
+        return describe(self)
 
 #: ``ShieldInfo.reason`` of a proposal no shield checked (the ``none`` shield)
 UNCHECKED = -1
@@ -78,12 +93,17 @@ class NoShield(_Batched):
     plans: ClassVar[bool] = False
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
-                 axis_name=None):
+                 axis_name=None, certificate=None):
         action, valid = validate_action(env, proposed)
         info = ShieldInfo(triggered=jnp.zeros((), bool),
                           reason=jnp.where(valid, UNCHECKED, INVALID_ACTION).astype(jnp.int32),
-                          backup_steps=jnp.int32(0), fallback_certified=jnp.ones((), bool))
+                          backup_steps=jnp.int32(0), fallback_certified=jnp.ones((), bool),
+                          next_state=env.dynamics(state, action, params))
         return action, info
+
+    def initial_certificate(self, env, params, state):
+        """None: the ``none`` shield certifies nothing."""
+        return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,9 +114,9 @@ class MPSShield(_Batched):
     plans: ClassVar[bool] = False
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
-                 axis_name=None):
+                 axis_name=None, certificate=None):
         return mps_shield(env, params, state, proposed, continuous=self.continuous,
-                          disturbance=self.disturbance)
+                          disturbance=self.disturbance, certificate=certificate)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,35 +132,42 @@ class DMPSShield(_Batched):
         if self.slots is not None and int(self.slots) < 1:
             raise ValueError(f"DMPSShield: slots must be None or >= 1, got {self.slots}")
 
-    def __call__(self, env, params, state, proposed, actor_fn, critic_fn, key, axis_name=None):
+    @property
+    def horizon(self):
+        return getattr(self.planner, "check_horizon", None)
+
+    def __call__(self, env, params, state, proposed, actor_fn, critic_fn, key, axis_name=None,
+                 certificate=None):
         if critic_fn is None or actor_fn is None:
             raise ValueError("the dmps shield needs actor_fn and critic_fn (the planner's "
                              "rollout policy and the critic it bootstraps with)")
         return dmps_shield(env, params, state, proposed, critic_fn, actor_fn, key,
                            planner=self.planner, axis_name=axis_name,
-                           continuous=self.continuous, disturbance=self.disturbance)
+                           continuous=self.continuous, disturbance=self.disturbance,
+                           certificate=certificate)
 
-
-    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None):
+    def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None,
+              certificates=None):
         if self.slots is None:
             return super().batch(env, params, states, proposed, actor_fn, critic_fn, keys,
-                                 axis_name)
-        return self._slots(env, params, states, proposed, actor_fn, critic_fn, keys, axis_name)
+                                 axis_name, certificates)
+        return self._slots(env, params, states, proposed, actor_fn, critic_fn, keys, axis_name,
+                           certificates)
 
-    def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name):
+    def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name,
+               certificates):
         validate_concrete_params(env, params)
-        warn_if_contracting(stacklevel=3)
         cont, W = self.continuous, self.disturbance
-        horizon = getattr(self.planner, "check_horizon", None)
+        horizon = self.horizon
         planner = planner_for(self.planner, cont, W)
 
-        def check(s, p):
+        def check(s, p, c):
             action, valid = validate_action(env, p)
-            rec = check_recoverable(env, params, s, action, horizon, cont, W)
-            fallback = check_fallback(env, params, s, horizon, cont, W).certified
-            return action, valid, rec, fallback, env.backup_action(s, params)
+            rec, nxt, cert = certify_successor(env, params, s, action, horizon, cont, W)
+            return action, valid, rec, nxt, cert, fallback(env, params, s, c, horizon, cont, W)
 
-        action, valid, rec, fallback_ok, backup = jax.vmap(check)(states, proposed)
+        action, valid, rec, nxt, cert, back = jax.vmap(check)(states, proposed, certificates)
+        backup = back.action
         accept = valid & rec.certified
         triggered = ~accept
         n = triggered.shape[0]
@@ -152,8 +179,8 @@ class DMPSShield(_Batched):
 
         def plan_one(s, key):
             a, info = run_planner(planner, env, params, s, critic_fn, actor_fn, key, W)
-            a, ok = recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon, cont, W)
-            return a, info, ok
+            return (info,) + recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon,
+                                          cont, W)
 
         def plan_all(_):
             return jax.vmap(plan_one)(sub_states, keys[idx])
@@ -166,15 +193,25 @@ class DMPSShield(_Batched):
         pred = jnp.any(used)
         if axis_name is not None:
             pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
-        plan_action, plan_info, plan_ok = jax.lax.cond(pred, plan_all, skip, None)
+        plan_info, plan_action, plan_ok, plan_nxt, plan_cert = jax.lax.cond(
+            pred, plan_all, skip, None)
         plan_action = jnp.where(plan_ok[:, None], plan_action, backup[idx])
         executed = jnp.where(accept[:, None], action, backup)
         executed = executed.at[idx].set(jnp.where(used[:, None], plan_action, executed[idx]))
+        # the committed successor and its certificate: the proposal's, else the fallback's,
+        # replaced by the plan's in the slots whose plan the re-check certified
+        committed = jax.vmap(tree_select)(accept, (nxt, cert), (back.next_state,
+                                                                 back.certificate))
+        take = used & plan_ok
+        committed = jax.tree_util.tree_map(
+            lambda full, got: full.at[idx].set(
+                jnp.where(take.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
+            committed, (plan_nxt, plan_cert))
         rejected = jnp.zeros((n,), bool).at[idx].set(
             used & plan_info.first_certified & ~plan_ok)
         has_slot = jnp.zeros((n,), bool).at[idx].set(used)
         one_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
-                                           shapes[1])
+                                           shapes[0])
         info = jax.vmap(lambda a: _placeholder_info(one_shape, a))(action)
         info = jax.tree_util.tree_map(
             lambda full, got: full.at[idx].set(
@@ -183,8 +220,10 @@ class DMPSShield(_Batched):
         return executed, ShieldInfo(
             triggered=triggered,
             reason=jnp.where(valid, rec.reason, INVALID_ACTION).astype(jnp.int32),
-            backup_steps=rec.backup_steps, fallback_certified=fallback_ok, plan=info,
-            no_slot=triggered & ~has_slot, plan_rejected=rejected)
+            backup_steps=rec.backup_steps, fallback_certified=back.certified, plan=info,
+            fallback_time_limited=back.time_limited,
+            no_slot=triggered & ~has_slot, plan_rejected=rejected, next_state=committed[0],
+            certificate=committed[1])
 
 
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}
@@ -206,3 +245,48 @@ def make_shield(name: str, planner=None, slots: int | None = None, continuous: b
     if name == "mps":
         return MPSShield(bool(continuous), disturbance)
     return NoShield()
+
+
+def _planner_text(planner) -> str:
+    """A planner as ``Class(field=value, ...)``, the fields that differ from their defaults."""
+    if not dataclasses.is_dataclass(planner):
+        return repr(planner)
+    changed = []
+    for f in dataclasses.fields(planner):
+        value = getattr(planner, f.name)
+        default = (f.default_factory() if f.default_factory is not dataclasses.MISSING
+                   else f.default)
+        if default is dataclasses.MISSING or value != default:
+            changed.append(f"{f.name}={value!r}")
+    return f"{type(planner).__name__}({', '.join(changed)})"
+
+
+def _disturbance_text(w) -> str:
+    import numpy as np
+    arr = np.asarray(w, np.float64)
+    return f"{float(arr):g}" if arr.ndim == 0 else "[" + ", ".join(f"{v:g}" for v in arr) + "]"
+
+
+def describe(shield) -> str:
+    """What ``shield`` certifies, in one line: its name, the certification (``sample-time``
+    against the deterministic model, ``continuous-time``, or ``robust, disturbance W``) and, for
+    dmps, its planner (the fields that differ from the planner's defaults) and planner slots.
+    E.g. ``"mps (robust, disturbance 0.001)"``, ``"dmps (sample-time, ShootingPlanner(horizon=2,
+    num_candidates=8), 2 planner slots)"``, ``"none (unshielded)"``. The trainer records it
+    (``run.json``) and every evaluation reports it (``evaluate(...)["shield"]``), so a result
+    says which shield produced it. A shield of another class: its own ``describe()`` if it has
+    one, else its ``repr``."""
+    if not isinstance(shield, (NoShield, MPSShield, DMPSShield)):
+        own = getattr(shield, "describe", None)
+        return own() if callable(own) else repr(shield)
+    if shield.name == "none":
+        return "none (unshielded)"
+    if shield.disturbance is not None:
+        parts = [f"robust, disturbance {_disturbance_text(shield.disturbance)}"]
+    else:
+        parts = ["continuous-time" if shield.continuous else "sample-time"]
+    if shield.plans:
+        parts.append(_planner_text(shield.planner))
+        if shield.slots:
+            parts.append(f"{int(shield.slots)} planner slot{'s' if int(shield.slots) > 1 else ''}")
+    return f"{shield.name} ({', '.join(parts)})"

@@ -58,6 +58,10 @@ class Recoverability:
     certified: jax.Array      # bool
     reason: jax.Array         # int32, one of the codes above
     backup_steps: jax.Array   # int32, backup steps taken
+    #: robust checks only (`dmps_jax.shield.robust.certify_box`; None otherwise): certified,
+    #: and only until the episode's time limit (the stable box reached is robustly invariant
+    #: only because the episode ends; ``docs/robust.md``)
+    time_limited: Any = None
 
 
 def certify_state(env: SafeEnv, params: EnvParams, state: Any,
@@ -69,6 +73,19 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
     samples (`SafeEnv.is_safe_between`, reason ``UNSAFE_BACKUP`` otherwise) and the stable set's
     look-ahead is judged the same way (``is_stable(..., continuous=True)``). False (the default)
     is the paper's sample-time check, unchanged."""
+    return _certify(env, params, state, horizon, continuous, record=False)[0]
+
+
+def record_certify_state(env: SafeEnv, params: EnvParams, state: Any,
+                         horizon: int | None = None, continuous: bool = False):
+    """`certify_state`, and the roll-out it judged: ``(Recoverability, states)`` with
+    ``states`` the state pytree stacked over ``horizon + 1`` (``states[0]`` is ``state``,
+    ``states[k]`` the k-th backup successor for ``k <= backup_steps``; later entries are
+    copies of ``state`` and mean nothing). The shields keep it as the state's `dmps_jax.shield.certificate.Certificate`."""
+    return _certify(env, params, state, horizon, continuous, record=True)
+
+
+def _certify(env, params, state, horizon, continuous, record):
     horizon = env.backup_horizon if horizon is None else int(horizon)
     if horizon < 0:
         raise ValueError(f"horizon must be >= 0, got {horizon}")
@@ -80,23 +97,48 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
     status = jnp.where(
         ~env.is_safe(state, params), UNSAFE_NEXT,
         jnp.where(stable(state), CERTIFIED, _RUNNING)).astype(jnp.int32)
+    states = None
+    if record:
+        states = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (horizon + 1,) + jnp.shape(x)), state)
 
     def cond(carry):
-        i, _, status = carry
+        i, _, status, _ = carry
         return (status == _RUNNING) & (i < horizon)
 
     def body(carry):
-        i, s_old, _ = carry
+        i, s_old, _, states = carry
         s = env.dynamics(s_old, env.backup_action(s_old, params), params)
         safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
         status = jnp.where(
             ~safe, UNSAFE_BACKUP,
             jnp.where(stable(s), CERTIFIED, _RUNNING)).astype(jnp.int32)
-        return i + 1, s, status
+        if states is not None:
+            states = jax.tree_util.tree_map(lambda xs, x: xs.at[i + 1].set(x), states, s)
+        return i + 1, s, status, states
 
-    steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
+    steps, _, status, states = jax.lax.while_loop(
+        cond, body, (jnp.int32(0), state, status, states))
     status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
-    return Recoverability(certified=status == CERTIFIED, reason=status, backup_steps=steps)
+    return Recoverability(certified=status == CERTIFIED, reason=status,
+                          backup_steps=steps), states
+
+
+def check_successor(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
+                    horizon: int | None = None, continuous: bool = False,
+                    record: bool = False):
+    """The deterministic model's check of ``action`` from ``state``: ``(Recoverability,
+    next_state, states)``, with ``next_state = dynamics(state, action)`` the successor judged
+    and ``states`` its roll-out (`record_certify_state`; None unless ``record``)."""
+    nxt = env.dynamics(state, action, params)
+    rec, states = _certify(env, params, nxt, horizon, continuous, record)
+    if not continuous:
+        return rec, nxt, states
+    step_ok = env.is_safe_between(state, nxt, params)
+    reason = jnp.where(step_ok, rec.reason, UNSAFE_NEXT).astype(jnp.int32)
+    return Recoverability(
+        certified=step_ok & rec.certified, reason=reason,
+        backup_steps=jnp.where(step_ok, rec.backup_steps, 0).astype(jnp.int32)), nxt, states
 
 
 def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
@@ -121,14 +163,7 @@ def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.A
                              "continuous=True cannot be combined with a disturbance")
         W = disturbance_box(env, disturbance, params)
         return check_recoverable_robust(env, params, state, action, W, horizon)
-    nxt = env.dynamics(state, action, params)
-    rec = certify_state(env, params, nxt, horizon, continuous)
-    if not continuous:
-        return rec
-    step_ok = env.is_safe_between(state, nxt, params)
-    reason = jnp.where(step_ok, rec.reason, UNSAFE_NEXT).astype(jnp.int32)
-    return Recoverability(certified=step_ok & rec.certified, reason=reason,
-                          backup_steps=jnp.where(step_ok, rec.backup_steps, 0).astype(jnp.int32))
+    return check_successor(env, params, state, action, horizon, continuous)[0]
 
 
 def check_fallback(env: SafeEnv, params: EnvParams, state: Any,

@@ -22,9 +22,17 @@ class ShieldInfo:
     ``plan_rejected``: DMPS only: the planner returned a first action it had certified, the
     shield's own check of that action (`dmps_jax.shield.dmps.recheck_plan`) rejected it, and
     the backup action ran instead; ``None`` for the other shields.
+    ``next_state``: the successor the shield certified for the executed action, the state to
+    commit (`SafeEnv.commit`); ``certificate``: its certified backup roll-out
+    (`dmps_jax.shield.certificate.Certificate`), to pass to the shield's next call. ``None``
+    only where a shield computes no successor.
     ``no_slot``: DMPS with planner slots only (`dmps_jax.shield.protocol.DMPSShield`): the
     proposal was rejected but no planner slot was free, so the certified backup action ran
     (as MPS would); ``None`` otherwise.
+    ``fallback_time_limited``: robust shields only (``disturbance=W``; ``None`` otherwise): the
+    fallback is certified only until the episode's time limit (its robust stable set is
+    invariant because the episode ends, not for ever), reported on every such step, before the
+    limit (``docs/robust.md``).
     """
 
     triggered: jax.Array
@@ -34,3 +42,6 @@ class ShieldInfo:
     plan: object = None
     no_slot: object = None
     plan_rejected: object = None
+    next_state: object = None
+    certificate: object = None
+    fallback_time_limited: object = None

@@ -2,7 +2,14 @@
 
 ``evaluate(env, params, pi_fn, q_fn, key, shield="dmps", episodes=10, planner=None) -> dict``
 runs ``episodes`` episodes (vmapped) of the deterministic actor ``pi_fn`` through the shield
-(``"dmps"``, ``"mps"`` or ``"none"``, see `dmps_jax.shield.protocol`) and returns host floats:
+and returns host floats. ``shield``: a `dmps_jax.shield.protocol` shield object, used with all
+its options (to evaluate a trained agent behind the shield it trained with, pass
+`dmps_jax.train.registry.make_shield(config)`: a robust or continuous-time run keeps its
+certification), or a name, ``"dmps"``, ``"mps"`` or ``"none"``, for the plain sample-time shield
+of that name (`resolve_shield`). The result:
+
+- ``shield``: the description of the shield used (`dmps_jax.shield.protocol.describe`, e.g.
+  ``"mps (robust, disturbance 0.001)"``),
 
 - ``return_mean``, ``return_std`` (population std over episodes, as ``np.std``), ``length``,
   ``triggers`` (shield triggers per episode), ``unsafe`` (unsafe states entered per episode, which
@@ -22,12 +29,14 @@ enclosing vmap axes too, which the trainer uses when its seeds are vmapped).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs.base import sanitize_action
-from dmps_jax.shield.protocol import SHIELDS, make_shield
+from dmps_jax.shield.protocol import SHIELDS, describe, make_shield
 
 EPISODE_AXIS = "eval_episodes"
 
@@ -55,13 +64,13 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
         key, k_shield, k_env = jax.random.split(c["key"], 3)
         proposed = sanitize_action(pi_fn(c["obs"]))
         action, info = shield(env, params, c["state"], proposed, pi_fn, q_fn, k_shield,
-                              axis_name)
-        triggered = info.triggered
+                              axis_name, c["cert"])
+        triggered, cert = info.triggered, info.certificate
         by_reason = triggered & (info.reason == jnp.arange(1, 5)) if reasons else None
-        obs, state, reward, terminated, truncated, info = env.step(k_env, c["state"], action,
-                                                                   params)
+        obs, state, reward, terminated, truncated, info = env.commit(
+            k_env, c["state"], action, info.next_state, params)
         out = dict(
-            key=key, obs=obs, state=state, t=c["t"] + 1, done=terminated | truncated,
+            key=key, obs=obs, state=state, cert=cert, t=c["t"] + 1, done=terminated | truncated,
             ret=c["ret"] + reward, trig=c["trig"] + triggered.astype(jnp.int32),
             unsafe=c["unsafe"] + info["unsafe"].astype(jnp.int32),
         )
@@ -69,7 +78,8 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
             out["reasons"] = c["reasons"] + by_reason.astype(jnp.int32)
         return out
 
-    c = dict(key=key, obs=obs, state=state, t=jnp.int32(0), done=jnp.zeros((), bool),
+    c = dict(key=key, obs=obs, state=state, cert=shield.initial_certificate(env, params, state),
+             t=jnp.int32(0), done=jnp.zeros((), bool),
              ret=jnp.float32(0.0), trig=jnp.int32(0), unsafe=jnp.int32(0))
     if reasons:
         c["reasons"] = jnp.zeros(4, jnp.int32)
@@ -107,19 +117,43 @@ def _evaluate_core(env, params, pi_fn, q_fn, key, shield, episodes):
 _evaluate_jit = jax.jit(_evaluate_core, static_argnames=("env", "shield", "episodes"))
 
 
-def evaluate(env, params, pi_fn, q_fn, key, shield: str = "dmps", episodes: int = 10,
+def resolve_shield(shield, planner=None):
+    """The `dmps_jax.shield.protocol` shield an evaluation runs through. ``shield``: a shield
+    object (e.g. `dmps_jax.train.registry.make_shield(config)`, the one a run trained with),
+    kept with all its options (continuous time, disturbance, planner slots); or a name,
+    ``"dmps"``, ``"mps"`` or ``"none"``: the plain sample-time shield of that name (no
+    disturbance; dmps with ``planner``, default ``ShootingPlanner()``). ``planner``, if given,
+    replaces a planning shield's planner and nothing else; a shield that does not plan ignores
+    it."""
+    if isinstance(shield, str):
+        if shield not in SHIELDS:
+            raise ValueError(f"shield must be one of {tuple(SHIELDS)} or a shield object, got "
+                             f"{shield!r}")
+        return make_shield(shield, planner)
+    if not callable(shield) or not isinstance(getattr(shield, "name", None), str):
+        raise TypeError(f"shield must be one of {tuple(SHIELDS)} or a "
+                        f"dmps_jax.shield.protocol shield, got {type(shield).__name__}")
+    if planner is not None and getattr(shield, "plans", False):
+        shield = dataclasses.replace(shield, planner=planner)
+    return shield
+
+
+def evaluate(env, params, pi_fn, q_fn, key, shield="dmps", episodes: int = 10,
              planner=None) -> dict:
-    """Deterministic evaluation of ``pi_fn`` through ``shield`` (see the module docstring)."""
-    if shield not in SHIELDS:
-        raise ValueError(f"shield must be one of {tuple(SHIELDS)}, got {shield!r}")
+    """Deterministic evaluation of ``pi_fn`` through ``shield`` (see the module docstring; a
+    name or a shield object, `resolve_shield`). The result's ``"shield"`` is the shield's
+    description (`dmps_jax.shield.protocol.describe`), so it says which shield was used."""
+    shield = resolve_shield(shield, planner)
     episodes = int(episodes)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if shield == "dmps" and q_fn is None:
-        raise ValueError("shield='dmps' needs q_fn (the critic the planner bootstraps with)")
+    if shield.plans and q_fn is None:
+        raise ValueError(f"shield {shield.name!r} needs q_fn (the critic the planner "
+                         "bootstraps with)")
     (rets, lens, trig, unsafe), summary = _evaluate_jit(env, params, pi_fn, q_fn, key,
-                                                        make_shield(shield, planner), episodes)
+                                                        shield, episodes)
     result = {k: float(v) for k, v in summary.items()}
+    result["shield"] = describe(shield)
     result.update(episode_returns=np.asarray(rets), episode_lengths=np.asarray(lens),
                   episode_triggers=np.asarray(trig), episode_unsafe=np.asarray(unsafe))
     return result

@@ -83,6 +83,9 @@ class SeedState:
     explore: Any            # per-env exploration state (TD3: OU noise)
     key: jax.Array
     episode: Episodes
+    #: the shield's certificate of ``env_state`` (`dmps_jax.shield.certificate`; None for the
+    #: ``none`` shield), threaded from one shielded step to the next
+    cert: Any = None
 
 
 @struct.dataclass
@@ -105,7 +108,9 @@ class ChunkMetrics:
     counts only invalid proposals); ``train_no_slot`` (S,): triggers that found no free planner
     slot and executed the certified backup (DMPS with ``planner_slots``; else 0);
     ``train_plan_rejected`` (S,): planner first actions the shield's re-check rejected, the
-    backup ran instead (DMPS; else 0);
+    backup ran instead (DMPS; else 0); ``train_fallback_time_limited`` (S,): steps whose
+    fallback is certified only until the episode's time limit (robust shields,
+    ``ShieldInfo.fallback_time_limited``; else 0; None in metrics made without it);
     ``plan_first_certified`` (S,): the fraction of planner calls
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
@@ -137,6 +142,7 @@ class ChunkMetrics:
     eval_triggers: jax.Array
     eval_unsafe: jax.Array
     step: jax.Array
+    train_fallback_time_limited: jax.Array = None
 
 
 @struct.dataclass
@@ -153,6 +159,7 @@ class _ChunkAcc:
     no_slot: jax.Array       # () triggers that found no planner slot (backup executed)
     plan_rejected: jax.Array  # () planner actions the shield's re-check rejected (backup ran)
     losses: dict             # name -> Mean
+    fallback_time_limited: jax.Array  # () fallbacks certified only until the time limit
 
 
 class Trainer:
@@ -197,9 +204,12 @@ class Trainer:
         env, learner = self.env, self.learner
         if self.num_envs is None:
             obs, env_state = env.reset(k_env, self.env_params)
+            cert = self.shield.initial_certificate(env, self.env_params, env_state)
         else:
             obs, env_state = jax.vmap(lambda k: env.reset(k, self.env_params))(
                 jax.random.split(k_env, self.num_envs))
+            cert = jax.vmap(lambda s: self.shield.initial_certificate(
+                env, self.env_params, s))(env_state)
         obs = jnp.asarray(obs, jnp.float32)
         state = learner.init(k_agent)
         explore = jax.tree_util.tree_map(self._env_shape, learner.init_explore())
@@ -209,7 +219,8 @@ class Trainer:
             learner=state, store=self.storage.init(example), env_state=env_state, obs=obs,
             explore=explore, key=k_run,
             episode=Episodes(ret=self._env_shape(f32(0.0)), length=self._env_shape(i32(0)),
-                             triggers=self._env_shape(i32(0)), unsafe=self._env_shape(i32(0))))
+                             triggers=self._env_shape(i32(0)), unsafe=self._env_shape(i32(0))),
+            cert=cert)
 
     def _record_example(self, state, explore, obs) -> StepRecord:
         """A `StepRecord` of the right shapes (for `Storage.init`)."""
@@ -233,16 +244,16 @@ class Trainer:
         return TrainState(step=jnp.int32(0), seeds=jax.vmap(self._init_seed)(keys))
 
     # ---- one env step -----------------------------------------------------------------------
-    def _one_env(self, lstate, explore, obs, env_state, keys, t, axis):
-        """Propose, shield, step one env; ``keys``: (num_act_keys + 2, 2)."""
+    def _one_env(self, lstate, explore, obs, env_state, cert, keys, t, axis):
+        """Propose, shield, commit one env (the shield's certified successor, `SafeEnv.commit`);
+        ``keys``: (num_act_keys + 2, 2)."""
         env, params, learner = self.env, self.env_params, self.learner
         n = learner.num_act_keys
         proposed, explore, extras = learner.act(lstate, explore, obs, keys[:n], t)
         action, sinfo = self.shield(env, params, env_state, proposed, learner.actor_fn(lstate),
-                                    learner.critic_fn(lstate), keys[n], axis)
-        obs2, state2, reward, terminated, truncated, info = env.step(keys[n + 1], env_state,
-                                                                     action, params,
-                                                                     self.disturbance)
+                                    learner.critic_fn(lstate), keys[n], axis, cert)
+        obs2, state2, reward, terminated, truncated, info = env.commit(
+            keys[n + 1], env_state, action, sinfo.next_state, params, self.disturbance)
         return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
             truncated, info
 
@@ -256,9 +267,9 @@ class Trainer:
             lambda e, o, k: learner.act(lstate, e, o, k[:n], t))(seed.explore, seed.obs, keys)
         action, sinfo = self.shield.batch(env, params, seed.env_state, proposed,
                                           learner.actor_fn(lstate), learner.critic_fn(lstate),
-                                          keys[:, n], axis)
-        stepped = jax.vmap(lambda k, s, a: env.step(k, s, a, params, self.disturbance))(
-            keys[:, n + 1], seed.env_state, action)
+                                          keys[:, n], axis, seed.cert)
+        stepped = jax.vmap(lambda k, s, a, s2: env.commit(k, s, a, s2, params, self.disturbance))(
+            keys[:, n + 1], seed.env_state, action, sinfo.next_state)
         return (proposed, explore, extras, action, sinfo) + tuple(stepped)
 
     def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
@@ -266,8 +277,8 @@ class Trainer:
         keys = jax.random.split(seed.key, 3 + n)
         key = keys[0]
         if self.num_envs is None:
-            out = self._one_env(seed.learner, seed.explore, seed.obs, seed.env_state, keys[1:],
-                                t, axis)
+            out = self._one_env(seed.learner, seed.explore, seed.obs, seed.env_state, seed.cert,
+                                keys[1:], t, axis)
         else:
             out = self._envs(seed, jax.vmap(lambda k: jax.random.split(k, 2 + n))(
                 jax.random.split(keys[1], self.num_envs)), t, axis)
@@ -287,7 +298,7 @@ class Trainer:
             record = record.replace(actor_action=actor_action, actor_triggered=actor_triggered)
         store = self.learner.record(self.storage, seed.store, record)
         seed = seed.replace(store=store, env_state=state2, obs=obs2, explore=explore, key=key,
-                            episode=episode)
+                            episode=episode, cert=sinfo.certificate)
         return seed, acc
 
     def _check_actor(self, seed: SeedState):
@@ -323,6 +334,8 @@ class Trainer:
         no_slot = (jnp.zeros_like(sinfo.triggered) if sinfo.no_slot is None else sinfo.no_slot)
         rejected = (jnp.zeros_like(sinfo.triggered) if sinfo.plan_rejected is None
                     else sinfo.plan_rejected)
+        time_limited = (jnp.zeros_like(sinfo.triggered) if sinfo.fallback_time_limited is None
+                        else sinfo.fallback_time_limited)
         planned = sinfo.triggered & ~no_slot
         if sinfo.plan is not None:
             plan_certified = plan_certified + jnp.sum(
@@ -336,7 +349,9 @@ class Trainer:
             reasons=acc.reasons + reasons, plan_certified=plan_certified, plan_score=plan_score,
             planned=acc.planned + jnp.sum(planned.astype(jnp.int32)),
             no_slot=acc.no_slot + jnp.sum(no_slot.astype(jnp.int32)),
-            plan_rejected=acc.plan_rejected + jnp.sum(rejected.astype(jnp.int32)))
+            plan_rejected=acc.plan_rejected + jnp.sum(rejected.astype(jnp.int32)),
+            fallback_time_limited=acc.fallback_time_limited
+            + jnp.sum(time_limited.astype(jnp.int32)))
         zero = jax.tree_util.tree_map(jnp.zeros_like, ended)
         running = jax.tree_util.tree_map(lambda z, e: jnp.where(done, z, e), zero, ended)
         return running, acc
@@ -353,7 +368,7 @@ class Trainer:
             count=i32(0), triggers=i32(0), unsafe=i32(0), fallback_uncertified=i32(0),
             reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
             plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0), plan_rejected=i32(0),
-            losses={k: Mean.zero() for k in learner.metric_names})
+            losses={k: Mean.zero() for k in learner.metric_names}, fallback_time_limited=i32(0))
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
         def update(s, phase):
@@ -406,6 +421,7 @@ class Trainer:
             train_triggers=acc.triggers, train_unsafe=acc.unsafe,
             train_fallback_uncertified=acc.fallback_uncertified, train_reasons=acc.reasons,
             train_no_slot=acc.no_slot, train_plan_rejected=acc.plan_rejected,
+            train_fallback_time_limited=acc.fallback_time_limited,
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},
@@ -450,13 +466,20 @@ class Trainer:
         return self.learner.actor_fn(lstate), self.learner.critic_fn(lstate)
 
     def evaluate(self, state: TrainState, key, seed: int = 0, episodes: int | None = None,
-                 shield: str | None = None, planner=None) -> dict:
-        """`dmps_jax.train.evaluate.evaluate` of one seed's agent with this trainer's env,
-        shield and planner (any of them overridable)."""
+                 shield=None, planner=None) -> dict:
+        """`dmps_jax.train.evaluate.evaluate` of one seed's agent with this trainer's env and
+        its own shield object (``self.shield``, with every option it trained with: continuous
+        time, disturbance, planner and slots). Overrides change only what they name:
+        ``shield`` a name other than this shield's builds that shield from the config with the
+        same certification options (`registry.make_shield(config, name)`), a shield object is
+        used as it is; ``planner`` replaces the planner of a planning shield. The result's
+        ``"shield"`` describes the shield used."""
         from dmps_jax.train.evaluate import evaluate
         pi_fn, q_fn = self.agent_fns(state, seed)
-        shield = self.shield.name if shield is None else shield
-        planner = planner if planner is not None else self.planner
+        if shield is None or shield == self.shield.name:
+            shield = self.shield
+        elif isinstance(shield, str):
+            shield = make_shield(self.config, shield)
         return evaluate(self.env, self.env_params, pi_fn, q_fn, key, shield=shield,
                         episodes=episodes or self.config.eval_episodes, planner=planner)
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs.base import sanitize_action
-from dmps_jax.shield.protocol import make_shield
+from dmps_jax.shield.protocol import describe
 
 
 @functools.partial(jax.jit, static_argnames=("env", "shield", "steps"))
@@ -27,43 +27,52 @@ def _record(env, params, pi_fn, q_fn, key, shield, steps):
     _, state = env.reset(k_reset, params)
 
     def step(c, key):
-        state, done = c
+        state, cert, done = c
         k_shield, k_env = jax.random.split(key)
         obs = env.observation(state, params)
         proposed = sanitize_action(pi_fn(obs))
-        action, sinfo = shield(env, params, state, proposed, pi_fn, q_fn, k_shield)
+        action, sinfo = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, None, cert)
         triggered = sinfo.triggered
-        _, _, reward, terminated, truncated, info = env.step(k_env, state, action, params)
+        _, _, reward, terminated, truncated, info = env.commit(k_env, state, action,
+                                                               sinfo.next_state, params)
         entered = info["final_state"]
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, entered)
         live = ~done
-        return (new, done | terminated | truncated), (
+        return (new, sinfo.certificate, done | terminated | truncated), (
             new, live, live & triggered, live & info["unsafe"], jnp.where(live, reward, 0.0))
 
     _, (states, live, trig, unsafe, rewards) = jax.lax.scan(
-        step, (state, jnp.zeros((), bool)), jax.random.split(key, steps))
+        step, (state, shield.initial_certificate(env, params, state), jnp.zeros((), bool)),
+        jax.random.split(key, steps))
     states = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[None], s]), state, states)
     return states, live, trig, unsafe, rewards
 
 
-def episode_states(env, params, pi_fn, q_fn, key, shield: str = "dmps", planner=None) -> dict:
+def episode_states(env, params, pi_fn, q_fn, key, shield="dmps", planner=None) -> dict:
     """One recorded episode (see the module docstring): ``states`` (host pytree, length + 1
-    states), ``length``, ``return``, ``triggered`` and ``unsafe`` (per decision, bool arrays)."""
+    states), ``length``, ``return``, ``triggered`` and ``unsafe`` (per decision, bool arrays),
+    ``shield`` (the description of the shield used, `dmps_jax.shield.protocol.describe`).
+    ``shield``: a shield object, used with all its options, or a name (the plain sample-time
+    shield), as in `dmps_jax.train.evaluate.resolve_shield`; ``planner`` replaces a planning
+    shield's planner."""
+    from dmps_jax.train.evaluate import resolve_shield
+
+    shield = resolve_shield(shield, planner)
     states, live, trig, unsafe, rewards = jax.device_get(
-        _record(env, params, pi_fn, q_fn, key, make_shield(shield, planner),
-                int(params.max_steps)))
+        _record(env, params, pi_fn, q_fn, key, shield, int(params.max_steps)))
     n = int(np.sum(live))
     return {"states": jax.tree_util.tree_map(lambda x: x[:n + 1], states), "length": n,
-            "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n]}
+            "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n],
+            "shield": describe(shield)}
 
 
 def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     """``plots/episode.png``: one episode of the first seed's final agent through the run's own
-    shield (td3: none) and planner. Returns its path; ``None`` (nothing drawn) for an env
-    without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
+    shield object (td3: none), with all its options. Returns its path; ``None`` (nothing
+    drawn) for an env without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
-                            q_fn, trainer.shield.name, trainer.planner, seeds[0])
+                            q_fn, trainer.shield, seeds[0])
 
 
 def redraw_run_picture(run_dir) -> Path | None:
@@ -71,24 +80,24 @@ def redraw_run_picture(run_dir) -> Path | None:
     seed), as `write_run_pictures` draws it: for a run made before a change of the drawing."""
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.registry import make_planner
+    from dmps_jax.train.registry import make_shield
 
     seed = R.read_json(Path(run_dir) / runner.RUN_FILE).get("seeds", [0])[0]
     env, params, pi_fn, q_fn, config = runner.load_agent(run_dir, seed=seed)
-    return _episode_picture(run_dir, config, env, params, pi_fn, q_fn, config.shield,
-                            make_planner(config), seed)
+    return _episode_picture(run_dir, config, env, params, pi_fn, q_fn, make_shield(config),
+                            seed)
 
 
-def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, planner, seed):
+def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed):
     from matplotlib.figure import Figure
 
     from dmps_jax.envs.render import render_episode
     if not callable(getattr(env, "draw", None)):
         return None
-    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield, planner)
+    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield)
     title = (f"{config.env} / {config.method}, seed {seed}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
-             f"{int(ep['unsafe'].sum())} unsafe steps")
+             f"{int(ep['unsafe'].sum())} unsafe steps\nshield: {ep['shield']}")
     out = Path(run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(6, 6), dpi=90)

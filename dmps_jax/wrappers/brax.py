@@ -49,6 +49,7 @@ from brax.envs.base import Env, State, Wrapper
 
 from dmps_jax.envs import SafeEnv, make, sanitize_action
 from dmps_jax.shield import REASONS, dmps_shield, mps_shield
+from dmps_jax.shield.certificate import certificate_of
 from dmps_jax.wrappers.gymnasium import ShieldConfig
 
 
@@ -99,10 +100,16 @@ class BraxEnv(Env):
                      metrics={"cost": zero}, info={})
 
     def step(self, state: State, action: jax.Array) -> State:
-        env, params = self.safe_env, self.params
+        env = self.safe_env
         env.check_action_shape(action)
         action = sanitize_action(action)
-        nxt = env.dynamics(state.pipeline_state, action, params)
+        return self.commit(state, action, env.dynamics(state.pipeline_state, action,
+                                                       self.params))
+
+    def commit(self, state: State, action: jax.Array, nxt: Any) -> State:
+        """`step` with the successor ``nxt`` given (a shield's certified ``info.next_state``,
+        `SafeEnv.commit`): no second model step."""
+        env, params = self.safe_env, self.params
         reward, terminated = env.reward(state.pipeline_state, action, nxt, params)
         cost = (~env.is_safe(nxt, params)).astype(jnp.float32)
         return state.replace(pipeline_state=nxt, obs=env.observation(nxt, params),
@@ -132,7 +139,8 @@ def _shield_metrics(info) -> dict:
     def add(prefix, record):
         for field in dataclasses.fields(record):
             value = getattr(record, field.name)
-            if value is None or (prefix == "shield_" and field.name in ("triggered", "reason")):
+            if value is None or (prefix == "shield_" and field.name in (
+                    "triggered", "reason", "next_state", "certificate")):
                 continue
             if dataclasses.is_dataclass(value):
                 add(f"{prefix}{field.name}_", value)
@@ -152,6 +160,9 @@ class _ShieldWrapper(Wrapper):
             raise TypeError("shield wrappers wrap a dmps_jax BraxEnv itself (inside brax's "
                             f"training wrappers), got {type(env).__name__}")
 
+    #: the recoverability check's horizon (None: the env's backup horizon)
+    horizon = None
+
     def _shield(self, state, action, key):
         raise NotImplementedError
 
@@ -164,14 +175,17 @@ class _ShieldWrapper(Wrapper):
         zeros = {k: jnp.zeros((), jnp.float32) for k in names}
         state.info["shield_key"] = key
         state.info["shield_action"] = jnp.zeros(self.action_size, jnp.float32)
+        state.info["shield_certificate"] = certificate_of(
+            self.env.safe_env, self.env.params, state.pipeline_state, self.horizon)[1]
         return state.replace(metrics={**state.metrics, **zeros})
 
     def step(self, state: State, action: jax.Array) -> State:
         key, sub = jax.random.split(state.info["shield_key"])
         executed, info = self._shield(state, action, sub)
-        nstate = self.env.step(state, executed)
+        nstate = self.env.commit(state, executed, info.next_state)
         nstate.info["shield_key"] = key
         nstate.info["shield_action"] = executed
+        nstate.info["shield_certificate"] = info.certificate
         return nstate.replace(metrics={**nstate.metrics, **_shield_metrics(info)})
 
 
@@ -180,7 +194,8 @@ class MPSShieldWrapper(_ShieldWrapper):
 
     def _shield(self, state, action, key):
         inner = self.env
-        return mps_shield(inner.safe_env, inner.params, state.pipeline_state, action)
+        return mps_shield(inner.safe_env, inner.params, state.pipeline_state, action,
+                          certificate=state.info.get("shield_certificate"))
 
 
 class DMPSShieldWrapper(_ShieldWrapper):
@@ -189,8 +204,10 @@ class DMPSShieldWrapper(_ShieldWrapper):
     def __init__(self, env: BraxEnv, critic=None, actor=None, planner=None):
         super().__init__(env)
         self.shield = ShieldConfig.build(env.safe_env, "dmps", critic, actor, planner)
+        self.horizon = getattr(self.shield.planner, "check_horizon", None)
 
     def _shield(self, state, action, key):
         inner, s = self.env, self.shield
         return dmps_shield(inner.safe_env, inner.params, state.pipeline_state, action, s.critic,
-                           s.actor, key, s.planner)
+                           s.actor, key, s.planner,
+                           certificate=state.info.get("shield_certificate"))

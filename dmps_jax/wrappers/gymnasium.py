@@ -62,6 +62,7 @@ import numpy as np
 from dmps_jax.envs import make, sanitize_action
 from dmps_jax.envs.base import MAX_STEPS_COUNT
 from dmps_jax.shield import dmps_shield_batch, mps_shield
+from dmps_jax.shield.certificate import certificate_of
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 
 SHIELDS = ("mps", "dmps", None)
@@ -138,26 +139,32 @@ class ShieldConfig:
 
 @functools.partial(jax.jit, static_argnames=("env", "kind", "planner"))
 def shielded_step_batch(env, kind, planner, params, states, actions, key, critic, actor,
-                        reset_mask):
+                        reset_mask, certs):
     """Shield (``kind``) and step a batch of copies in one call; copies with ``reset_mask``
     start a new episode instead (their step is dropped: reward 0, not terminated, not unsafe).
+    The step commits the successor the shield certified (`SafeEnv.commit`); ``certs`` are the
+    copies' certificates (`initial_certificates`, then the previous call's ``certs``).
 
     Returns a dict: ``key`` (the next key of the chain), ``obs`` / ``states`` (auto-reset: a new
     episode where one ended), ``final_obs`` / ``final_states`` (the states entered, no
-    auto-reset), ``reward``, ``terminated``, ``truncated``, ``unsafe``, ``action`` (executed)
-    and ``shield`` (the shield's `ShieldInfo`, None without a shield)."""
+    auto-reset), ``reward``, ``terminated``, ``truncated``, ``unsafe``, ``action`` (executed),
+    ``shield`` (the shield's `ShieldInfo`, None without a shield) and ``certs``."""
     n = actions.shape[0]
     key, k_plan, k_env, k_reset = jax.random.split(key, 4)
     if kind == "mps":
-        executed, info = jax.vmap(mps_shield, in_axes=(None, None, 0, 0))(env, params, states,
-                                                                          actions)
+        executed, info = jax.vmap(
+            lambda s, a, c: mps_shield(env, params, s, a, certificate=c))(states, actions, certs)
     elif kind == "dmps":
         executed, info = dmps_shield_batch(env, params, states, actions, critic, actor,
-                                           jax.random.split(k_plan, n), planner)
+                                           jax.random.split(k_plan, n), planner,
+                                           certificates=certs)
     else:
         executed, info = jax.vmap(sanitize_action)(actions), None
-    obs, nxt, reward, term, trunc, env_info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-        jax.random.split(k_env, n), states, executed, params)
+    successors = (jax.vmap(lambda s, a: env.dynamics(s, a, params))(states, executed)
+                  if info is None else info.next_state)
+    obs, nxt, reward, term, trunc, env_info = jax.vmap(
+        env.commit, in_axes=(0, 0, 0, 0, None))(jax.random.split(k_env, n), states, executed,
+                                                successors, params)
     fresh_obs, fresh = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n),
                                                               params)
     m = reset_mask
@@ -168,7 +175,19 @@ def shielded_step_batch(env, kind, planner, params, states, actions, key, critic
             "final_states": keep(fresh, env_info["final_state"]),
             "reward": jnp.where(m, 0.0, reward), "terminated": term & ~m,
             "truncated": trunc & ~m, "unsafe": env_info["unsafe"] & ~m, "action": executed,
-            "shield": info}
+            "shield": None if info is None else info.replace(next_state=None,
+                                                             certificate=None),
+            "certs": None if info is None else info.certificate}
+
+
+@functools.partial(jax.jit, static_argnames=("env", "kind", "planner"))
+def initial_certificates(env, kind, planner, params, states):
+    """The certificates of a batch of episode-start ``states`` for the shield ``kind`` (None
+    without a shield): the first `shielded_step_batch` call's ``certs``."""
+    if kind is None:
+        return None
+    horizon = getattr(planner, "check_horizon", None) if kind == "dmps" else None
+    return jax.vmap(lambda s: certificate_of(env, params, s, horizon)[1])(states)
 
 
 @functools.partial(jax.jit, static_argnames=("env", "num"))
@@ -219,6 +238,25 @@ def render_fps(params) -> int:
 _NO_RESET = np.zeros(1, bool)
 
 
+def validated_params():
+    """A ``params`` property that validates on assignment (`SafeEnv.validate_params`): an
+    out-of-range or non-finite value raises a one-line ``ValueError`` and the old params stay;
+    a value of another type raises ``TypeError``. The wrappers' ``env.unwrapped.params = ...``
+    so cannot take params outside the range where the shield's guarantee is tested."""
+    def get(self):
+        return self._params
+
+    def set(self, value):
+        expected = type(self.env.default_params())
+        if not isinstance(value, expected):
+            raise TypeError(f"{self.env.name}: params must be {expected.__name__}, got "
+                            f"{type(value).__name__}")
+        self._params = self.env.validate_params(value)
+
+    return property(get, set, doc="The benchmark's params (`dmps_jax.envs.base.EnvParams`), "
+                                  "validated on assignment (`validated_params`).")
+
+
 def _scalar(x):
     x = np.asarray(x)
     return x.item() if x.ndim == 0 else x
@@ -243,8 +281,11 @@ class ShieldedGymEnv(gym.Env):
         self.observation_space = self.env.observation_space(params).to_gymnasium()
         self._key = jax.random.PRNGKey(0)
         self._states = None  # a batch of one
+        self._certs = None   # the shield's certificates of _states
         self._done = False
         self._episode_cost = 0.0
+
+    params = validated_params()
 
     @property
     def state(self):
@@ -258,6 +299,8 @@ class ShieldedGymEnv(gym.Env):
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
         self._key, obs, self._states = reset_batch(self.env, self.params, self._key, 1)
+        self._certs = initial_certificates(self.env, self.shield.kind, self.shield.planner,
+                                           self.params, self._states)
         self._done, self._episode_cost = False, 0.0
         return np.asarray(obs[0]), {}
 
@@ -269,8 +312,9 @@ class ShieldedGymEnv(gym.Env):
         action = check_action(action, (), self.env.action_dim)
         s = self.shield
         out = shielded_step_batch(self.env, s.kind, s.planner, self.params, self._states,
-                                  action[None], self._key, s.critic, s.actor, _NO_RESET)
-        self._key, self._states = out["key"], out["final_states"]
+                                  action[None], self._key, s.critic, s.actor, _NO_RESET,
+                                  self._certs)
+        self._key, self._states, self._certs = out["key"], out["final_states"], out["certs"]
         host = host_outputs(out)
         terminated = bool(host["terminated"][0])
         self._done = terminated

@@ -33,8 +33,8 @@ from gymnasium.vector.utils import batch_space
 from dmps_jax.envs import canonical_name, make
 from dmps_jax.wrappers.registration import MAX_EPISODE_STEPS
 from dmps_jax.wrappers.gymnasium import (
-    ShieldConfig, check_action, check_not_forked, host_outputs, render_fps, reset_batch,
-    shielded_step_batch,
+    ShieldConfig, check_action, check_not_forked, host_outputs, initial_certificates,
+    render_fps, reset_batch, shielded_step_batch, validated_params,
 )
 
 AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
@@ -42,6 +42,8 @@ AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetM
 
 class ShieldedVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` copies of one benchmark, stepped together (see the module docstring)."""
+
+    params = validated_params()
 
     def __init__(self, name: str, num_envs: int = 1, shield: str | None = "mps",
                  max_episode_steps: int | None = None, autoreset_mode: str = "next_step",
@@ -73,6 +75,7 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._key = jax.random.PRNGKey(0)
         self._states = None
+        self._certs = None   # the shield's certificates of _states
         self._needs_reset = np.zeros(self.num_envs, bool)
         self._episode_cost = np.zeros(self.num_envs, np.float32)
 
@@ -90,6 +93,8 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
             self._key = jax.random.PRNGKey(int(seed))
         self._key, obs, self._states = reset_batch(self.env, self.params, self._key,
                                                    self.num_envs)
+        self._certs = initial_certificates(self.env, self.shield.kind, self.shield.planner,
+                                           self.params, self._states)
         self._needs_reset[:] = False
         self._episode_cost[:] = 0.0
         return np.asarray(obs), {}
@@ -102,8 +107,8 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         reset = self._needs_reset.copy()
         s = self.shield
         out = shielded_step_batch(self.env, s.kind, s.planner, self.params, self._states,
-                                  actions, self._key, s.critic, s.actor, reset)
-        self._key = out["key"]
+                                  actions, self._key, s.critic, s.actor, reset, self._certs)
+        self._key, self._certs = out["key"], out["certs"]
         self._states = out["states"] if same_step else out["final_states"]
         host = host_outputs(out)
         term, trunc, unsafe = host["terminated"], host["truncated"], host["unsafe"]
