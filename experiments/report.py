@@ -182,7 +182,10 @@ def load_cell(run_dir: Path, last: int = 1) -> dict:
         "profile": config.profile, "seeds": seeds, "status": info.get("status", "missing"),
         "step": int(info.get("step", 0)), "evals": evals, "per_seed": per_seed,
         "completed": info.get("status") == "completed",
-        "wall_time_s": done.get("wall_time_s"), "env_steps_per_s": done.get("env_steps_per_s"),
+        "wall_time_s": done.get("wall_time_s"),
+        # the runner's rate counts trainer steps of one seed: num_envs env steps each
+        "env_steps_per_s": (done["env_steps_per_s"] * int(config.num_envs)
+                            if done.get("env_steps_per_s") is not None else None),
         "commits": sorted({(s.get("git") or {}).get("commit") or "unknown" for s in sessions}),
         "dirty": any((s.get("git") or {}).get("dirty") for s in sessions),
         "machine": machine_text(prov), "curve_step_scale": int(config.num_envs),
@@ -498,7 +501,9 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
             if m in finals:
                 vals = [r[key] for r in c["per_seed"] if r.get(key) is not None]
                 if vals:
-                    ax.errorbar([env_steps(c)], [np.mean(vals)], yerr=[np.std(vals)],
+                    # side by side around the last env step, so equal values stay visible
+                    x = env_steps(c) * (1 + 0.012 * (finals.index(m) - (len(finals) - 1) / 2))
+                    ax.errorbar([x], [np.mean(vals)], yerr=[np.std(vals)],
                                 color=color, marker="D", ms=6, capsize=4, ls="none",
                                 label=f"{_label(m)} ({len(vals)} seeds, final evaluation only)")
                 continue
@@ -511,7 +516,7 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
             ax.plot(steps, np.nanmean(vals, 0), color=color, lw=2, marker="o", ms=3,
                     label=f"{_label(m)} ({len(seeds)} seed{'s' * (len(seeds) != 1)})")
         steps_axis(ax)
-        ax.set_xlim(left=0)
+        ax.set_xlim(0, 1.03 * max(env_steps(cells[(env, m)]) for m in done))
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     handles = {}
