@@ -8,7 +8,11 @@
 `dmps_jax.train.runner.load_agent` and evaluated with `dmps_jax.train.evaluate.evaluate` for
 ``--episodes`` deterministic episodes (default: the run's ``eval_episodes``) through ``--shield``
 (default: the run's own; td3 -> none) and, for dmps, the run's planner with any of ``--planner``,
-``--planner-horizon``, ``--planner-candidates``, ``--planner-iters`` replaced. It prints a table
+``--planner-horizon``, ``--planner-candidates``, ``--planner-iters`` replaced. The shield keeps
+every other option the run trained with (`dmps_jax.train.registry.make_shield`: continuous
+time, the disturbance it certifies against, planner slots): ``--shield mps`` on a robust run is
+the robust MPS shield. The table's head line names the shield used
+(`dmps_jax.shield.protocol.describe`). It prints a table
 (per seed, and mean +- std over seeds: return, episode length in env steps, triggers and unsafe
 steps per episode) and with ``--out`` writes it as ``evaluation.md`` / ``evaluation.csv``, with
 ``provenance.json`` (command, commit, machine, package versions, wall time), which the
@@ -51,13 +55,20 @@ def _planner(config, **changes):
 
 def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None = None,
                  episodes: int | None = None, key: int = 0, **planner_changes) -> dict:
-    """Evaluate the run's seeds; returns ``{"rows": [per-seed dicts], "mean": .., "std": ..,
-    "config": TrainConfig, "shield": str, "planner": planner or None}``."""
+    """Evaluate the run's seeds through the shield the run trained with, rebuilt from its
+    config with every option (`dmps_jax.train.registry.make_shield`: planner, slots,
+    continuous time, disturbance); ``shield`` (a name) and ``planner_changes`` replace only
+    what they name. Returns ``{"rows": [per-seed dicts], "mean": .., "std": .., "config":
+    TrainConfig, "shield": the shield's description (`dmps_jax.shield.protocol.describe`),
+    "planner": planner or None}``."""
     import jax
 
+    from dmps_jax.shield.dmps import planner_for
+    from dmps_jax.shield.protocol import describe
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
     from dmps_jax.train.evaluate import evaluate
+    from dmps_jax.train.registry import make_shield
 
     run_dir = Path(run_dir)
     config = runner.config_from_run(run_dir)
@@ -68,6 +79,12 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
         raise ValueError(f"seeds {bad} are not in {run_dir} (it has {stored})")
     shield = shield or config.shield
     planner = _planner(config, **planner_changes) if shield == "dmps" else None
+    shield = make_shield(config, shield, planner)
+    if planner is not None:
+        try:
+            planner_for(planner, shield.continuous, shield.disturbance)
+        except TypeError as e:
+            raise ValueError(f"{e}, and this run certifies with {describe(shield)}") from None
     episodes = int(episodes or config.eval_episodes)
     trainer, state, _, stored, step = runner.load_state(run_dir)
     rows = []
@@ -78,16 +95,8 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
         rows.append({"seed": seed, "step": step, **{k: res[k] for k, _ in METRICS}})
     mean = {k: float(np.mean([r[k] for r in rows])) for k, _ in METRICS}
     std = {k: float(np.std([r[k] for r in rows])) for k, _ in METRICS}
-    return {"rows": rows, "mean": mean, "std": std, "config": config, "shield": shield,
-            "planner": planner, "episodes": episodes}
-
-
-def _planner_text(planner) -> str:
-    if planner is None:
-        return "-"
-    fields = ("horizon", "num_candidates", "num_iters", "path_len", "branch_factor")
-    return f"{type(planner).__name__}(" + ", ".join(
-        f"{f}={getattr(planner, f)}" for f in fields if hasattr(planner, f)) + ")"
+    return {"rows": rows, "mean": mean, "std": std, "config": config,
+            "shield": describe(shield), "planner": planner, "episodes": episodes}
 
 
 def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
@@ -95,7 +104,7 @@ def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
     a last line naming the command, commit, machine and wall time."""
     c = res["config"]
     lines = [f"### {c.env} / {c.method} / {c.profile}: {Path(run_dir).name}", "",
-             f"shield {res['shield']}, planner {_planner_text(res['planner'])}, "
+             f"shield {res['shield']}, "
              f"{res['episodes']} deterministic episodes per seed, checkpoint step "
              f"{res['rows'][0]['step']:,}", "",
              "| seed | " + " | ".join(h for _, h in METRICS) + " |",

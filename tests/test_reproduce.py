@@ -368,7 +368,8 @@ def test_evaluate_under_another_shield(grid, tmp_path):
     assert evaluate.main([str(run), "--shield", "none", "--episodes", "2", "--seeds", "1",
                           "--out", str(tmp_path)]) == 0
     md = (tmp_path / "evaluation.md").read_text()
-    assert "shield none, planner -, 2 deterministic episodes per seed, checkpoint step 4,000" in md
+    assert ("shield none (unshielded), 2 deterministic episodes per seed, checkpoint step 4,000"
+            in md)
     rows = _rows(tmp_path / "evaluation.csv")
     assert [r["seed"] for r in rows] == ["1"] and float(rows[0]["triggers"]) == 0.0
     assert 1 <= float(rows[0]["length"]) <= 500  # single-gate (point) episodes end by step 500

@@ -15,6 +15,13 @@ under the backup (`dmps_jax.envs.robust`), so a certified box's states all stay 
 disturbance until they enter the robust stable set, which is robustly invariant under the backup
 until the episode's time limit. The shields use it through ``check_recoverable(...,
 disturbance=W)`` (``docs/robust.md``).
+
+The time limit is reported before it expires: a certified result's ``time_limited`` is True
+when the stable box the backup reached is robustly stable only because the episode ends (it is
+not stable with the time limit lifted, `_stable_without_time_limit`), i.e. the certificate
+covers the steps up to ``params.max_steps`` and none after; the shields surface it for their
+fallback as ``ShieldInfo.fallback_time_limited`` on every such step, from the first, not only on
+a step where the certificate has already run out.
 """
 from __future__ import annotations
 
@@ -23,7 +30,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.base import MAX_STEPS_COUNT, EnvParams, SafeEnv
 from dmps_jax.shield.recoverable import (
     CERTIFIED, HORIZON_EXHAUSTED, UNSAFE_BACKUP, UNSAFE_NEXT, Recoverability,
 )
@@ -55,9 +62,27 @@ def certify_box(env: SafeEnv, params: EnvParams, lo: Any, hi: Any, W: jax.Array,
         ).astype(jnp.int32)
         return i + 1, lo, hi, status
 
-    steps, _, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), lo, hi, status))
+    steps, lo, hi, status = jax.lax.while_loop(cond, body, (jnp.int32(0), lo, hi, status))
     status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
-    return Recoverability(certified=status == CERTIFIED, reason=status, backup_steps=steps)
+    certified = status == CERTIFIED
+    return Recoverability(certified=certified, reason=status, backup_steps=steps,
+                          time_limited=certified & ~_stable_without_time_limit(
+                              env, params, lo, hi, W))
+
+
+def _stable_without_time_limit(env: SafeEnv, params: EnvParams, lo: Any, hi: Any,
+                               W: jax.Array) -> jax.Array:
+    """`SafeEnv.box_is_stable` of the box with the episode's time limit lifted
+    (``params.max_steps`` set to `MAX_STEPS_COUNT`, the step counter's saturation: the
+    remaining horizon as long as the counter can count). True when the stable set's invariance
+    does not rest on the episode ending: road / road2d's speed set, mount-car's goal, a user's
+    all-time stable set; False for the point, car and static tasks' drift-grown set, which is
+    invariant only until the time limit. Params without a ``max_steps`` field (a user's
+    `System` with its own params) have no time limit to lift: True."""
+    if not (isinstance(params, EnvParams) and hasattr(params, "replace")):
+        return jnp.ones((), bool)
+    unlimited = params.replace(max_steps=jnp.asarray(MAX_STEPS_COUNT, jnp.int32))
+    return jnp.asarray(env.box_is_stable(lo, hi, W, unlimited), bool)
 
 
 def check_recoverable_robust(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,

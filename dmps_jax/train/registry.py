@@ -81,6 +81,11 @@ def make_planner(config):
     """The DMPS planner a config describes (None unless ``config.shield == "dmps"``)."""
     if config.shield != "dmps":
         return None
+    return _planner_of(config)
+
+
+def _planner_of(config):
+    """The planner of ``config``'s planner fields, whatever its shield."""
     if config.planner == "shooting":
         from dmps_jax.shield.planners.shooting import ShootingPlanner
         return ShootingPlanner(horizon=config.planner_horizon,
@@ -102,8 +107,16 @@ def make_actor_check(config):
                                 config.disturbance or None)
 
 
-def make_shield(config):
-    """The training and evaluation shield of ``config`` (with its planner for dmps)."""
-    return protocol.make_shield(config.shield, make_planner(config),
-                                config.planner_slots or None, config.continuous,
+def make_shield(config, shield: str | None = None, planner=None):
+    """The training and evaluation shield of ``config`` with all its options: its planner for
+    dmps, the planner slots, continuous time and the disturbance. ``shield`` (a name) replaces
+    ``config.shield`` and nothing else: the certification options stay (the ``none`` shield
+    has none), a dmps shield gets the config's planner (and its slots only if the config's own
+    shield is dmps). ``planner`` replaces the dmps planner. E.g. a robust dmps run evaluated
+    with ``shield="mps"`` gets the robust MPS shield, not the plain one."""
+    name = config.shield if shield is None else shield
+    if name == "dmps" and planner is None:
+        planner = _planner_of(config)
+    slots = (config.planner_slots or None) if config.shield == "dmps" else None
+    return protocol.make_shield(name, planner, slots, config.continuous,
                                 config.disturbance or None)

@@ -23,7 +23,9 @@ the row, so rows can be cut back to a checkpoint on resume):
   ``fallback_uncertified``: steps whose shield fallback was not certified, 0 whenever the
   guarantee holds; ``no_slot``: triggers that found no free planner slot and ran the backup;
   ``plan_rejected`` (absent in rows written before it existed, read as 0): planner first
-  actions the shield's re-check rejected, the backup ran instead;
+  actions the shield's re-check rejected, the backup ran instead; ``fallback_time_limited``
+  (absent in older rows): steps whose fallback is certified only until the episode's time
+  limit (robust shields; ``docs/robust.md``);
   ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
@@ -126,7 +128,7 @@ ROW_FIELDS = {
 
 #: fields added to a file's rows after runs were already written: a row may lack them (an older
 #: run's row, read as 0 by the summary), and has them when a current trainer wrote it
-OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int}}
+OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited": int}}
 
 
 def _row_fields(path: Path) -> tuple[dict, dict] | None:
@@ -428,6 +430,9 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
             "fallback_uncertified": int(np.asarray(metrics.train_fallback_uncertified[i])),
             "no_slot": int(np.asarray(metrics.train_no_slot[i])),
             "plan_rejected": int(np.asarray(metrics.train_plan_rejected[i])),
+            **({} if getattr(metrics, "train_fallback_time_limited", None) is None else
+               {"fallback_time_limited":
+                int(np.asarray(metrics.train_fallback_time_limited[i]))}),
             "episodes": int(mask[i].sum()),
             "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
             "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},

@@ -57,7 +57,9 @@ of the runner's own errors. A worker killed outright needs nothing: resuming the
 it exactly.
 
 ``load_agent(run_dir, seed)`` gives back ``(env, params, pi_fn, q_fn, config)`` for evaluation
-through either shield with `dmps_jax.train.evaluate.evaluate` (see `evaluate_agent`).
+with `dmps_jax.train.evaluate.evaluate` through ``registry.make_shield(config)``, the shield the
+run trained with (see `evaluate_agent`); ``run.json``'s ``shield`` records its description
+(`dmps_jax.shield.protocol.describe`).
 """
 from __future__ import annotations
 
@@ -83,6 +85,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dmps_jax.shield.protocol import describe as describe_shield
 from dmps_jax.train import results as R
 from dmps_jax.train.loop import seed_keys
 
@@ -658,7 +661,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             prev_sessions = old.pop("previous_sessions", []) + [old]
     run_info = {"seeds": seeds, "checkpoint_every": checkpoint_every,
                 "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
-                "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid()}
+                "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
+                "shield": describe_shield(trainer.shield)}
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
         start_step if resume else None))
     with _writing(f"the run files of {run_dir}"):
@@ -857,7 +861,10 @@ def load_agent(run_dir: str | os.PathLike, seed: int = 0, step: int | None = Non
     """``(env, params, pi_fn, q_fn, config)`` of one seed of a trained run (latest checkpoint by
     default): the benchmark env and its default params, the deterministic actor and the first
     critic as ``jax.tree_util.Partial`` pytrees (``pi_fn(obs) -> action``, ``q_fn(obs, action)``),
-    ready for `dmps_jax.train.evaluate.evaluate` through either shield."""
+    ready for `dmps_jax.train.evaluate.evaluate`. Pass it the run's own shield,
+    ``dmps_jax.train.registry.make_shield(config)`` (with all its options: a robust or
+    continuous-time run keeps its certification); a shield *name* there means the plain
+    sample-time shield."""
     from dmps_jax.envs.registry import make
 
     trainer, state, config, seeds, _ = load_state(run_dir, step)
@@ -868,20 +875,22 @@ def load_agent(run_dir: str | os.PathLike, seed: int = 0, step: int | None = Non
     return env, params, pi_fn, q_fn, config
 
 
-def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield: str | None = None,
+def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield=None,
                    episodes: int = 10, key: int | jax.Array = 0, planner=None,
                    step: int | None = None) -> dict:
-    """Evaluate a trained seed through ``shield`` ("dmps", "mps" or "none"; default: the run's
-    shield) with `dmps_jax.train.evaluate.evaluate`. ``planner``: default the
-    run's own planner for a dmps run, else evaluate's default (``ShootingPlanner()``)."""
+    """Evaluate a trained seed with `dmps_jax.train.evaluate.evaluate` through the shield the
+    run trained with, rebuilt from its config with every option (`registry.make_shield`:
+    planner, planner slots, continuous time, disturbance). Overrides change only what they
+    name: ``shield`` a name ("dmps", "mps", "none") swaps the shield and keeps the run's
+    certification options (a dmps shield gets the run's planner fields), a shield object is
+    used as it is; ``planner`` replaces the dmps planner. The result's ``"shield"`` describes
+    the shield used."""
     from dmps_jax.train.evaluate import evaluate
+    from dmps_jax.train.registry import make_shield
 
     env, params, pi_fn, q_fn, config = load_agent(run_dir, seed, step)
-    if shield is None:
-        shield = config.shield
-    if planner is None and shield == "dmps" and config.shield == "dmps":
-        from dmps_jax.train.loop import make_planner
-        planner = make_planner(config)        # the planner the agent was trained with
+    if shield is None or isinstance(shield, str):
+        shield = make_shield(config, shield)
     if isinstance(key, (int, np.integer)):
         key = jax.random.PRNGKey(int(key))
     return evaluate(env, params, pi_fn, q_fn, key, shield=shield, episodes=episodes,
