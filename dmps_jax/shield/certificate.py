@@ -19,8 +19,11 @@ it is, clear of every hazard by more than the border margins; ``docs/safety.md``
 stable under any rounding, and the fresh step is certified before it is committed.
 
 The certificate says which state it covers by holding it: a call whose ``state`` is not
-bit-for-bit ``states[pos]`` (a new episode, a state from elsewhere) ignores it. So callers only
-thread ``info.certificate`` from one call to the next; nothing needs resetting. Robust
+bit-for-bit ``states[pos]`` (a new episode, a state from elsewhere) ignores it and certifies
+its fallback afresh (the check's successor is the one committed; it carries a certificate only
+where it is stable itself, so a fallback chain without one is checked afresh at every step
+until a certified proposal or plan gives it a roll-out again). So callers only thread
+``info.certificate`` from one call to the next; nothing needs resetting. Robust
 certification (``disturbance=W``) carries no roll-out (the executed state is disturbed, so no
 single trajectory is the executed one): there the fallback is certified afresh on every step,
 by box enclosures whose padding covers every rounding of one step (``docs/robust.md``).
@@ -35,7 +38,7 @@ from flax import struct
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
 from dmps_jax.shield.recoverable import (
-    Recoverability, check_recoverable, check_successor, record_certify_state,
+    RECORD_CHUNK, Recoverability, check_recoverable, check_successor, record_certify_state,
 )
 
 
@@ -56,13 +59,30 @@ def _horizon(env: SafeEnv, horizon: int | None) -> int:
     return env.backup_horizon if horizon is None else int(horizon)
 
 
+def _length(horizon: int) -> int:
+    """The length of a recorded roll-out (`record_certify_state`: whole chunks, plus the start)."""
+    k = max(1, min(RECORD_CHUNK, horizon))
+    return -(-horizon // k) * k + 1
+
+
 def empty_certificate(env: SafeEnv, state: Any, horizon: int | None = None) -> Certificate:
     """An invalid certificate with the shapes of ``state``'s (a placeholder; covers nothing)."""
     h = _horizon(env, horizon)
     states = jax.tree_util.tree_map(
-        lambda x: jnp.zeros((h + 1,) + jnp.shape(x), jnp.asarray(x).dtype), state)
+        lambda x: jnp.zeros((_length(h),) + jnp.shape(x), jnp.asarray(x).dtype), state)
     return Certificate(states=states, pos=jnp.int32(0), end=jnp.int32(0),
                        valid=jnp.zeros((), bool))
+
+
+def stable_certificate(env: SafeEnv, state: Any, stable: jax.Array,
+                       horizon: int | None = None) -> Certificate:
+    """The certificate of a ``state`` that is itself stable (``stable``: it passed the check
+    with 0 backup steps): a roll-out of length 0, valid where ``stable``."""
+    h = _horizon(env, horizon)
+    states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (_length(h),) + jnp.shape(x)),
+                                    state)
+    return Certificate(states=states, pos=jnp.int32(0), end=jnp.int32(0),
+                       valid=jnp.asarray(stable, bool))
 
 
 def certificate_of(env: SafeEnv, params: EnvParams, state: Any, horizon: int | None = None,
@@ -133,7 +153,15 @@ def fallback(env: SafeEnv, params: EnvParams, state: Any, cert: Certificate | No
     says whether that check passed)."""
     h = _horizon(env, horizon)
     action = jnp.asarray(env.backup_action(state, params), jnp.float32)
-    rec, nxt, fresh = certify_successor(env, params, state, action, h, continuous, disturbance)
+    if disturbance is not None:
+        rec, nxt, fresh = certify_successor(env, params, state, action, h, continuous,
+                                            disturbance)
+    else:
+        # not recorded (the cheap early-exit check): the fresh successor gets a certificate
+        # only where it is stable itself (nothing to carry); otherwise the next call checks
+        # afresh again
+        rec, nxt, _ = check_successor(env, params, state, action, h, continuous)
+        fresh = stable_certificate(env, nxt, rec.certified & (rec.backup_steps == 0), h)
     if cert is None or disturbance is not None:
         return Fallback(action=action, next_state=nxt, certificate=fresh,
                         certified=rec.certified, time_limited=rec.time_limited)

@@ -76,16 +76,66 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
     return _certify(env, params, state, horizon, continuous, record=False)[0]
 
 
+#: backup steps per chunk of `record_certify_state`'s roll-out
+RECORD_CHUNK = 16
+
+
 def record_certify_state(env: SafeEnv, params: EnvParams, state: Any,
                          horizon: int | None = None, continuous: bool = False):
     """`certify_state`, and the roll-out it judged: ``(Recoverability, states)`` with
-    ``states`` the state pytree stacked over ``horizon + 1`` (``states[0]`` is ``state``,
-    ``states[k]`` the k-th backup successor for ``k <= backup_steps``; later entries are
-    copies of ``state`` and mean nothing). The shields keep it as the state's `dmps_jax.shield.certificate.Certificate`."""
-    return _certify(env, params, state, horizon, continuous, record=True)
+    ``states`` the state pytree stacked over ``horizon + 1`` rounded up to a whole chunk
+    (``states[0]`` is ``state``, ``states[k]`` its k-th backup successor; those after
+    ``backup_steps`` mean nothing). The verdict is computed from exactly these states, so a
+    shield that keeps them (`dmps_jax.shield.certificate.Certificate`) can commit them later
+    without recomputing them.
+
+    The roll-out runs in chunks of `RECORD_CHUNK` steps (a ``scan`` each, writing its states in
+    place) inside a ``while_loop`` that stops after the chunk with the first unsafe or stable
+    state: under ``vmap`` a ``while_loop`` selects its whole carry on every iteration, so one
+    iteration per backup step would copy the stacked roll-out once per step."""
+    horizon, continuous, stable = _setup(env, params, horizon, continuous)
+    k = max(1, min(RECORD_CHUNK, horizon))
+    chunks = -(-horizon // k)
+
+    def chunk(s_old, _):
+        s = env.dynamics(s_old, env.backup_action(s_old, params), params)
+        safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
+        return s, (s, safe, stable(s))
+
+    def cond(carry):
+        c, _, found, _, _, _ = carry
+        return ~found & (c < chunks)
+
+    def body(carry):
+        c, s, _, first, safe_first, states = carry
+        s, (traj, safe, stab) = jax.lax.scan(chunk, s, None, length=k)
+        index = c * k + jnp.arange(k)                  # backup step index + 1 ... - 1
+        event = (~safe | stab) & (index < horizon)
+        found = jnp.any(event)
+        at = jnp.argmax(event)
+        states = jax.tree_util.tree_map(
+            lambda xs, t: jax.lax.dynamic_update_slice_in_dim(xs, t, c * k + 1, 0),
+            states, traj)
+        return c + 1, s, found, c * k + at, safe[at], states
+
+    states = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, (chunks * k + 1,) + jnp.shape(x)), state)
+    init = (jnp.int32(0), state, jnp.zeros((), bool), jnp.int32(0), jnp.ones((), bool),
+            states)
+    _, _, found, first, safe_first, states = jax.lax.while_loop(cond, body, init)
+    safe0, stable0 = env.is_safe(state, params), stable(state)
+    status = jnp.where(
+        ~safe0, UNSAFE_NEXT, jnp.where(
+            stable0, CERTIFIED, jnp.where(
+                found, jnp.where(safe_first, CERTIFIED, UNSAFE_BACKUP),
+                HORIZON_EXHAUSTED))).astype(jnp.int32)
+    steps = jnp.where(~safe0 | stable0, 0,
+                      jnp.where(found, first + 1, horizon)).astype(jnp.int32)
+    return Recoverability(certified=status == CERTIFIED, reason=status,
+                          backup_steps=steps), states
 
 
-def _certify(env, params, state, horizon, continuous, record):
+def _setup(env, params, horizon, continuous):
     horizon = env.backup_horizon if horizon is None else int(horizon)
     if horizon < 0:
         raise ValueError(f"horizon must be >= 0, got {horizon}")
@@ -94,34 +144,34 @@ def _certify(env, params, state, horizon, continuous, record):
     def stable(s):
         return env.is_stable(s, params, continuous=True) if continuous else env.is_stable(s, params)
 
+    return horizon, continuous, stable
+
+
+def _certify(env, params, state, horizon, continuous, record):
+    if record:
+        return record_certify_state(env, params, state, horizon, continuous)
+    horizon, continuous, stable = _setup(env, params, horizon, continuous)
     status = jnp.where(
         ~env.is_safe(state, params), UNSAFE_NEXT,
         jnp.where(stable(state), CERTIFIED, _RUNNING)).astype(jnp.int32)
-    states = None
-    if record:
-        states = jax.tree_util.tree_map(
-            lambda x: jnp.broadcast_to(x, (horizon + 1,) + jnp.shape(x)), state)
 
     def cond(carry):
-        i, _, status, _ = carry
+        i, _, status = carry
         return (status == _RUNNING) & (i < horizon)
 
     def body(carry):
-        i, s_old, _, states = carry
+        i, s_old, _ = carry
         s = env.dynamics(s_old, env.backup_action(s_old, params), params)
         safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
         status = jnp.where(
             ~safe, UNSAFE_BACKUP,
             jnp.where(stable(s), CERTIFIED, _RUNNING)).astype(jnp.int32)
-        if states is not None:
-            states = jax.tree_util.tree_map(lambda xs, x: xs.at[i + 1].set(x), states, s)
-        return i + 1, s, status, states
+        return i + 1, s, status
 
-    steps, _, status, states = jax.lax.while_loop(
-        cond, body, (jnp.int32(0), state, status, states))
+    steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
     status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
     return Recoverability(certified=status == CERTIFIED, reason=status,
-                          backup_steps=steps), states
+                          backup_steps=steps), None
 
 
 def check_successor(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
