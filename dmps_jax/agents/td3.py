@@ -160,7 +160,8 @@ class TD3Learner(Learner):
     would reject that action, then the executed transition
     ``(obs, action, reward, next_obs, terminated)``, whose reward is ``unsafe_penalty`` on a step
     with cost (entering an unsafe state) when ``unsafe_penalty`` is not None (the paper's
-    unshielded TD3; shielded runs pass None). Updating: ``update_every`` TD3 updates of
+    unshielded TD3; shielded runs pass None), and whose ``terminated`` also covers a time-out
+    when ``bootstrap_timeouts`` is False. Updating: ``update_every`` TD3 updates of
     ``batch_size`` transitions sampled uniformly from the store; the actor and targets update on
     update numbers 0, d, 2d, ... counted over the whole run (``phase * update_every + i``).
     """
@@ -172,6 +173,10 @@ class TD3Learner(Learner):
     warmup_steps: int
     trigger_penalty: float
     unsafe_penalty: float | None = None
+    #: False: a time-out (``truncated``) is stored as terminal, no bootstrap (the reference's
+    #: unshielded ``td3_trainer.py`` stores ``done``); True: only success is terminal (its
+    #: ``mcts_trainer.py`` / ``mps_trainer.py``: ``terminated = done and ep_len < max_ep_len``)
+    bootstrap_timeouts: bool = True
     num_envs: None = None
 
     num_act_keys: ClassVar[int] = 2
@@ -219,7 +224,10 @@ class TD3Learner(Learner):
         reward = record.reward
         if self.unsafe_penalty is not None:
             reward = jnp.where(record.cost > 0, jnp.float32(self.unsafe_penalty), reward)
-        return storage.add(store, record.replace(reward=reward))
+        record = record.replace(reward=reward)
+        if not self.bootstrap_timeouts:
+            record = record.replace(terminated=record.terminated | record.truncated)
+        return storage.add(store, record)
 
     def update(self, storage: Storage, store, state: TD3State, key, phase):
         first = phase * self.update_every

@@ -88,6 +88,9 @@ _HELP = {
     "eval_every": "env steps between evaluations (from the end of warm-up; also after the last)",
     "eval_episodes": "deterministic evaluation episodes per evaluation",
     "td3_unsafe_penalty": "td3 only: reward stored for a step that enters an unsafe state",
+    "bootstrap_timeouts": "td3: true (the reference's MPS/DMPS trainers) stores a time-out as "
+                          "non-terminal, so its target bootstraps; false (the reference's "
+                          "unshielded TD3 trainer) stores it as terminal (docs/fidelity.md)",
     "trigger_penalty": "mps/dmps: reward of the synthetic terminal transition stored on a trigger",
     "trigger_penalty_on": "td3 with mps/dmps: proposal (the reference: the penalty on the "
                           "rejected proposal) or proposal+actor (also on the deterministic "
@@ -132,7 +135,8 @@ SECTIONS = {
     "learner: shared": ("hidden", "gamma"),
     "learner: td3": ("batch_size", "actor_lr", "critic_lr", "tau", "policy_delay",
                      "target_noise", "target_noise_clip", "exploration", "exploration_sigma",
-                     "ou_theta", "ou_dt", "buffer_size", "td3_unsafe_penalty"),
+                     "ou_theta", "ou_dt", "buffer_size", "td3_unsafe_penalty",
+                     "bootstrap_timeouts"),
     "learner: ppo, ppo-lag, cpo": (
         "ppo_actor_lr", "ppo_critic_lr", "ppo_lam", "ppo_update_epochs", "ppo_minibatch_size",
         "ppo_clip", "ppo_target_kl", "ppo_entropy_coef", "ppo_max_grad_norm", "cost_limit",
@@ -171,6 +175,7 @@ class TrainConfig:
     eval_every: int = 5_000
     eval_episodes: int = 10
     td3_unsafe_penalty: float = -12.0
+    bootstrap_timeouts: bool = True
     trigger_penalty: float = -0.1
     trigger_penalty_on: str = "proposal"
     planner: str = "shooting"
@@ -376,6 +381,8 @@ def _validate(c: TrainConfig) -> None:
 def _validate_safety_options(c: TrainConfig) -> None:
     """``continuous`` a bool; ``disturbance`` >= 0, not with ``continuous``, and supported by
     the env with its default params (`dmps_jax.envs.robust.disturbance_box`)."""
+    if not isinstance(c.bootstrap_timeouts, bool):
+        raise ValueError(f"bootstrap_timeouts: expected true/false, got {c.bootstrap_timeouts!r}")
     if not isinstance(c.continuous, bool):
         raise ValueError(f"continuous: expected true/false, got {c.continuous!r}")
     if c.disturbance < 0:

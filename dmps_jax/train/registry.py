@@ -27,7 +27,8 @@ def build_td3(config, env):
     learner = TD3Learner(
         td3=td3, noise=noise, batch_size=config.batch_size, update_every=config.update_every,
         warmup_steps=config.warmup_steps, trigger_penalty=config.trigger_penalty,
-        unsafe_penalty=config.td3_unsafe_penalty if config.shield == "none" else None)
+        unsafe_penalty=config.td3_unsafe_penalty if config.shield == "none" else None,
+        bootstrap_timeouts=config.bootstrap_timeouts)
     return learner, ReplayStorage(config.buffer_size)
 
 
