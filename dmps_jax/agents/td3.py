@@ -105,8 +105,12 @@ class TD3:
         return batch["reward"] + self.gamma * (1.0 - batch["done"]) * jnp.min(q, axis=0)
 
     def critic_loss(self, critic_params, batch, target):
+        return self._critic_loss_and_q(critic_params, batch, target)[0]
+
+    def _critic_loss_and_q(self, critic_params, batch, target):
+        """``(loss, max of Q1 and Q2 over the batch)`` (the second for the health check)."""
         q = twin_q(self.hidden, critic_params, batch["obs"], batch["action"])   # (2, B)
-        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1))
+        return jnp.sum(jnp.mean(jnp.square(q - target[None]), axis=1)), jnp.max(q)
 
     def actor_loss(self, actor_params, critic_params, batch):
         a = self.actor_apply(actor_params, batch["obs"])
@@ -115,11 +119,17 @@ class TD3:
     # ---- updates ----------------------------------------------------------------------------
     def update_critic(self, state: TD3State, batch, key):
         """One critic step; returns ``(state, loss)`` (loss = Q1 MSE + Q2 MSE)."""
+        state, loss, _ = self.update_critic_q(state, batch, key)
+        return state, loss
+
+    def update_critic_q(self, state: TD3State, batch, key):
+        """`update_critic` plus the largest Q1 / Q2 of the batch before the step."""
         target = jax.lax.stop_gradient(self.critic_target_value(state, batch, key))
-        loss, grads = jax.value_and_grad(self.critic_loss)(state.critic, batch, target)
+        (loss, q_max), grads = jax.value_and_grad(self._critic_loss_and_q, has_aux=True)(
+            state.critic, batch, target)
         updates, opt = self.critic_opt().update(grads, state.critic_opt, state.critic)
         return state.replace(critic=optax.apply_updates(state.critic, updates),
-                             critic_opt=opt), loss
+                             critic_opt=opt), loss, q_max
 
     def update_actor_and_targets(self, state: TD3State, batch):
         """One actor step, then polyak averaging of all targets; returns ``(state, loss)``."""
@@ -137,13 +147,17 @@ class TD3:
     def update(self, state: TD3State, batch, key, do_actor):
         """Critic step, then (if ``do_actor``) actor step + targets.
         Returns ``(state, critic_loss, actor_loss)`` (actor_loss is 0 when skipped)."""
-        state, closs = self.update_critic(state, batch, key)
+        return self.update_q(state, batch, key, do_actor)[:3]
+
+    def update_q(self, state: TD3State, batch, key, do_actor):
+        """`update` plus the batch's largest Q1 / Q2 (before the critic step)."""
+        state, closs, q_max = self.update_critic_q(state, batch, key)
         state, aloss = jax.lax.cond(
             do_actor,
             lambda s: self.update_actor_and_targets(s, batch),
             lambda s: (s, jnp.zeros((), jnp.float32)),
             state)
-        return state, closs, aloss
+        return state, closs, aloss, q_max
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,7 +194,9 @@ class TD3Learner(Learner):
     num_envs: None = None
 
     num_act_keys: ClassVar[int] = 2
-    metric_names: ClassVar[tuple[str, ...]] = ("critic_loss", "actor_loss")
+    #: ``q_max``: the largest Q1 / Q2 over the training batches of one update phase (the
+    #: critic health check, docs/fidelity.md), averaged over the chunk's phases
+    metric_names: ClassVar[tuple[str, ...]] = ("critic_loss", "actor_loss", "q_max")
 
     @property
     def obs_dim(self) -> int:
@@ -233,15 +249,17 @@ class TD3Learner(Learner):
         first = phase * self.update_every
 
         def one(carry, i):
-            state, closs, aloss, n_actor = carry
+            state, closs, aloss, n_actor, q_max = carry
             k_sample, k_target = jax.random.split(jax.random.fold_in(key, i))
             batch = rb.sample(store, k_sample, self.batch_size)
             do_actor = (first + i) % self.td3.policy_delay == 0    # unbatched
-            state, c, a = self.td3.update(state, batch, k_target, do_actor)
-            return (state, closs + c, aloss + a, n_actor + do_actor.astype(jnp.int32)), None
+            state, c, a, q = self.td3.update_q(state, batch, k_target, do_actor)
+            return (state, closs + c, aloss + a, n_actor + do_actor.astype(jnp.int32),
+                    jnp.maximum(q_max, q)), None
 
-        init = (state, jnp.float32(0.0), jnp.float32(0.0), jnp.int32(0))
-        (state, closs, aloss, n_actor), _ = jax.lax.scan(one, init,
-                                                         jnp.arange(self.update_every))
+        init = (state, jnp.float32(0.0), jnp.float32(0.0), jnp.int32(0), jnp.float32(-jnp.inf))
+        (state, closs, aloss, n_actor, q_max), _ = jax.lax.scan(one, init,
+                                                                jnp.arange(self.update_every))
         return state, store, {"critic_loss": Mean(closs, jnp.int32(self.update_every)),
-                              "actor_loss": Mean(aloss, n_actor)}
+                              "actor_loss": Mean(aloss, n_actor),
+                              "q_max": Mean(q_max, jnp.int32(1))}
