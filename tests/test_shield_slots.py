@@ -122,3 +122,51 @@ def test_slots_never_execute_a_lying_planners_action(name):
 @pytest.mark.parametrize("name", [b for b in BENCHMARKS if b not in FAST])
 def test_slots_never_unsafe_on_every_benchmark(name):
     _check_safe(name)
+
+
+def test_library_slots_plan_only_k_and_the_rest_fall_back():
+    """`dmps_shield_batch(..., slots=K)` (the library's front door, issue 27): 3 triggered
+    envs of 8 with 2 slots: 2 plan, 1 reports ``no_slot`` and executes its certified fallback;
+    every committed successor is certified."""
+    from jax.tree_util import Partial
+
+    from dmps_jax.shield.certificate import certificate_of
+    from dmps_jax.shield.dmps import dmps_shield_batch
+    env, params = make("single-gate-point")
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    _, states = jax.vmap(lambda k: env.reset(k, params))(keys)
+    certs = jax.vmap(lambda s: certificate_of(env, params, s)[1])(states)
+    proposals = jnp.zeros((8, 2)).at[jnp.array([1, 4, 6])].set(jnp.nan)
+    planner = ShootingPlanner(horizon=2, num_candidates=4, num_iters=1)
+    q, pi = Partial(_critic), Partial(_actor, jnp.zeros(2))
+    act, info = jax.jit(lambda s, a, k, c: dmps_shield_batch(
+        env, params, s, a, q, pi, k, planner, certificates=c, slots=2))(
+        states, proposals, keys, certs)
+    assert np.asarray(info.triggered).tolist() == [i in (1, 4, 6) for i in range(8)]
+    assert np.asarray(info.no_slot).tolist() == [i == 6 for i in range(8)]
+    assert bool(jnp.all(info.fallback_certified))
+    checks = jax.vmap(lambda s: certify_state(env, params, s).certified)(info.next_state)
+    assert bool(jnp.all(checks))
+    with pytest.raises(ValueError, match="slots must be >= 1"):
+        dmps_shield_batch(env, params, states, proposals, q, pi, keys, planner, slots=0)
+
+
+def test_vector_env_planner_slots_and_autoreset_enum():
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode
+
+    from dmps_jax.wrappers.vector import planner_slot_count
+    assert planner_slot_count("auto", 64) == 4 and planner_slot_count("auto", 1024) == 64
+    assert planner_slot_count("auto", 2) == 2 and planner_slot_count(None, 64) is None
+    assert planner_slot_count(100, 8) == 8
+    with pytest.raises(ValueError, match="planner_slots"):
+        planner_slot_count(0, 8)
+    envs = gym.make_vec("dmps_jax/single-gate-point-v0", num_envs=4, shield="dmps",
+                        planner_slots=1, autoreset_mode=AutoresetMode.SAME_STEP)
+    assert envs.unwrapped.planner_slots == 1
+    assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    envs.reset(seed=0)
+    _, _, _, _, info = envs.step(np.full((4, 2), np.nan, np.float32))
+    assert info["triggered"].all() and info["no_slot"].sum() == 3
+    assert not info["unsafe"].any()
+    envs.close()

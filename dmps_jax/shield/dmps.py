@@ -177,13 +177,103 @@ def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: ja
                       pi_fn, keys: jax.Array, planner=ShootingPlanner(),
                       continuous: bool = False,
                       disturbance=None,
-                      certificates: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
+                      certificates: Certificate | None = None,
+                      slots: int | None = None) -> tuple[jax.Array, ShieldInfo]:
     """`dmps_shield` over a leading batch axis of ``states`` / ``proposed`` / ``keys`` (and
     ``certificates``, the previous call's ``info.certificate``; ``params``, ``q_fn``, ``pi_fn``
-    and ``disturbance`` shared). The planner runs (for the whole batch) only if some element
-    triggered: a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real ``cond``."""
+    and ``disturbance`` shared). ``slots`` None: the planner runs (for the whole batch) only if
+    some element triggered (a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real
+    ``cond``), so one trigger costs a planner call per element; ``slots=K``: only the first K
+    triggered elements plan (`dmps_shield_slots`)."""
+    if slots is not None:
+        return dmps_shield_slots(env, params, states, proposed, q_fn, pi_fn, keys, planner,
+                                 slots, None, continuous, disturbance, certificates)
+
     def one(s, a, k, c):
         return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS,
                            continuous=continuous, disturbance=disturbance, certificate=c)
 
     return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys, certificates)
+
+
+def dmps_shield_slots(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array, q_fn,
+                      pi_fn, keys: jax.Array, planner, slots: int, axis_name=None,
+                      continuous: bool = False, disturbance=None,
+                      certificates: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """`dmps_shield_batch` with ``slots`` planner slots: the planner runs only for the first
+    ``slots`` triggered envs of the batch (in env order, ``lax.top_k``: fixed shapes), vmapped
+    over the slots; a triggered env without a slot executes its certified fallback, as MPS
+    does, and reports ``ShieldInfo.no_slot``. One trigger in a batch of 1,024 so costs one
+    slot's planner calls, not 1,024. ``axis_name``: enclosing vmap axes the planner gate psums
+    over. As safe as MPS: every executed action is a certified proposal, a plan's first action
+    the shield's own check certified (`recheck_plan`), or the fallback."""
+    if int(slots) < 1:
+        raise ValueError(f"slots must be >= 1, got {slots}")
+    validate_concrete_params(env, params)
+    cont, W = bool(continuous), disturbance
+    horizon = getattr(planner, "check_horizon", None)
+    planner = planner_for(planner, cont, W)
+
+    def check(s, p, c):
+        action, valid = validate_action(env, p)
+        rec, nxt, cert = certify_successor(env, params, s, action, horizon, cont, W)
+        return action, valid, rec, nxt, cert, fallback(env, params, s, c, horizon, cont, W)
+
+    action, valid, rec, nxt, cert, back = jax.vmap(check)(states, proposed, certificates)
+    backup = back.action
+    accept = valid & rec.certified
+    triggered = ~accept
+    n = triggered.shape[0]
+    k = min(int(slots), n)
+    # the first k triggered envs, in env order (fixed shapes)
+    _, idx = jax.lax.top_k(jnp.where(triggered, n - jnp.arange(n), 0), k)
+    used = triggered[idx]
+    sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
+
+    def plan_one(s, key):
+        a, info = run_planner(planner, env, params, s, q_fn, pi_fn, key, W)
+        return (info,) + recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon,
+                                      cont, W)
+
+    def plan_all(_):
+        return jax.vmap(plan_one)(sub_states, keys[idx])
+
+    shapes = jax.eval_shape(plan_all, None)
+
+    def skip(_):
+        return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    pred = jnp.any(used)
+    if axis_name is not None:
+        pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
+    plan_info, plan_action, plan_ok, plan_nxt, plan_cert = jax.lax.cond(
+        pred, plan_all, skip, None)
+    plan_action = jnp.where(plan_ok[:, None], plan_action, backup[idx])
+    executed = jnp.where(accept[:, None], action, backup)
+    executed = executed.at[idx].set(jnp.where(used[:, None], plan_action, executed[idx]))
+    # the committed successor and its certificate: the proposal's, else the fallback's,
+    # replaced by the plan's in the slots whose plan the re-check certified
+    committed = jax.vmap(tree_select)(accept, (nxt, cert), (back.next_state,
+                                                             back.certificate))
+    take = used & plan_ok
+    committed = jax.tree_util.tree_map(
+        lambda full, got: full.at[idx].set(
+            jnp.where(take.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
+        committed, (plan_nxt, plan_cert))
+    rejected = jnp.zeros((n,), bool).at[idx].set(
+        used & plan_info.first_certified & ~plan_ok)
+    has_slot = jnp.zeros((n,), bool).at[idx].set(used)
+    one_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                                       shapes[0])
+    info = jax.vmap(lambda a: _placeholder_info(one_shape, a))(action)
+    info = jax.tree_util.tree_map(
+        lambda full, got: full.at[idx].set(
+            jnp.where(used.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
+        info, plan_info)
+    return executed, ShieldInfo(
+        triggered=triggered,
+        reason=jnp.where(valid, rec.reason, INVALID_ACTION).astype(jnp.int32),
+        backup_steps=rec.backup_steps, fallback_certified=back.certified, plan=info,
+        fallback_time_limited=back.time_limited,
+        no_slot=triggered & ~has_slot, plan_rejected=rejected, next_state=committed[0],
+        certificate=committed[1])

@@ -38,14 +38,11 @@ from typing import Any, ClassVar
 import jax
 import jax.numpy as jnp
 
-from dmps_jax.envs.base import tree_select, validate_action
-from dmps_jax.shield.certificate import certificate_of, certify_successor, empty_certificate, \
-    fallback
-from dmps_jax.shield.dmps import (
-    _placeholder_info, dmps_shield, planner_for, recheck_plan, run_planner,
-)
+from dmps_jax.envs.base import validate_action
+from dmps_jax.shield.certificate import certificate_of, empty_certificate
+from dmps_jax.shield.dmps import dmps_shield, dmps_shield_slots
 from dmps_jax.shield.mps import mps_shield
-from dmps_jax.shield.recoverable import INVALID_ACTION, REASONS, validate_concrete_params
+from dmps_jax.shield.recoverable import INVALID_ACTION, REASONS
 from dmps_jax.shield.types import ShieldInfo
 
 BATCH_AXIS = "shield_batch"
@@ -156,74 +153,9 @@ class DMPSShield(_Batched):
 
     def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name,
                certificates):
-        validate_concrete_params(env, params)
-        cont, W = self.continuous, self.disturbance
-        horizon = self.horizon
-        planner = planner_for(self.planner, cont, W)
-
-        def check(s, p, c):
-            action, valid = validate_action(env, p)
-            rec, nxt, cert = certify_successor(env, params, s, action, horizon, cont, W)
-            return action, valid, rec, nxt, cert, fallback(env, params, s, c, horizon, cont, W)
-
-        action, valid, rec, nxt, cert, back = jax.vmap(check)(states, proposed, certificates)
-        backup = back.action
-        accept = valid & rec.certified
-        triggered = ~accept
-        n = triggered.shape[0]
-        k = min(int(self.slots), n)
-        # the first k triggered envs, in env order (fixed shapes)
-        _, idx = jax.lax.top_k(jnp.where(triggered, n - jnp.arange(n), 0), k)
-        used = triggered[idx]
-        sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
-
-        def plan_one(s, key):
-            a, info = run_planner(planner, env, params, s, critic_fn, actor_fn, key, W)
-            return (info,) + recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon,
-                                          cont, W)
-
-        def plan_all(_):
-            return jax.vmap(plan_one)(sub_states, keys[idx])
-
-        shapes = jax.eval_shape(plan_all, None)
-
-        def skip(_):
-            return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-
-        pred = jnp.any(used)
-        if axis_name is not None:
-            pred = jax.lax.psum(pred.astype(jnp.int32), axis_name) > 0
-        plan_info, plan_action, plan_ok, plan_nxt, plan_cert = jax.lax.cond(
-            pred, plan_all, skip, None)
-        plan_action = jnp.where(plan_ok[:, None], plan_action, backup[idx])
-        executed = jnp.where(accept[:, None], action, backup)
-        executed = executed.at[idx].set(jnp.where(used[:, None], plan_action, executed[idx]))
-        # the committed successor and its certificate: the proposal's, else the fallback's,
-        # replaced by the plan's in the slots whose plan the re-check certified
-        committed = jax.vmap(tree_select)(accept, (nxt, cert), (back.next_state,
-                                                                 back.certificate))
-        take = used & plan_ok
-        committed = jax.tree_util.tree_map(
-            lambda full, got: full.at[idx].set(
-                jnp.where(take.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
-            committed, (plan_nxt, plan_cert))
-        rejected = jnp.zeros((n,), bool).at[idx].set(
-            used & plan_info.first_certified & ~plan_ok)
-        has_slot = jnp.zeros((n,), bool).at[idx].set(used)
-        one_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
-                                           shapes[0])
-        info = jax.vmap(lambda a: _placeholder_info(one_shape, a))(action)
-        info = jax.tree_util.tree_map(
-            lambda full, got: full.at[idx].set(
-                jnp.where(used.reshape((k,) + (1,) * (got.ndim - 1)), got, full[idx])),
-            info, plan_info)
-        return executed, ShieldInfo(
-            triggered=triggered,
-            reason=jnp.where(valid, rec.reason, INVALID_ACTION).astype(jnp.int32),
-            backup_steps=rec.backup_steps, fallback_certified=back.certified, plan=info,
-            fallback_time_limited=back.time_limited,
-            no_slot=triggered & ~has_slot, plan_rejected=rejected, next_state=committed[0],
-            certificate=committed[1])
+        return dmps_shield_slots(env, params, states, proposed, critic_fn, actor_fn, keys,
+                                 self.planner, int(self.slots), axis_name, self.continuous,
+                                 self.disturbance, certificates)
 
 
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}

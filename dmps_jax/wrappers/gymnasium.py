@@ -137,13 +137,14 @@ class ShieldConfig:
                    as_tree(critic), as_tree(actor))
 
 
-@functools.partial(jax.jit, static_argnames=("env", "kind", "planner"))
+@functools.partial(jax.jit, static_argnames=("env", "kind", "planner", "slots"))
 def shielded_step_batch(env, kind, planner, params, states, actions, key, critic, actor,
-                        reset_mask, certs):
+                        reset_mask, certs, slots=None):
     """Shield (``kind``) and step a batch of copies in one call; copies with ``reset_mask``
     start a new episode instead (their step is dropped: reward 0, not terminated, not unsafe).
     The step commits the successor the shield certified (`SafeEnv.commit`); ``certs`` are the
-    copies' certificates (`initial_certificates`, then the previous call's ``certs``).
+    copies' certificates (`initial_certificates`, then the previous call's ``certs``);
+    ``slots``: DMPS planner slots (`dmps_jax.shield.dmps.dmps_shield_batch`; None: none).
 
     Returns a dict: ``key`` (the next key of the chain), ``obs`` / ``states`` (auto-reset: a new
     episode where one ended), ``final_obs`` / ``final_states`` (the states entered, no
@@ -157,7 +158,7 @@ def shielded_step_batch(env, kind, planner, params, states, actions, key, critic
     elif kind == "dmps":
         executed, info = dmps_shield_batch(env, params, states, actions, critic, actor,
                                            jax.random.split(k_plan, n), planner,
-                                           certificates=certs)
+                                           certificates=certs, slots=slots)
     else:
         executed, info = jax.vmap(sanitize_action)(actions), None
     successors = (jax.vmap(lambda s, a: env.dynamics(s, a, params))(states, executed)

@@ -15,8 +15,11 @@ the benchmark's own) and ``autoreset_mode``:
 - ``"same_step"``: the step that ends an episode returns the new episode's first observation,
   with the last one in ``info["final_obs"]`` (and ``info["final_info"]``).
 
-Shielding is batched: MPS vmapped, DMPS through `dmps_jax.shield.dmps_shield_batch` (the planner
-runs, for the whole batch, only on steps where some copy triggered). ``info`` holds, per copy,
+Shielding is batched: MPS vmapped, DMPS through `dmps_jax.shield.dmps_shield_batch` with
+``planner_slots`` planner slots (`planner_slot_count`; default ``"auto"``): the planner runs
+only for the first few copies that triggered, the others execute their certified fallback and
+report ``no_slot``; ``planner_slots=None`` plans for the whole batch whenever a copy
+triggers. ``autoreset_mode`` also takes gymnasium's `AutoresetMode` enum. ``info`` holds, per copy,
 the keys of the single env (``cost``, ``unsafe``, ``episode_cost``, ``action`` and the shield's
 fields) as arrays with a leading axis of ``num_envs`` and gymnasium's ``_key`` masks (False for
 copies that were being reset). ``reset(seed=s)`` (an int) seeds the whole batch; ``options``
@@ -40,6 +43,21 @@ from dmps_jax.wrappers.gymnasium import (
 AUTORESET_MODES = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
 
 
+def planner_slot_count(slots, num_envs: int) -> int | None:
+    """The DMPS planner slots of a batch of ``num_envs`` copies: ``"auto"`` (the default)
+    ``min(num_envs, max(4, num_envs // 16))`` (4 for 64 copies, 64 for 1,024: a step where a
+    few copies trigger pays a few planner calls, not one per copy), an int >= 1 as given
+    (capped at ``num_envs``), or None: no slots, the planner runs for the whole batch whenever
+    a copy triggers (`dmps_jax.shield.dmps.dmps_shield_batch`)."""
+    if slots is None:
+        return None
+    if slots == "auto":
+        return min(num_envs, max(4, num_envs // 16))
+    if isinstance(slots, bool) or not isinstance(slots, (int, np.integer)) or slots < 1:
+        raise ValueError(f"planner_slots must be 'auto', None or an int >= 1, got {slots!r}")
+    return min(int(slots), num_envs)
+
+
 class ShieldedVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` copies of one benchmark, stepped together (see the module docstring)."""
 
@@ -47,15 +65,20 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, name: str, num_envs: int = 1, shield: str | None = "mps",
                  max_episode_steps: int | None = None, autoreset_mode: str = "next_step",
-                 critic=None, actor=None, planner=None, render_mode: str | None = None):
+                 critic=None, actor=None, planner=None, render_mode: str | None = None,
+                 planner_slots: int | str | None = "auto"):
         check_not_forked()
         if render_mode is not None:
             raise ValueError("ShieldedVectorEnv does not render (render_mode must be None); "
                              "render single envs with render_mode='rgb_array'")
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(autoreset_mode, AutoresetMode):      # gymnasium's enum, as make_vec takes
+            autoreset_mode = {v: k for k, v in AUTORESET_MODES.items()}.get(autoreset_mode,
+                                                                             autoreset_mode)
         if autoreset_mode not in AUTORESET_MODES:
-            raise ValueError(f"autoreset_mode must be one of {tuple(AUTORESET_MODES)}, got "
+            raise ValueError(f"autoreset_mode must be one of {tuple(AUTORESET_MODES)} (or "
+                             f"gymnasium's AutoresetMode.NEXT_STEP / SAME_STEP), got "
                              f"{autoreset_mode!r}")
         self.env, params = make(name)
         if max_episode_steps is None:
@@ -66,6 +89,7 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         self.params = self.env.validate_params(params.replace(max_steps=int(max_episode_steps)))
         self.shield = ShieldConfig.build(self.env, shield, critic, actor, planner)
         self.num_envs = int(num_envs)
+        self.planner_slots = planner_slot_count(planner_slots, self.num_envs)
         self.render_mode = None
         self.metadata = {"autoreset_mode": AUTORESET_MODES[autoreset_mode],
                          "render_fps": render_fps(params), "render_modes": []}
@@ -107,7 +131,8 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         reset = self._needs_reset.copy()
         s = self.shield
         out = shielded_step_batch(self.env, s.kind, s.planner, self.params, self._states,
-                                  actions, self._key, s.critic, s.actor, reset, self._certs)
+                                  actions, self._key, s.critic, s.actor, reset, self._certs,
+                                  self.planner_slots if s.kind == "dmps" else None)
         self._key, self._certs = out["key"], out["certs"]
         self._states = out["states"] if same_step else out["final_states"]
         host = host_outputs(out)
