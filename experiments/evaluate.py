@@ -291,6 +291,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import time
 
     from dmps_jax.train import results as R
+    from dmps_jax.train.runner import RunError
     started = time.perf_counter()
     try:
         seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",") if s]
@@ -298,6 +299,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            **{f: getattr(args, f) for f in fields})
     except (ValueError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
+    except RunError as e:               # no intact checkpoint, ...: one line
+        p.exit(1, f"error: {e}\n")
     prov = R.provenance(["python", "-m", "experiments.evaluate",
                          *(sys.argv[1:] if argv is None else argv)],
                         wall_time_s=time.perf_counter() - started)

@@ -157,17 +157,51 @@ def last_evaluations(per_seed: list[dict], evals: Sequence[dict], last: int,
     return rows
 
 
-def load_cell(run_dir: Path, last: int = 1) -> dict:
-    """One run folder: config, seeds, status, evaluation rows, per-seed finals (``last`` > 1:
-    means over each seed's last ``last`` evaluations, `last_evaluations`), provenance."""
+def history_check(run_dir: Path, config, seeds, info: dict) -> str | None:
+    """Why a run folder that says ``completed`` cannot be reported as complete (one line), or
+    None: its metrics history must hold every train and eval row of its schedule up to its
+    last step, each row intact (checksums), the final evaluation at the final step, and the
+    run must not have diverged."""
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
 
-    config = runner.config_from_run(run_dir)
-    info = R.read_json(run_dir / runner.RUN_FILE) if (run_dir / runner.RUN_FILE).exists() else {}
+    if info.get("divergence"):
+        return f"diverged ({R.divergence_text(info['divergence'])})"
+    problems = R.history_problems(run_dir, seeds, config.chunk_steps, runner.eval_steps(config),
+                                  config.total_steps)
+    if problems:
+        return f"incomplete history ({R.problems_line(problems)})"
+    return None
+
+
+def load_cell(run_dir: Path, last: int = 1) -> dict:
+    """One run folder: config, seeds, status, evaluation rows, per-seed finals (``last`` > 1:
+    means over each seed's last ``last`` evaluations, `last_evaluations`), provenance. A run
+    that says ``completed`` counts as completed only when `history_check` finds nothing; else
+    ``problem`` says why (printed as a warning, and the tables show ``diverged`` or
+    ``incomplete history`` instead of numbers)."""
+    from dmps_jax.train import results as R
+    from dmps_jax.train import runner
+
+    try:
+        config = runner.config_from_run(run_dir)
+        info = (R.read_json(run_dir / runner.RUN_FILE)
+                if (run_dir / runner.RUN_FILE).exists() else {})
+    except (ValueError, TypeError, OSError) as e:     # a torn or garbled cell file
+        raise ReportError(f"{run_dir}: cannot read its config or run.json "
+                          f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    if not isinstance(info, dict):
+        raise ReportError(f"{run_dir}: run.json is not a JSON object")
     seeds = info.get("seeds", [])
-    evals = R.read_jsonl(run_dir / R.EVAL_FILE)
-    trains = R.read_jsonl(run_dir / R.TRAIN_FILE)
+    notice = R.unchecked_notice(run_dir)
+    if notice:
+        print(notice, file=sys.stderr)
+    evals = R.scan_jsonl(run_dir / R.EVAL_FILE).rows      # damaged rows: history_check says
+    trains = R.scan_jsonl(run_dir / R.TRAIN_FILE).rows
+    problem = history_check(run_dir, config, seeds, info) if info.get("status") in (
+        "completed", "diverged") else None
+    if problem:
+        print(f"warning: {run_dir}: not reported as complete: {problem}", file=sys.stderr)
     summary = R.summarize(evals, trains, seeds, config.eval_episodes)
     prov = (R.read_json(run_dir / runner.PROVENANCE_FILE)
             if (run_dir / runner.PROVENANCE_FILE).exists() else {})
@@ -175,13 +209,14 @@ def load_cell(run_dir: Path, last: int = 1) -> dict:
     done = (R.read_json(run_dir / runner.SUMMARY_JSON)
             if (run_dir / runner.SUMMARY_JSON).exists() else {})
     per_seed = summary["per_seed"]
-    if last > 1 and info.get("status") == "completed":
+    if last > 1 and info.get("status") == "completed" and not problem:
         per_seed = last_evaluations(per_seed, evals, last, run_dir)
     return {
         "run_dir": run_dir, "config": config, "env": config.env, "method": config.method,
         "profile": config.profile, "seeds": seeds, "status": info.get("status", "missing"),
         "step": int(info.get("step", 0)), "evals": evals, "per_seed": per_seed,
-        "completed": info.get("status") == "completed",
+        "completed": info.get("status") == "completed" and not problem,
+        "problem": problem,
         "wall_time_s": done.get("wall_time_s"),
         # the runner's rate counts trainer steps of one seed: num_envs env steps each
         "env_steps_per_s": (done["env_steps_per_s"] * int(config.num_envs)
@@ -287,6 +322,8 @@ def load_cells(paths: Sequence[str | Path], previous: Sequence[str | Path] = (),
 def _stat(cell: dict | None, key: str) -> dict:
     if cell is None:
         return {"status": "missing"}
+    if cell.get("problem"):
+        return {"status": cell["problem"].split(" (")[0]}
     if not cell["completed"]:
         n = num_envs(cell)
         return {"status": f"incomplete (env step {cell['step'] * n:,} of {env_steps(cell):,})"}
@@ -382,7 +419,9 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
              f"seeds (population std) of {_what(cells, last)} (deterministic episodes). "
-             "`missing`: no run; `incomplete`: the run has not finished. REVEL, the paper's "
+             "`missing`: no run; `incomplete`: the run has not finished; `incomplete history`: "
+             "its metrics lack a row or hold a changed one; `diverged`: non-finite losses or "
+             "parameters. REVEL, the paper's "
              "other shielded baseline, is not run here: its verifier needs Z3, Julia and a "
              "commercial solver.", "", *from_csv,
              "## Table 1: shield triggers (shielded methods) and unsafe steps (unshielded: "
@@ -588,6 +627,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            args.previous, args.last, args.tables_only)
     except (ReportError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
+    except OSError as e:                # a read-only report folder, a too long name
+        p.exit(1, f"error: {e.strerror or e}: {e.filename or ''}\n")
     done = sum(c["completed"] for c in res["cells"].values())
     print(f"report ({res['profile']}): {done} completed cell(s) of {len(res['cells'])} found; "
           f"{len(res['figures'])} figure(s); written to {res['out']}")

@@ -136,11 +136,49 @@ def plan(envs: Sequence[str], methods: Sequence[str], seeds: int, profile: str,
     return cells
 
 
+class GridLock:
+    """An exclusive ``flock`` on ``<out>/grid.lock`` (atomic: of two drivers started at the same
+    moment exactly one gets it; the OS drops it when its process dies), holding the driver's
+    pid for the message of the refused one. `release` empties and removes the file. Raises
+    `GridError` while another open file holds it."""
+
+    def __init__(self, out: Path):
+        import fcntl
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / LOCK_FILE
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = os.read(fd, 64).decode("ascii", "replace").strip()
+                os.close(fd)
+                raise GridError(f"{out}: another grid (pid {pid or '?'}) is running in this "
+                                "folder") from None
+            try:                        # a holder that released removed the file: lock anew
+                if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                    break
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode("ascii"))
+        self.path, self._fd = path, fd
+
+    def release(self) -> None:
+        import fcntl
+        if self._fd is not None:
+            self.path.unlink(missing_ok=True)
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
 def check_lock(out: Path) -> None:
-    """`GridError` when another live grid works in ``out``."""
-    lock = _read_pid(out / LOCK_FILE)
-    if lock is not None and lock != os.getpid() and _pid_alive(lock):
-        raise GridError(f"{out}: another grid (pid {lock}) is running in this folder")
+    """`GridError` when another live grid works in ``out`` (it holds `GridLock`)."""
+    if (out / LOCK_FILE).exists():
+        GridLock(out).release()
 
 
 def load_state(cell: Cell, live_ok: bool = False) -> Cell:
@@ -291,7 +329,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
     """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
     the number of failed cells."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / LOCK_FILE).write_text(str(os.getpid()))
+    grid_lock = GridLock(out)
     pending = [c for c in cells if c.status != "completed"]
     running: dict = {}
     failed: list[Cell] = []
@@ -299,7 +337,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + (
         [env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     tty = sys.stderr.isatty()
-    t0, last_print = time.time(), 0.0
+    t0, last_print = time.monotonic(), 0.0
     done_before = sum(c.status == "completed" for c in cells)
 
     def line() -> str:
@@ -312,7 +350,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
         done = sum(c.status == "completed" for c in cells)
         return (f"grid {done}/{len(cells)} cells done ({done - done_before} this call"
                 f"{f', {len(failed)} failed' if failed else ''}), elapsed "
-                f"{_hms(time.time() - t0)}, ETA {eta} | {now}")
+                f"{_hms(time.monotonic() - t0)}, ETA {eta} | {now}")
 
     def stop(*_):
         raise KeyboardInterrupt
@@ -343,8 +381,8 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                     tail = tail.splitlines()[-1] if tail else ""
                     print(f"\ncell {c.name} failed (exit {rc}): {tail}  [log: "
                           f"{c.run_dir / LOG_FILE}]", file=sys.stderr)
-            if time.time() - last_print >= (progress_every if tty else 30.0):
-                last_print = time.time()
+            if time.monotonic() - last_print >= (progress_every if tty else 30.0):
+                last_print = time.monotonic()
                 text = line()
                 print(("\r" + text[:200].ljust(200)) if tty else text, file=sys.stderr,
                       end="" if tty else "\n", flush=True)
@@ -371,7 +409,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
         raise
     finally:
         signal.signal(signal.SIGTERM, old)
-        (out / LOCK_FILE).unlink(missing_ok=True)
+        grid_lock.release()
     print(("\r" if tty else "") + line(), file=sys.stderr)
     return len(failed)
 
@@ -434,6 +472,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         failed = run_grid(cells, args.jobs, out)
     except KeyboardInterrupt:
         return 130
+    except GridError as e:              # another driver took the lock since the check
+        parser.exit(2, f"error: {e}\n")
     from experiments import report
     report_out = Path(args.report_out) if args.report_out else out / "report"
     report.main([str(out), "--out", str(report_out)])

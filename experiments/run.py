@@ -16,8 +16,11 @@ td3 + none, mps = td3 + mps, dmps = td3 + dmps, ppo-lag = ppo-lag + none, cpo = 
 <timestamp>``, git-ignored) holds config.json, provenance.json, metrics/*.jsonl, summary.json,
 summary.md, plots/*.png and orbax checkpoints; see `dmps_jax.train.results`. SIGTERM or Ctrl-C
 saves a checkpoint and exits 143 / 130 with the resume command; faults the run cannot go on
-from (a folder in use, no intact checkpoint, a failed save, a damaged metrics history) exit 1
-with one line (see `main` and ``docs/fault_tolerance.md``).
+from (a folder in use, no intact checkpoint, a failed save, a damaged metrics history, a changed
+metrics row) exit 1 with one line; a ``config.json`` that differs from the checkpoint's config
+exits 2 (``--allow-config-change eval_episodes`` lets that one field change, recorded in
+run.json); a run whose losses or parameters turn non-finite ends ``diverged`` and exits 3
+(``--on-divergence continue`` trains on). See `main` and ``docs/fault_tolerance.md``.
 """
 from __future__ import annotations
 
@@ -240,8 +243,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                              f"(default {DEFAULT_METHOD})")
     parser.add_argument("--profile", default=None, choices=PROFILES,
                         help=f"default {DEFAULT_PROFILE}")
-    parser.add_argument("--seeds", type=_positive_int, default=None,
-                        help="number of seeds, run as seeds 0..N-1 in one program (default 1)")
+    parser.add_argument("--seeds", type=_seed_count, default=None,
+                        help="number of seeds, run as seeds 0..N-1 in one program (default 1, "
+                             "at most 1024)")
     parser.add_argument("--steps", type=_positive_int, default=None,
                         help="total env steps per seed (TrainConfig.total_steps)")
     parser.add_argument("--out", default="runs",
@@ -252,6 +256,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue a run from its newest intact checkpoint (its stored "
                              "config; any field given must match it)")
+    parser.add_argument("--allow-config-change", metavar="FIELD,...", default=None,
+                        help="with --resume: fields that may take a new value (only "
+                             "eval_episodes); the change is recorded in run.json")
+    parser.add_argument("--on-divergence", choices=("stop", "continue"), default="stop",
+                        help="when losses or learner parameters turn non-finite: stop (default) "
+                             "or train on; either way the run ends 'diverged', exit 3")
     parser.add_argument("--checkpoint-every", type=_positive_int, default=None,
                         help="env steps between checkpoints, a multiple of chunk_steps "
                              "(default eval_every)")
@@ -300,6 +310,33 @@ def _method(text: str) -> str:
     return text.strip().lower()
 
 
+def _seed_count(text: str) -> int:
+    from dmps_jax.train.runner import MAX_SEEDS
+    v = _positive_int(text)
+    if v > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"at most {MAX_SEEDS} seeds in one run, got {text!r}")
+    return v
+
+
+#: fields that only a shield of these kinds reads (given for another, they do nothing)
+_SHIELD_ONLY = {"dmps": ("planner", "planner_slots"), "mps dmps": ("continuous", "disturbance")}
+
+
+def not_applying(config, given: Sequence[str]) -> list[str]:
+    """The given fields that the config's method does not use (one phrase each)."""
+    out = []
+    for shields, fields in _SHIELD_ONLY.items():
+        for f in given:
+            if (f in fields or (shields == "dmps" and f.startswith("planner_"))) \
+                    and config.shield not in shields.split():
+                out.append(f"--{f.replace('_', '-')} (only a {' or '.join(shields.split())} "
+                           f"shield uses it; this run's shield is {config.shield})")
+    if config.learner == "td3":
+        out += [f"--{f.replace('_', '-')} (an on-policy option; the learner is td3)"
+                for f in given if f.startswith(("ppo_", "lagrange_", "cpo_")) or f == "cost_limit"]
+    return out
+
+
 def _positive_int(text: str) -> int:
     v = _parse_int(text)
     if v <= 0:
@@ -343,15 +380,24 @@ def resolve(argv: Sequence[str] | None = None):
             if args.method is not None:      # the preset replaces the stored pair
                 d.pop("learner"), d.pop("shield")
             d.update(overrides)
-            config, _ = runner.check_resume(run_dir, TrainConfig.from_dict(d), args.seeds)
+            allow = tuple(f.strip().replace("-", "_") for f in
+                          (args.allow_config_change or "").split(",") if f.strip())
+            bad = sorted(set(allow) - set(runner.SAFE_TO_CHANGE))
+            if bad:
+                parser.error(f"--allow-config-change: {', '.join(bad)} cannot change during a "
+                             f"run (only {', '.join(runner.SAFE_TO_CHANGE)})")
+            config, _ = runner.check_resume(run_dir, TrainConfig.from_dict(d), args.seeds,
+                                            allow)
             seeds = args.seeds
-            kwargs = dict(run_dir=run_dir, resume=True)
+            kwargs = dict(run_dir=run_dir, resume=True, allow_config_change=allow)
         else:
             env = canonical_name(args.env or DEFAULT_ENV)
             config = make_config(env, method=args.method or DEFAULT_METHOD,
                                  profile=args.profile or DEFAULT_PROFILE, **overrides)
             seeds = args.seeds or 1
             kwargs = dict(out=args.out, run_dir=args.run_dir, resume=False)
+            if args.allow_config_change:
+                parser.error("--allow-config-change applies to --resume only")
             if args.run_dir is not None and (Path(args.run_dir) / runner.CONFIG_FILE).exists():
                 parser.error(f"--run-dir {args.run_dir} already holds a run (use --resume)")
         ck = args.checkpoint_every
@@ -366,6 +412,9 @@ def resolve(argv: Sequence[str] | None = None):
             import tensorboardX  # noqa: F401
         except ImportError:
             parser.error("--tensorboard needs tensorboardX (pip install tensorboardX)")
+    for why in not_applying(config, overrides):
+        print(f"warning: {why}: it has no effect", file=sys.stderr)
+    kwargs.update(on_divergence=args.on_divergence)
     kwargs.update(checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
                   tensorboard=args.tensorboard, progress=not args.no_progress,
                   stop_at_step=args.stop_at_step)
@@ -375,20 +424,41 @@ def resolve(argv: Sequence[str] | None = None):
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code: 0 done (completed or ``--stop-at-step``),
     1 the run cannot go on (its folder is locked by another writer, no intact checkpoint, a
-    failed save, a damaged metrics history: one line on stderr), 128 + N after signal N
-    (SIGTERM 143, SIGINT 130: the run saved a checkpoint and says how to resume); bad options
-    exit 2 before anything is compiled."""
+    failed save, a damaged metrics history: one line on stderr), 2 bad input (options, before
+    anything is compiled; a learner option the learner refuses; a config.json that differs from
+    the checkpoint's config; a state too large for memory), 3 the run diverged (non-finite
+    losses or parameters; the summary says so), 128 + N after signal N (SIGTERM 143, SIGINT
+    130: the run saved a checkpoint and says how to resume)."""
     from dmps_jax.train import runner
+    from dmps_jax.train.loop import make_train
 
     _, config, seeds, kwargs = resolve(argv)
+    try:
+        kwargs["trainer"] = make_train(config)      # builds, compiles nothing
+    except (ValueError, TypeError) as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+              file=sys.stderr)
+        return 2
     try:
         result = runner.run(config, seeds, **kwargs)
     except runner.RunInterrupted as e:
         print(f"\n{e}", file=sys.stderr)
         return e.exit_code
+    except runner.ConfigMismatchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (runner.RunError, runner.R.MetricsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:                # a read-only or vanished folder, a too long name
+        print(f"error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
+        return 1
+    if result.status == "diverged":
+        print()
+        print(result.summary_markdown)
+        print(f"error: the run diverged: {runner.R.divergence_text(result.summary['divergence'])}"
+              f"; results: {result.run_dir}", file=sys.stderr)
+        return 3
     print()
     print(result.summary_markdown)
     state = "completed" if result.completed else f"stopped at step {result.summary['final_step']}"

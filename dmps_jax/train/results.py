@@ -32,6 +32,9 @@ the row, so rows can be cut back to a checkpoint on resume):
   `dmps_jax.train.loop.ChunkMetrics`; ``learner``: ``{metric: value}``, the learner's own
   update metrics, e.g. TD3's ``critic_loss`` and ``actor_loss``)
 
+Every row a current runner writes ends with ``crc32``, the CRC-32 of the row's bytes without it
+(`with_checksum`); readers check it and drop it from the rows they return (`scan_jsonl`).
+
 Nothing here needs the trainer: the functions take host (numpy) arrays or row dicts.
 """
 from __future__ import annotations
@@ -43,9 +46,11 @@ import json
 import math
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -169,22 +174,40 @@ def _row_problem(row: Any, fields: tuple[dict, dict] | None) -> str | None:
     return None
 
 
+#: the field a row's checksum is written in: the CRC-32 (8 hex digits) of the row's bytes without
+#: it, appended as the row's last field (``{..., "crc32": "1a2b3c4d"}``)
+CRC_FIELD = "crc32"
+_CRC_TAIL = re.compile(rb'^(.*), "' + CRC_FIELD.encode() + rb'": "([0-9a-f]{8})"\}$', re.S)
+
+
+def with_checksum(line: str) -> str:
+    """A row's JSON text (one object, no newline) with its `CRC_FIELD` appended."""
+    crc = zlib.crc32(line.encode("utf-8"))
+    return f'{line[:-1]}, "{CRC_FIELD}": "{crc:08x}"}}'
+
+
 @dataclasses.dataclass
 class JsonlScan:
-    """What `scan_jsonl` found: the valid ``rows`` with their 1-based ``lines``, ``problems``
-    (one line each, ``"<file> line N: ..."``) for every damaged line, and ``torn_tail``: the
-    last line lacks its newline (a writer died in the middle of an append)."""
+    """What `scan_jsonl` found: the valid ``rows`` (without their checksum field) with their
+    1-based ``lines`` and raw bytes ``raw``, ``problems`` (one line each, ``"<file> line N:
+    ..."``) for every damaged line, ``torn_tail``: the last line lacks its newline (a writer died
+    in the middle of an append), and ``unchecked``: rows written before rows carried checksums
+    (an older run: a change to them cannot be detected)."""
 
     rows: list[dict]
     lines: list[int]
     problems: list[str]
     torn_tail: bool
+    unchecked: int = 0
+    raw: list[bytes] = dataclasses.field(default_factory=list)
 
 
 def scan_jsonl(path: str | os.PathLike) -> JsonlScan:
     """Read a ``.jsonl`` metrics file and validate every line (a JSON object; for the three
     metrics files exactly the fields of `ROW_FIELDS` with their types, plus any of
-    `OPTIONAL_ROW_FIELDS`). A missing file is empty.
+    `OPTIONAL_ROW_FIELDS`; and its `CRC_FIELD` checksum, which must match the row's bytes). A
+    row without a checksum is accepted (counted in ``unchecked``) only before the first row
+    that has one (an older run, resumed by a current runner). A missing file is empty.
     An unterminated last line is reported as a problem *and* flagged ``torn_tail``."""
     path = Path(path)
     if not path.exists():
@@ -192,7 +215,8 @@ def scan_jsonl(path: str | os.PathLike) -> JsonlScan:
     fields = _row_fields(path)
     data = path.read_bytes()
     torn = bool(data) and not data.endswith(b"\n")
-    rows, lines, problems = [], [], []
+    rows, lines, problems, raws = [], [], [], []
+    unchecked, checked = 0, False
     chunks = data.split(b"\n")
     if not torn:
         chunks = chunks[:-1]                    # the empty string after the final newline
@@ -201,19 +225,46 @@ def scan_jsonl(path: str | os.PathLike) -> JsonlScan:
         if torn and i == len(chunks):
             problems.append(f"{where}: torn row (no newline at the end of the file)")
             continue
+        m = _CRC_TAIL.match(raw)
+        body = m.group(1) + b"}" if m else raw
         try:
-            row = json.loads(raw.decode("utf-8"))
+            row = json.loads(body.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             problems.append(f"{where}: not valid JSON ({e.__class__.__name__}: {e})"
                             if raw.strip() else f"{where}: empty line")
             continue
         why = _row_problem(row, fields)
+        if why is None and m is None:
+            if CRC_FIELD.encode() in raw:
+                why = f"its {CRC_FIELD} checksum field is damaged"
+            elif checked:
+                why = (f"no {CRC_FIELD} checksum (every row after the first checksummed one "
+                       "has one)")
+            else:
+                unchecked += 1
+        elif why is None and zlib.crc32(body) != int(m.group(2), 16):
+            why = (f"the row differs from its {CRC_FIELD} checksum (changed after it was "
+                   "written)")
+        if m is not None:
+            checked = True
         if why is not None:
             problems.append(f"{where}: {why}")
             continue
         rows.append(row)
         lines.append(i)
-    return JsonlScan(rows, lines, problems, torn)
+        raws.append(raw)
+    return JsonlScan(rows, lines, problems, torn, unchecked, raws)
+
+
+def unchecked_notice(run_dir: str | os.PathLike) -> str | None:
+    """One line when metrics rows of ``run_dir`` were written without checksums (a run folder
+    from before they existed), else None."""
+    run_dir = Path(run_dir)
+    n = {f: scan_jsonl(run_dir / f).unchecked for f in METRIC_FILES}
+    if not any(n.values()):
+        return None
+    return (f"note: {run_dir}: {sum(n.values())} metrics row(s) were written before rows carried "
+            f"checksums; a change to them cannot be detected")
 
 
 def problems_line(problems: Sequence[str]) -> str:
@@ -253,7 +304,8 @@ class JsonlWriter:
                                        "resume cuts it off")
 
     def write(self, rows: Iterable[Mapping[str, Any]]) -> int:
-        data = "".join(json.dumps(to_jsonable(row)) + "\n" for row in rows).encode("utf-8")
+        data = "".join(with_checksum(json.dumps(to_jsonable(row))) + "\n"
+                       for row in rows).encode("utf-8")
         if not data:
             return 0
         end = os.fstat(self._fd).st_size
@@ -299,12 +351,12 @@ def truncate_jsonl(path: str | os.PathLike, max_step: int) -> Truncation:
     damage = scan.problems[:-1] if scan.torn_tail else scan.problems
     if damage:
         raise MetricsError(problems_line(damage))
-    rows = [r for r in scan.rows if r["step"] <= max_step]
+    rows = [raw for r, raw in zip(scan.rows, scan.raw) if r["step"] <= max_step]
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        for r in rows:
-            fh.write(json.dumps(r) + "\n")
+    with open(tmp, "wb") as fh:
+        for raw in rows:                        # the rows' bytes as written (checksums kept)
+            fh.write(raw + b"\n")
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -489,7 +541,11 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
         row["eval_unsafe_total"] = int(round(sum(
             (r["unsafe_per_episode"] or 0.0) * eval_episodes for r in ev)))
         row["train_unsafe_total"] = int(sum(r["unsafe"] for r in tr))
-        row["train_triggers_total"] = int(sum(r["triggers"] for r in tr))
+        # a non-finite proposal is replaced (by the shield, or clamped by the none shield,
+        # which does not count it as a trigger): it counts as a trigger here either way
+        invalid = [int((r.get("reasons") or {}).get("invalid_action") or 0) for r in tr]
+        row["train_triggers_total"] = int(sum(max(r["triggers"], n) for r, n in zip(tr, invalid)))
+        row["train_invalid_total"] = int(sum(invalid))
         row["train_fallback_uncertified_total"] = int(sum(r["fallback_uncertified"] for r in tr))
         row["train_plan_rejected_total"] = int(sum(r.get("plan_rejected", 0) for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
@@ -512,6 +568,13 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
                 "per_seed": per_seed, "mean": mean, "std": std,
                 "history_complete": not problems, "history_problems": list(problems)})
     return out
+
+
+def divergence_text(div: Mapping[str, Any]) -> str:
+    """One line for a run's ``divergence`` record (`dmps_jax.train.runner`): where and what."""
+    what = ", ".join(div.get("what") or ["non-finite values"])
+    return (f"non-finite {what} from step {div.get('step')} (seed(s) "
+            f"{', '.join(map(str, div.get('seeds') or []))})")
 
 
 def _fmt(fmt: str, v) -> str:
@@ -538,6 +601,17 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
     lines.append("")
     if summary.get("status") not in (None, "completed"):
         lines.append(f"**run {summary['status']}** at step {summary.get('final_step')}")
+        lines.append("")
+    div = summary.get("divergence")
+    if div:
+        lines.append(f"**diverged**: {divergence_text(div)}; the numbers below come from a "
+                     "diverged run")
+        lines.append("")
+    invalid = (summary.get("mean") or {}).get("train_invalid_total")
+    if invalid:
+        lines.append(f"**invalid proposals**: the learner proposed non-finite actions "
+                     f"({invalid:.0f} per seed on average in training), each replaced and "
+                     "counted as a trigger")
         lines.append("")
     if summary.get("history_problems"):
         n = len(summary["history_problems"])

@@ -31,7 +31,8 @@ from a different history.
   none intact it raises `CheckpointError`.
 - Metrics: rows are appended with one ``write`` + ``fsync`` per batch; every row is validated on
   read. On resume an unterminated last line (a crash mid-append) is cut off with a note; any
-  other damaged line, and a history up to the checkpoint with a missing, duplicated or
+  other damaged line (a row whose ``crc32`` checksum differs from its bytes included), and a
+  history up to the checkpoint with a missing, duplicated or
   unexpected row, raises `dmps_jax.train.results.MetricsError` (file and line). A summary built
   from an incomplete history records it (``history_complete``, ``history_problems``).
 - A checkpoint, metrics or ``run.json`` write that fails (disk full, permission) raises
@@ -42,6 +43,15 @@ from a different history.
   it, so a session killed without a word (``kill -9``, a machine taken away) still counts, in the
   summary's ``wall_time_s``, the time that produced the steps a resume keeps
   (``provenance.json``'s ``previous_sessions`` marks it ``wall_time_to_checkpoint``).
+- Config integrity: each checkpoint stores the config it trained with; a resume whose
+  ``config.json`` (or given config) differs stops with a one-line `ConfigMismatchError` /
+  ``ValueError`` naming the fields, unless the fields are in `SAFE_TO_CHANGE` and named in
+  ``allow_config_change`` (then recorded in ``run.json``'s ``config_changes``).
+- Divergence: after each chunk, non-finite losses or learner state (`nonfinite_seeds`) end the
+  run with status ``"diverged"`` (``on_divergence="continue"`` trains on); ``run.json``, the
+  summary and the report say so.
+- Memory and seeds: at most `MAX_SEEDS` seeds; a state larger than the memory it must fit in
+  is refused before allocation (`check_memory`). A handled error marks ``run.json`` failed.
 - SIGTERM / SIGINT (when `run` runs in the main thread): the chunk in flight, compilation
   included, is finished, its rows written, a checkpoint saved and confirmed, ``run.json`` and the
   summary say ``"interrupted"``, and `RunInterrupted` is raised (``exit_code`` 128 + signal
@@ -131,6 +141,12 @@ class SaveError(RunError):
     the metrics up to it are intact, so it can be resumed once the cause is fixed."""
 
 
+class ConfigMismatchError(RunError):
+    """Bad input found once the run folder is open: the checkpoint's stored config differs from
+    ``config.json`` (or a change was asked for a field that is not safe to change), or the
+    training state would not fit in memory. A command line exits 2 on it."""
+
+
 class RunInterrupted(RunError):
     """SIGTERM or SIGINT stopped the run cleanly. ``run_dir``; ``step`` reached; ``checkpoint``:
     the step a resume continues from (None: from the start); ``signal``: its name;
@@ -149,13 +165,26 @@ class RunInterrupted(RunError):
 # ------------------------------------------------------------------------------------------
 # small helpers
 # ------------------------------------------------------------------------------------------
+#: the most seeds one run trains (all of them in one program; more would sit in initialisation
+#: for many minutes before any memory check could speak)
+MAX_SEEDS = 1024
+
+#: config fields a resume may change with ``allow_config_change`` (they change what is
+#: measured, not the state a checkpoint holds or the training trajectory's meaning); the change
+#: is recorded in ``run.json``'s ``config_changes`` and in provenance
+SAFE_TO_CHANGE = ("eval_episodes",)
+
+
 def seed_list(seeds: int | Sequence[int]) -> list[int]:
-    """``5 -> [0, 1, 2, 3, 4]``; a sequence of ints is taken as is (distinct, >= 0)."""
+    """``5 -> [0, 1, 2, 3, 4]``; a sequence of ints is taken as is (distinct, >= 0); at most
+    `MAX_SEEDS`."""
     if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
-        if seeds < 1:
-            raise ValueError(f"seeds must be >= 1, got {seeds}")
+        if seeds < 1 or seeds > MAX_SEEDS:
+            raise ValueError(f"seeds must be in 1..{MAX_SEEDS}, got {seeds}")
         return list(range(int(seeds)))
     out = [int(s) for s in seeds]
+    if len(out) > MAX_SEEDS:
+        raise ValueError(f"seeds: at most {MAX_SEEDS} in one run, got {len(out)}")
     if not out or len(set(out)) != len(out) or min(out) < 0:
         raise ValueError(f"seeds must be distinct non-negative ints, got {list(seeds)}")
     return out
@@ -356,8 +385,23 @@ def _restore(mgr, step: int, template):
     return state_from_host(restored["state"], template), dict(restored["meta"])
 
 
+def _read_meta(run_dir: Path, step: int) -> dict | None:
+    """The metadata item of checkpoint ``step`` alone (None if it cannot be read)."""
+    import orbax.checkpoint as ocp
+    mgr = _manager(run_dir, keep=None, read_only=True)
+    try:
+        with _quiet_orbax():
+            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        return dict(meta) if meta else None
+    except Exception:
+        return None
+    finally:
+        with contextlib.suppress(Exception):
+            mgr.close()
+
+
 def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quarantine: bool):
-    """``(state, step)`` from the newest checkpoint of ``run_dir`` that restores, verifies and
+    """``(state, step, meta)`` from the newest checkpoint of ``run_dir`` that restores, verifies and
     matches ``seeds``; None if there is no checkpoint. Each damaged one is reported on stderr in
     one line; with ``quarantine`` the damaged ones and every newer step folder are moved to
     ``<run>/checkpoints_damaged/`` (so the resumed run can save those steps again). Raises
@@ -379,7 +423,7 @@ def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quaran
                 damaged.append(step)
                 print(f"warning: {run_dir}: {e}", file=sys.stderr)
                 continue
-            found = (state, step)
+            found = (state, step, meta)
             break
     finally:
         mgr.close()
@@ -496,6 +540,103 @@ def eval_steps(config) -> list[int]:
 
 
 # ------------------------------------------------------------------------------------------
+# config integrity, memory, divergence
+# ------------------------------------------------------------------------------------------
+def check_checkpoint_config(run_dir: Path, meta: dict, stored_cfg: dict, stored_run: dict,
+                            step: int) -> None:
+    """The config checkpoint ``step`` was saved with (its ``meta``) must equal ``config.json``
+    (``stored_cfg``), up to the changes ``run.json`` records at or after ``step``
+    (``config_changes``, made by ``allow_config_change``); `ConfigMismatchError` naming the
+    differing fields otherwise. A checkpoint without a stored config is accepted."""
+    saved = meta.get("config")
+    if not isinstance(saved, dict):
+        return
+    try:
+        saved = _config_dict(_config_class().from_dict(saved))
+    except (ValueError, TypeError) as e:
+        raise ConfigMismatchError(f"{run_dir}: checkpoint {step}'s stored config cannot be "
+                                  f"read ({e})") from None
+    for c in stored_run.get("config_changes", []):
+        if c.get("step", 0) >= step and c.get("field") in saved:
+            saved[c["field"]] = c.get("to")
+    diff = [k for k in sorted(set(saved) | set(stored_cfg)) if saved.get(k) != stored_cfg.get(k)]
+    if diff:
+        raise ConfigMismatchError(
+            f"{run_dir}: {CONFIG_FILE} differs from the config checkpoint {step} was trained "
+            "with in " + "; ".join(f"{k} (checkpoint {saved.get(k)!r}, {CONFIG_FILE} "
+                                   f"{stored_cfg.get(k)!r})" for k in diff)
+            + f"; restore {CONFIG_FILE} (safe changes: --allow-config-change "
+              f"{','.join(SAFE_TO_CHANGE)})")
+
+
+def state_bytes(template) -> int:
+    """Bytes of a (possibly abstract) ``TrainState``: what training holds per copy."""
+    total = 0
+    for x in jax.tree_util.tree_leaves(template):
+        if _is_key(x):
+            x = _key_data_shape(x)
+        total += int(np.prod(x.shape, dtype=np.int64)) * np.dtype(x.dtype).itemsize
+    return total
+
+
+def _memory_limit() -> tuple[int | None, str]:
+    """``(bytes, what)``: the default device's memory where JAX reports it, else the host's."""
+    with contextlib.suppress(Exception):
+        stats = jax.devices()[0].memory_stats() or {}
+        if stats.get("bytes_limit"):
+            return int(stats["bytes_limit"]), f"{jax.devices()[0].device_kind}'s memory"
+    with contextlib.suppress(Exception):
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "this machine's memory"
+    return None, ""
+
+
+def check_memory(template, n_seeds: int) -> None:
+    """`ConfigMismatchError` before anything is allocated when the training state (replay
+    buffers, planner slots, ... of every seed) is larger than the memory it must fit in; the
+    run holds it at least twice (the state and its host copy for a checkpoint)."""
+    need = state_bytes(template)
+    limit, what = _memory_limit()
+    if limit and need > limit:
+        raise ConfigMismatchError(
+            f"the training state of {n_seeds} seed(s) needs {need / 2**30:.1f} GiB, more than "
+            f"{what} ({limit / 2**30:.1f} GiB); use fewer seeds or a smaller buffer_size or "
+            "planner")
+
+
+@jax.jit
+def _nonfinite_learner(learner_state):
+    """(S,) bool: a floating array of the seed's learner state (parameters, optimiser state,
+    target networks, multipliers) has a NaN or an infinity."""
+    flags = [~jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+             for x in jax.tree_util.tree_leaves(learner_state)
+             if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact) and x.ndim >= 1]
+    if not flags:
+        return jnp.zeros((0,), bool)
+    return jnp.any(jnp.stack(flags), axis=0)
+
+
+def nonfinite_seeds(trainer, state, metrics, seeds: Sequence[int], finite: set):
+    """``[(seed, what)]`` of the divergence signs after a chunk: a learner metric (loss, Q
+    value, ...) that is NaN or infinite after it was finite in an earlier chunk (``finite``:
+    the ``(seed, metric)`` pairs seen finite so far, updated here; a metric that does not apply
+    to a learner, or a chunk without updates, reports NaN by design), and ``"learner
+    parameters"`` when the seed's learner state holds a non-finite value. Empty for a healthy
+    chunk."""
+    out = []
+    for name, v in (metrics.learner or {}).items():
+        v = np.asarray(v, dtype=np.float64).reshape(len(seeds), -1)
+        for i, seed in enumerate(seeds):
+            if np.isfinite(v[i]).all():
+                finite.add((int(seed), name))
+            elif (int(seed), name) in finite:
+                out.append((int(seed), name))
+    flags = np.asarray(jax.device_get(_nonfinite_learner(state.seeds.learner)))
+    for i in np.flatnonzero(flags[:len(seeds)]):
+        out.append((int(seeds[i]), "learner parameters"))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
 # the run
 # ------------------------------------------------------------------------------------------
 @dataclasses.dataclass
@@ -528,7 +669,8 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
         run_dir: str | os.PathLike | None = None, resume: bool = False,
         checkpoint_every: int | None = None, keep_checkpoints: int = 3,
         tensorboard: bool = False, progress: bool = True, stop_at_step: int | None = None,
-        command: Sequence[str] | str | None = None, trainer=None) -> RunResult:
+        command: Sequence[str] | str | None = None, trainer=None,
+        allow_config_change: Sequence[str] = (), on_divergence: str = "stop") -> RunResult:
     """Train ``config`` for ``seeds`` (a count, meaning 0..N-1, or a list; default 1, or the
     stored seeds on resume) and write the results folder; returns a `RunResult`.
 
@@ -540,14 +682,25 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
     stop after the chunk that reaches this step (as if killed there; rows after the last
     checkpoint are dropped on resume). ``tensorboard``: also log scalars to ``<run>/tb``.
     ``trainer``: reuse a `Trainer` made for this same config (its compiled chunk function is
-    reused; e.g. several runs in one process).
+    reused; e.g. several runs in one process). ``allow_config_change``: fields of
+    `SAFE_TO_CHANGE` a resume may give another value (recorded in ``run.json``'s
+    ``config_changes``); any other difference from the stored config is refused.
+    ``on_divergence``: "stop" (default) or "continue" when non-finite losses or learner
+    parameters appear (`nonfinite_seeds`); either way the run's status is ``"diverged"``.
 
     Raises (see the module docstring): `RunLockedError`, `CheckpointError`, `SaveError`,
     `RunInterrupted`, `dmps_jax.train.results.MetricsError`; ``ValueError`` for bad arguments
     or a config / seeds that differ from the stored ones; ``FileExistsError`` for a new run in a
     folder that holds one.
     """
-    t_start = time.time()
+    t_start = time.monotonic()
+    if on_divergence not in ("stop", "continue"):
+        raise ValueError(f"on_divergence must be 'stop' or 'continue', got {on_divergence!r}")
+    allow_config_change = tuple(allow_config_change or ())
+    bad = sorted(set(allow_config_change) - set(SAFE_TO_CHANGE))
+    if bad:
+        raise ValueError(f"allow_config_change: {', '.join(bad)} cannot change during a run "
+                         f"(only {', '.join(SAFE_TO_CHANGE)})")
     if resume:
         if run_dir is None:
             raise ValueError("resume=True needs run_dir")
@@ -568,17 +721,37 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
                   f"on {lock.stale.get('host')}, which ended without releasing it",
                   file=sys.stderr)
         with _Signals() as signals, _quiet_orbax():
-            return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
-                               keep_checkpoints, tensorboard, progress, stop_at_step, command,
-                               trainer, signals, t_start)
+            try:
+                return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
+                                   keep_checkpoints, tensorboard, progress, stop_at_step,
+                                   command, trainer, signals, t_start, allow_config_change,
+                                   on_divergence)
+            except RunInterrupted:
+                raise
+            except Exception as e:
+                _mark_failed(run_dir, e)
+                raise
     finally:
         lock.release()
 
 
-def check_resume(run_dir: str | os.PathLike, config=None, seeds=None):
+def _mark_failed(run_dir: Path, e: BaseException) -> None:
+    """A handled error ends the session: ``run.json`` no longer says ``running``."""
+    path = run_dir / RUN_FILE
+    with contextlib.suppress(Exception):
+        info = R.read_json(path)
+        if isinstance(info, dict) and info.get("status") == "running":
+            info.update(status="failed", error=str(e).splitlines()[0] if str(e) else
+                        type(e).__name__)
+            R.write_json(path, info)
+
+
+def check_resume(run_dir: str | os.PathLike, config=None, seeds=None,
+                 allow_config_change: Sequence[str] = ()):
     """``(config, seeds)`` to resume ``run_dir`` with: the stored ones where None is given;
-    ``ValueError`` (one message naming the differences) when a given config or seed list differs
-    from the stored one. The CLI calls it before compiling anything, `run` again under the
+    ``ValueError`` (one line naming the differing fields) when a given config or seed list
+    differs from the stored one, except in the fields of ``allow_config_change`` (a subset of
+    `SAFE_TO_CHANGE`). The CLI calls it before compiling anything, `run` again under the
     folder's lock."""
     run_dir = Path(run_dir)
     stored_cfg = config_from_run(run_dir)
@@ -586,10 +759,15 @@ def check_resume(run_dir: str | os.PathLike, config=None, seeds=None):
     if config is None:
         config = stored_cfg
     else:
-        diff = _config_diff(_config_dict(stored_cfg), _config_dict(config))
+        a, b = _config_dict(stored_cfg), _config_dict(config)
+        diff = [k for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k) and k not in allow_config_change]
         if diff:
-            raise ValueError(f"cannot resume {run_dir}: the config differs from the stored "
-                             "one:\n  " + "\n  ".join(diff))
+            raise ValueError(
+                f"cannot resume {run_dir}: the config differs from {CONFIG_FILE} in "
+                + "; ".join(f"{k} (stored {a.get(k)!r}, given {b.get(k)!r})" for k in diff)
+                + (f"; only {', '.join(SAFE_TO_CHANGE)} may change (--allow-config-change)"
+                   if set(diff) & set(SAFE_TO_CHANGE) else ""))
     stored_seeds = stored_run.get("seeds")
     if seeds is None:
         seeds = stored_seeds if stored_seeds is not None else 1
@@ -601,14 +779,19 @@ def check_resume(run_dir: str | os.PathLike, config=None, seeds=None):
 
 def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
                 tensorboard, progress, stop_at_step, command, trainer, signals: _Signals,
-                t_start: float) -> RunResult:
+                t_start: float, allow_config_change=(), on_divergence="stop") -> RunResult:
     """`run` once the folder's lock is held."""
     from dmps_jax.train.loop import make_train
 
     stored_run: dict = {}
     if resume:
-        config, seeds = check_resume(run_dir, config, seeds)
+        stored_cfg = _config_dict(config_from_run(run_dir))
+        config, seeds = check_resume(run_dir, config, seeds, allow_config_change)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
+        given_cfg = _config_dict(config)
+        new_changes = [{"field": k, "from": stored_cfg.get(k), "to": given_cfg.get(k)}
+                       for k in sorted(set(stored_cfg) | set(given_cfg))
+                       if stored_cfg.get(k) != given_cfg.get(k)]
         if checkpoint_every is None:
             checkpoint_every = stored_run.get("checkpoint_every")
     elif (run_dir / CONFIG_FILE).exists():          # written since the check before the lock
@@ -627,8 +810,16 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     total, chunk = int(config.total_steps), int(config.chunk_steps)
 
     start_step, checkpoint, prev_sessions = 0, None, []
-    restored = (_restore_newest_intact(run_dir, abstract_state(trainer, seeds), seeds,
-                                       quarantine=True) if resume else None)
+    if resume:          # before any restore: a shape change would read as a damaged checkpoint
+        for step_ in reversed(checkpoint_steps(run_dir)):
+            meta_ = _read_meta(run_dir, step_)
+            if meta_ is not None:
+                check_checkpoint_config(run_dir, meta_, stored_cfg, stored_run, step_)
+                break
+    template = abstract_state(trainer, seeds)
+    check_memory(template, len(seeds))
+    restored = (_restore_newest_intact(run_dir, template, seeds, quarantine=True)
+                if resume else None)
     recorded = stored_run.get("checkpoint")
     if restored is None:
         if recorded is not None:
@@ -636,12 +827,25 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                                   f"{CHECKPOINT_DIR}/ holds none")
         state = trainer.init(seed_keys(seeds))
     else:
-        state, start_step = restored
+        state, start_step, meta = restored
         checkpoint = start_step
+        check_checkpoint_config(run_dir, meta, stored_cfg, stored_run, start_step)
         if recorded is not None and start_step < recorded:
             print(f"warning: {run_dir}: resuming from checkpoint {start_step}, the newest intact "
                   f"one ({RUN_FILE} records checkpoint {recorded})", file=sys.stderr)
+    # recorded changes after this checkpoint's step hold from it now (the check above applied
+    # them to the checkpoint's config)
+    config_changes = [c if c.get("step", 0) < start_step else {**c, "step": start_step}
+                      for c in stored_run.get("config_changes", [])] if resume else []
     if resume:
+        for c in new_changes:
+            c["step"] = start_step
+            print(f"note: {run_dir}: {c['field']} changes from {c['from']!r} to {c['to']!r} at "
+                  f"step {start_step} (recorded in {RUN_FILE})", file=sys.stderr)
+        config_changes += new_changes
+        notice = R.unchecked_notice(run_dir)
+        if notice:
+            print(notice, file=sys.stderr)
         with _writing(f"the metrics files of {run_dir}"):
             for f in R.METRIC_FILES:
                 cut = R.truncate_jsonl(run_dir / f, start_step)
@@ -662,9 +866,17 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     run_info = {"seeds": seeds, "checkpoint_every": checkpoint_every,
                 "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
                 "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
-                "shield": describe_shield(trainer.shield)}
+                "shield": describe_shield(trainer.shield), "on_divergence": on_divergence}
+    if config_changes:
+        run_info["config_changes"] = config_changes
+    divergence = stored_run.get("divergence") if resume else None
+    if divergence and divergence.get("step", 0) > start_step:
+        divergence = None                   # it happened after the checkpoint: found again
+    if divergence:
+        run_info["divergence"] = divergence
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
-        start_step if resume else None))
+        start_step if resume else None), **({"config_changes": new_changes}
+                                            if resume and new_changes else {}))
     with _writing(f"the run files of {run_dir}"):
         if not resume:
             for f in R.METRIC_FILES:
@@ -678,8 +890,9 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     tb = R.TensorBoardLogger(run_dir / TB_DIR) if tensorboard else None
     mgr = _manager(run_dir, keep=keep_checkpoints)
     step, pending = start_step, None
+    seen_finite: set = set()            # (seed, learner metric) pairs seen finite
     last_eval: list[dict] = []
-    t_loop = time.time()
+    t_loop = time.monotonic()
     first_chunk_s = t_after_first = None
     steps_after_first = 0
     bar = _progress(total, start_step, progress, f"{config.env} {config.method} x{len(seeds)}")
@@ -694,22 +907,32 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                             f"({_cause(e)}); the last good checkpoint is "
                             f"{'none' if checkpoint is None else f'step {checkpoint}'}") from None
         checkpoint = saving
-        run_info.update(step=step, checkpoint=saving, session_wall_time_s=time.time() - t_start)
+        run_info.update(step=step, checkpoint=saving,
+                        session_wall_time_s=time.monotonic() - t_start)
         with _writing(run_dir / RUN_FILE):
             R.write_json(run_dir / RUN_FILE, run_info)
 
     try:
         while step < total and signals.received is None:
-            t0 = time.time()
+            t0 = time.monotonic()
             state, metrics = trainer.run_chunk(state)
             metrics = jax.device_get(metrics)
             new_step = int(np.asarray(metrics.step))
             if new_step != step + chunk:
                 raise RuntimeError(f"run_chunk advanced {step} -> {new_step}, expected +{chunk}")
             step = new_step
+            bad = nonfinite_seeds(trainer, state, metrics, seeds, seen_finite)
+            if bad and divergence is None:
+                divergence = {"step": step, "seeds": sorted({s for s, _ in bad}),
+                              "what": sorted({w for _, w in bad})}
+                run_info["divergence"] = divergence
+                print(f"warning: {run_dir}: diverged: {R.divergence_text(divergence)}"
+                      + ("; stopping (resume would diverge again; on_divergence='continue' "
+                         "trains on)" if on_divergence == "stop" else "; training on"),
+                      file=sys.stderr)
             if first_chunk_s is None:
-                first_chunk_s = time.time() - t0
-                t_after_first = time.time()
+                first_chunk_s = time.monotonic() - t0
+                t_after_first = time.monotonic()
             else:
                 steps_after_first += chunk
             evs = R.eval_rows(metrics, seeds)
@@ -744,6 +967,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 pending = step
             if stop_at_step is not None and step >= stop_at_step:
                 break
+            if divergence is not None and on_divergence == "stop":
+                break
         if pending is not None:
             confirm(pending)
             pending = None
@@ -766,17 +991,19 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             mgr.close()
 
     completed = step >= total
-    status = ("completed" if completed else "interrupted" if signals.received is not None
+    status = ("diverged" if divergence is not None
+              else "completed" if completed else "interrupted" if signals.received is not None
               else "stopped")
-    wall = time.time() - t_start
-    loop_s = time.time() - t_loop
-    rate = (steps_after_first / (time.time() - t_after_first)
+    wall = time.monotonic() - t_start
+    loop_s = time.monotonic() - t_loop
+    rate = (steps_after_first / (time.monotonic() - t_after_first)
             if steps_after_first and t_after_first else None)
     sessions_wall = sum(s.get("wall_time_s") or 0.0 for s in prev_sessions) + wall
     info = {
         "env": config.env, "method": config.method, "profile": config.profile,
         "total_steps": total, "final_step": step, "completed": completed, "status": status,
-        "checkpoint": checkpoint,
+        "checkpoint": checkpoint, "divergence": divergence,
+        "resumed_from_step": start_step if resume else None,
         "wall_time_s": sessions_wall, "session_wall_time_s": wall, "loop_time_s": loop_s,
         "first_chunk_s": first_chunk_s, "env_steps_per_s": rate,
         "env_steps_per_s_note": "all seeds' steps count once (steps of one seed); updates and "
@@ -793,7 +1020,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             **prov, "wall_time_s": wall, "final_step": step, "completed": completed,
             "status": status, "env_steps_per_s": rate, "first_chunk_s": first_chunk_s,
             "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": prev_sessions})
-    if status == "interrupted":             # a signal during the last chunk: completed anyway
+    if signals.received is not None and status == "interrupted":
         raise RunInterrupted(run_dir, step, checkpoint, signals.received)
     return RunResult(run_dir=run_dir, state=state, summary=summary, config=config, seeds=seeds,
                      trainer=trainer, completed=completed, status=status)
@@ -805,6 +1032,9 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
     checked up to ``info["final_step"]`` (default ``config.total_steps``): damaged lines are left
     out, and any problem is recorded in the summary and printed as one warning line."""
     run_dir = Path(run_dir)
+    notice = R.unchecked_notice(run_dir)
+    if notice and (info or {}).get("resumed_from_step") is None:   # a resume said it already
+        print(notice, file=sys.stderr)
     upto = (info or {}).get("final_step", config.total_steps)
     problems = R.history_problems(run_dir, seeds, config.chunk_steps, eval_steps(config), upto)
     if problems:
@@ -847,7 +1077,8 @@ def load_state(run_dir: str | os.PathLike, step: int | None = None):
     template = abstract_state(trainer, seeds)
     with _quiet_orbax():
         if step is None:
-            state, step = _restore_newest_intact(run_dir, template, seeds, quarantine=False)
+            state, step, _ = _restore_newest_intact(run_dir, template, seeds,
+                                                    quarantine=False)
         else:
             mgr = _manager(run_dir, keep=None, read_only=True)
             try:
