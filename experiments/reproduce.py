@@ -270,16 +270,17 @@ def print_plan(cells: list[Cell], jobs: int, profile: str) -> None:
     todo = [c for c in cells if c.status != "completed"]
     print(f"grid: {len(cells)} cells ({len(todo)} to run), profile {profile}, "
           f"seeds {cells[0].seeds if cells else []}, {jobs} worker(s)")
-    print(f"{'cell':<34} {'status':<22} {'steps x seeds':>14} {'estimate':>9}  source")
+    print(f"{'cell':<34} {'status':<26} {'env steps x seeds':>17} {'estimate':>9}  source")
     total, unknown = 0.0, 0
     for c in cells:
-        status = c.status if c.status != "partial" else f"resume from step {c.step:,}"
+        n = int(getattr(c.config, "num_envs", 1))   # on-policy: one trainer step = n env steps
+        status = c.status if c.status != "partial" else f"resume from step {c.step * n:,}"
         rem = _remaining_s(c, c.step)
         if rem is None:
             unknown += 1
         else:
             total += rem
-        print(f"{c.name:<34} {status:<22} {c.total:>8,} x {len(c.seeds)} {_hms(rem):>9}  "
+        print(f"{c.name:<34} {status:<26} {c.total * n:>11,} x {len(c.seeds)} {_hms(rem):>9}  "
               f"{'-' if c.status == 'completed' else c.estimate_source}")
     note = f" ({unknown} cell(s) without a measured rate not counted)" if unknown else ""
     print(f"estimated: {_hms(total)} of worker time, {_hms(total / max(jobs, 1))} wall with "
