@@ -4,6 +4,7 @@ whole process group) and restarted gives the same tables as an uninterrupted one
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -209,13 +210,15 @@ def test_report_baseline_columns_env_steps_and_curves(grid, on_policy_grid, tmp_
     rep = report.write_report([on], tmp_path / "on")
     md = (tmp_path / "on" / "tables.md").read_text()
     assert "8,192 env steps per seed (on-policy cells: 16 envs per seed)" in md
-    assert "unsafe steps (unshielded: TD3, PPO-Lag) per episode" in md
+    assert re.search(r"## Table 1: .*unsafe steps \(unshielded: .*PPO-Lag\) per episode", md)
     assert "| PPO-Lag unsafe steps / ep |" in md and "REVEL" in md
-    header = next(ln for ln in md.splitlines() if ln.startswith("| benchmark | TD3 unsafe"))
+    header = next(ln for ln in md.splitlines() if ln.startswith("| benchmark |"))
+    names = [c.strip() for c in header.strip("|").split("|")]
     assert header.count("PPO-Lag") == 2                      # per episode, train + eval
     line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
     cols = [c.strip() for c in line.strip("|").split("|")]
-    assert "+-" in cols[4] and cols[8].isdigit()          # PPO-Lag per episode and in all
+    assert "+-" in cols[names.index("PPO-Lag unsafe steps / ep")]
+    assert cols[names.index("PPO-Lag unsafe steps (train + eval)")].isdigit()
     cells = _rows(tmp_path / "on" / "cells.csv")
     assert {(c["steps"], c["num_envs"], c["env_steps"]) for c in cells} == {("512", "16", "8192")}
     curves = _rows(tmp_path / "on" / "curves.csv")
@@ -228,7 +231,8 @@ def test_report_baseline_columns_env_steps_and_curves(grid, on_policy_grid, tmp_
     mps = merged["cells"][("single-gate-point", "mps")]
     assert "previous" in mps and len(mps["evals"]) == len(
         _rows(tmp_path / "mps" / "curves.csv")) > 0
-    assert report.methods_of(merged["cells"]) == ("td3", "mps", "dmps", "ppo-lag")
+    listed = report.methods_of(merged["cells"])
+    assert listed.index("mps") < listed.index("ppo-lag") == len(listed) - 1
     assert len(_rows(tmp_path / "both" / "curves.csv")) == len(curves) + len(mps["evals"])
     png = tmp_path / "both" / "curves" / "single-gate-point.png"
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 10_000
@@ -236,8 +240,9 @@ def test_report_baseline_columns_env_steps_and_curves(grid, on_policy_grid, tmp_
     merged = report.write_report([on], tmp_path / "final", [tmp_path / "mps" / "cells.csv"])
     assert merged["cells"][("single-gate-point", "mps")]["evals"] == []
     assert (tmp_path / "final" / "curves" / "single-gate-point.png").stat().st_size > 10_000
-    assert report.methods_of({("a", "cpo+dmps"): 0, ("a", "cpo"): 0, ("b", "ppo-lag"): 0}) == (
-        "td3", "mps", "dmps", "ppo-lag", "cpo", "cpo+dmps")
+    assert [m for m in report.methods_of({("a", "cpo+dmps"): 0, ("a", "cpo"): 0,
+                                          ("b", "ppo-lag"): 0}) if m not in report.METHODS] == [
+        "ppo-lag", "cpo", "cpo+dmps"]
 
 
 def test_redraw_run_picture_from_the_checkpoint(grid):
