@@ -13,7 +13,6 @@ triggers are each seed's mean over its last K evaluations instead (`experiments.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from pathlib import Path
@@ -70,8 +69,8 @@ def markdown(rows: list[dict], last: int = 1) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.compare_runs",
-                                description=__doc__.split("\n\n")[0])
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(module="experiments.compare_runs", description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", metavar="RUN")
     p.add_argument("--out", default=None, help="also write the table here")
     p.add_argument("--last", type=int, default=1, metavar="K",

@@ -204,8 +204,10 @@ def markdown(run_dir, rows: list[dict]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(module="experiments.diagnose_triggers",
+                       description=__doc__.split("\n\n")[0],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", metavar="RUN", help="a run folder of python -m experiments.run")
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default: all)")
     p.add_argument("--episodes", type=int, default=10)

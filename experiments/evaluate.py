@@ -231,7 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from experiments.run import _field_choices, _positive_int, add_dataclass_options
     from experiments.run import overrides_from
 
-    p = argparse.ArgumentParser(prog="python -m experiments.evaluate",
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(prog="python -m experiments.evaluate",
                                 description="Evaluate a trained run under another shield or "
                                             "planner, or run the horizon ablation.")
     p.add_argument("run", nargs="?", metavar="RUN", help="a run folder")

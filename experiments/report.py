@@ -12,10 +12,12 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
 - ``tables.md``: Table 1 (shield triggers per evaluation episode for mps and dmps; unsafe steps
   per evaluation episode for the unshielded td3), with each cell's unsafe steps summed over all
   seeds' training and evaluation steps beside it, and Table 2 (return per evaluation episode); each
-  entry is the mean +- std (population, over seeds) of the final evaluation, each table headed by
-  the profile, steps, seeds, commits, wall time and machine of its cells. All 13 benchmarks and
-  the three methods are listed; a cell without a completed run says ``missing`` (``incomplete`` with
-  its step when a run folder exists but has not finished), never a number.
+  entry is the mean +- std (population, over seeds) of the final evaluation (a cell of one seed:
+  the value alone), each table headed by the profile, steps, seeds, commits, wall time and
+  machine of its cells. The benchmarks and methods that have a cell are listed (a 2-cell grid's
+  tables have its rows and columns only); a benchmark / method pair among them without a
+  completed run says ``missing`` (``incomplete`` with its step when a run folder exists but has
+  not finished), never a number.
 - ``table1.csv``, ``table2.csv``: the same in long form (benchmark, method, metric, mean, std,
   seeds, status).
 - ``cells.csv``: one row per cell and seed (final values, totals, wall time, rate, commit,
@@ -77,11 +79,19 @@ BASELINES = ("ppo-lag", "cpo")
 
 
 def methods_of(cells: dict) -> tuple[str, ...]:
-    """The paper's three methods, its baselines PPO-Lag and CPO that have a cell, then the
-    other methods that have a cell, sorted."""
+    """The methods that have a cell (a report lists only those): the paper's three in its
+    order, its baselines PPO-Lag and CPO, then the other methods, sorted."""
     present = {m for (_, m) in cells}
-    baselines = tuple(m for m in BASELINES if m in present)
-    return METHODS + baselines + tuple(sorted(present - set(METHODS) - set(baselines)))
+    return (tuple(m for m in METHODS + BASELINES if m in present)
+            + tuple(sorted(present - set(METHODS) - set(BASELINES))))
+
+
+def benchmarks_of(cells: dict) -> tuple[str, ...]:
+    """The benchmarks that have a cell (a report lists only those), in the paper's order."""
+    from dmps_jax.envs.registry import BENCHMARKS
+
+    present = {e for (e, _) in cells}
+    return tuple(b for b in BENCHMARKS if b in present) + tuple(sorted(present - set(BENCHMARKS)))
 
 
 def _label(m: str) -> str:
@@ -343,11 +353,10 @@ def _unsafe_total(cell: dict | None) -> dict:
 
 
 def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
-    """Long-form rows of Table 1 and Table 2 over all 13 benchmarks x 3 methods."""
-    from dmps_jax.envs.registry import BENCHMARKS
-
+    """Long-form rows of Table 1 and Table 2 over the benchmarks x methods that have a cell
+    (`benchmarks_of`, `methods_of`; a pair of them without one: ``missing``)."""
     t1, t2 = [], []
-    for env in BENCHMARKS:
+    for env in benchmarks_of(cells):
         for m in methods_of(cells):
             c = cells.get((env, m))
             t1.append({"benchmark": env, "method": m, "metric": _table1_metric(m),
@@ -366,6 +375,8 @@ def _entry(row: dict, fmt: str = "{:.2f}") -> str:
         return row["status"]
     if "total" in row:
         return str(row["total"])
+    if row.get("seeds") == 1:                 # one seed: no spread to show
+        return fmt.format(row["mean"])
     return f"{fmt.format(row['mean'])} +- {fmt.format(row['std'])}"
 
 
@@ -403,8 +414,6 @@ def _what(cells: dict, last: int) -> str:
 
 
 def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
-    from dmps_jax.envs.registry import BENCHMARKS
-
     t1, t2 = table_rows(cells)
     idx1 = {(r["benchmark"], r["method"], r["metric"]): r for r in t1}
     idx2 = {(r["benchmark"], r["method"], r["metric"]): r for r in t2}
@@ -418,7 +427,8 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
                 if earlier else [])
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
-             f"seeds (population std) of {_what(cells, last)} (deterministic episodes). "
+             f"seeds (population std) of {_what(cells, last)} (deterministic episodes; "
+             "a cell of one seed: its value alone). "
              "`missing`: no run; `incomplete`: the run has not finished; `incomplete history`: "
              "its metrics lack a row or hold a changed one; `diverged`: non-finite losses or "
              "parameters. REVEL, the paper's "
@@ -432,21 +442,21 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
                  [f"{_label(m)} {_TABLE1_WORD[_table1_metric(m)]} / ep" for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
                                        for m in methods]) + " |",
              "|" + "---|" * (1 + 2 * len(methods))]
-    for env in BENCHMARKS:
+    for env in benchmarks_of(cells):
         lines.append("| " + " | ".join(
             [env] + [_entry(idx1[(env, m, _table1_metric(m))]) for m in methods]
             + [_entry(idx1[(env, m, "unsafe_steps_total")]) for m in methods]) + " |")
     lines += ["", "## Table 2: return per episode", "", prov, "",
               "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
               "|" + "---|" * (1 + len(methods))]
-    for env in BENCHMARKS:
+    for env in benchmarks_of(cells):
         lines.append("| " + " | ".join(
             [env] + [_entry(idx2[(env, m, "return_mean")]) for m in methods]) + " |")
     lines += ["", "## Safety cost per episode (evaluation; a step costs 1 when the state it "
               "enters is unsafe)", "", prov, "",
               "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
               "|" + "---|" * (1 + len(methods))]
-    for env in BENCHMARKS:
+    for env in benchmarks_of(cells):
         lines.append("| " + " | ".join(
             [env] + [_entry(idx2[(env, m, "cost_per_episode")]) for m in methods]) + " |")
     return "\n".join(lines) + "\n"
@@ -608,7 +618,8 @@ def write_report(paths: Sequence[str | Path], out: str | Path,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.report",
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(prog="python -m experiments.report",
                                 description="Tables 1 and 2 and learning curves from run "
                                             "folders or grid folders.")
     p.add_argument("paths", nargs="+", metavar="RUN_OR_GRID")

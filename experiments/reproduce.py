@@ -422,7 +422,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import PROFILES, TrainConfig
     from experiments.run import OWN_OPTIONS, _field_choices, _positive_int, add_dataclass_options
 
-    p = argparse.ArgumentParser(
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(
         prog="python -m experiments.reproduce",
         description="Run the paper's grid (benchmarks x methods x seeds) at a profile, "
                     "resumably, then write its tables and learning curves.",

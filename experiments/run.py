@@ -228,7 +228,8 @@ def benchmarks_help() -> str:
 def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import TrainConfig
 
-    parser = argparse.ArgumentParser(
+    from experiments.cli import ArgumentParser
+    parser = ArgumentParser(
         prog="python -m experiments.run",
         description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, "
                     "DMPS) on a DMPS benchmark over several seeds and write a "

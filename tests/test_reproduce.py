@@ -64,12 +64,13 @@ def test_grid_tables_and_missing_cells(grid):
     out, log = grid
     assert "grid 1/1 cells done" in log
     md = (out / "report" / "tables.md").read_text()
-    # the one cell that ran has numbers; every other benchmark / method says missing
-    line = next(ln for ln in md.splitlines() if ln.startswith("| single-gate-point |"))
-    cols = [c.strip() for c in line.strip("|").split("|")]
-    assert cols[1] == "missing" and cols[3] == "missing" and "+-" in cols[2]
-    assert cols[4] == "missing" and cols[5] == "0" and cols[6] == "missing"
-    assert md.count("missing") >= 12 * 3 * 3
+    # only what ran is listed: the one benchmark's row, the one method's columns (2 seeds: +-)
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
+    assert len(rows) == 3 and all(ln.startswith("| single-gate-point |") for ln in rows)
+    cols = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert len(cols) == 3 and "+-" in cols[1] and cols[2] == "0"
+    assert "| benchmark | MPS triggers / ep | MPS unsafe steps (train + eval) |" in md
+    assert "| missing" not in md and "TD3" not in md.split("## Table 1")[1]
     assert "profile quick; 1 completed cells; 4,000 env steps per seed; seeds 0,1" in md
     t1 = _rows(out / "report" / "table1.csv")
     ok = [r for r in t1 if r["status"] == "ok"]
@@ -84,6 +85,29 @@ def test_grid_tables_and_missing_cells(grid):
         assert (plots / name).read_bytes()[:4] == b"\x89PNG"
     cells = _rows(out / "report" / "cells.csv")
     assert [c["seed"] for c in cells] == ["0", "1"] and float(cells[0]["wall_time_s"]) > 0
+
+
+def test_report_lists_only_what_ran_and_one_seed_has_no_spread(grid):
+    """A 2-cell grid's tables: its 2 benchmarks x 2 methods (the pairs without a run say
+    missing), not all 13 x 3; a cell of one seed prints its value without "+- 0.00"."""
+    out, _ = grid
+    _, cells = report.load_cells([out])
+    c = cells[("single-gate-point", "mps")]
+    one = {**c, "env": "road", "method": "td3", "per_seed": c["per_seed"][:1],
+           "seeds": c["seeds"][:1]}
+    two = {("single-gate-point", "mps"): c, ("road", "td3"): one}
+    assert report.methods_of(two) == ("td3", "mps")
+    assert report.benchmarks_of(two) == ("road", "single-gate-point")
+    md = report.tables_markdown(two, "quick")
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
+    assert [ln.split("|")[1].strip() for ln in rows] == ["road", "single-gate-point"] * 3
+    road = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert road[2] == road[4] == "missing" and "+-" not in road[1]
+    assert float(road[1]) == pytest.approx(c["per_seed"][0]["unsafe_per_episode"], abs=0.01)
+    assert "+-" in rows[1] and not any("+-" in ln for ln in rows if ln.startswith("| road |"))
+    t1, t2 = report.table_rows(two)
+    assert {r["benchmark"] for r in t1 + t2} == {"road", "single-gate-point"}
+    assert len(t2) == 2 * 2 * 2
 
 
 def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
