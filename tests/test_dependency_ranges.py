@@ -16,8 +16,22 @@ from packaging.utils import canonicalize_name
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-REQUIREMENTS = [Requirement(r) for r in PROJECT["dependencies"]
-                + PROJECT["optional-dependencies"]["dev"]]
+
+
+def extra_requirements(extra: str) -> list[Requirement]:
+    """The requirements of an extra, its self-references (``dmps-jax[brax,sb3]``) expanded."""
+    out = []
+    for line in PROJECT["optional-dependencies"][extra]:
+        req = Requirement(line)
+        if canonicalize_name(req.name) == canonicalize_name(PROJECT["name"]):
+            for sub in sorted(req.extras):
+                out += extra_requirements(sub)
+        else:
+            out.append(req)
+    return out
+
+
+REQUIREMENTS = [Requirement(r) for r in PROJECT["dependencies"]] + extra_requirements("dev")
 
 
 def out_of_range(req: Requirement, version: str | None) -> str | None:
@@ -63,6 +77,17 @@ def test_constraints_pin_is_in_the_declared_range(req):
     assert canonicalize_name(req.name) in pinned, f"constraints.txt does not pin {req.name}"
     problem = out_of_range(req, pinned[canonicalize_name(req.name)])
     assert problem is None, f"constraints.txt: {problem}"
+
+
+def test_core_install_has_no_torch():
+    """torch and SB3 come with the ``sb3`` extra (which ``dev`` includes), never with the core
+    package; ``dev`` includes every adapter's extra."""
+    core = {canonicalize_name(Requirement(r).name) for r in PROJECT["dependencies"]}
+    assert not core & {"torch", "stable-baselines3", "brax", "tensorboardx"}
+    sb3 = {canonicalize_name(r.name) for r in extra_requirements("sb3")}
+    assert {"torch", "stable-baselines3"} <= sb3
+    dev = {canonicalize_name(r.name) for r in extra_requirements("dev")}
+    assert {"torch", "stable-baselines3", "brax", "tensorboardx", "pytest"} <= dev
 
 
 def test_the_check_can_fail():

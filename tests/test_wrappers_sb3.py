@@ -10,7 +10,8 @@ import pytest
 
 import dmps_jax
 
-import stable_baselines3 as sb3  # noqa: E402
+sb3 = pytest.importorskip("stable_baselines3", reason="the [sb3] extra (torch, SB3) is not "
+                          "installed")
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 
 gym.register_envs(dmps_jax)
