@@ -25,13 +25,9 @@ import numpy as np
 
 
 def median_ms(fn, repeats=5):
-    jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e3
+    """`bench_recoverable.median_time` after one call that compiles, in milliseconds."""
+    from bench_recoverable import median_time
+    return median_time(fn, repeats, warmup=True) * 1e3
 
 
 def batch_table(name, batch, slot_list):

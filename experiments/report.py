@@ -54,7 +54,6 @@ a ``--last`` variant beside a full report).
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import shutil
 import sys
@@ -483,41 +482,41 @@ CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "eval
 OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps")
 
 
-def cell_rows(cells: dict) -> list[dict]:
+def completed_cells(cells: dict):
+    """``(benchmark, method, cell)`` of every completed cell, benchmarks in the registry's
+    order and methods in `methods_of`'s."""
     from dmps_jax.envs.registry import BENCHMARKS
 
-    rows = []
     for env in BENCHMARKS:
         for m in methods_of(cells):
             c = cells.get((env, m))
-            if c is None or not c["completed"]:
-                continue
-            for r in c["per_seed"]:
-                rows.append({**r, "benchmark": env, "method": m, "profile": c["profile"],
-                             "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
-                             "eval_episodes": c["config"].eval_episodes,
-                             "wall_time_s": c["wall_time_s"],
-                             "env_steps_per_s": c["env_steps_per_s"],
-                             "commit": " ".join(x[:10] for x in c["commits"]),
-                             "machine": c["machine"], "run": c["run_dir"].name,
-                             "num_envs": num_envs(c), "env_steps": env_steps(c)})
+            if c is not None and c["completed"]:
+                yield env, m, c
+
+
+def cell_rows(cells: dict) -> list[dict]:
+    rows = []
+    for env, m, c in completed_cells(cells):
+        for r in c["per_seed"]:
+            rows.append({**r, "benchmark": env, "method": m, "profile": c["profile"],
+                         "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
+                         "eval_episodes": c["config"].eval_episodes,
+                         "wall_time_s": c["wall_time_s"],
+                         "env_steps_per_s": c["env_steps_per_s"],
+                         "commit": " ".join(x[:10] for x in c["commits"]),
+                         "machine": c["machine"], "run": c["run_dir"].name,
+                         "num_envs": num_envs(c), "env_steps": env_steps(c)})
     return rows
 
 
 def curve_rows(cells: dict) -> list[dict]:
     """Every completed cell's evaluation history (`CURVE_FIELDS`), steps in env steps."""
-    from dmps_jax.envs.registry import BENCHMARKS
-
     rows = []
-    for env in BENCHMARKS:
-        for m in methods_of(cells):
-            c = cells.get((env, m))
-            if c is None or not c["completed"]:
-                continue
-            for e in sorted(c["evals"], key=lambda e: (e["seed"], e["step"])):
-                rows.append({"benchmark": env, "method": m, "seed": e["seed"],
-                             "env_step": int(e["step"]) * c.get("curve_step_scale", 1),
-                             **{k: e.get(k) for k in WINDOWED}})
+    for env, m, c in completed_cells(cells):
+        for e in sorted(c["evals"], key=lambda e: (e["seed"], e["step"])):
+            rows.append({"benchmark": env, "method": m, "seed": e["seed"],
+                         "env_step": int(e["step"]) * c.get("curve_step_scale", 1),
+                         **{k: e.get(k) for k in WINDOWED}})
     return rows
 
 
