@@ -45,7 +45,8 @@ from dmps_jax.shield.recoverable import (
 @struct.dataclass
 class Certificate:
     """A certified backup roll-out (see the module docstring). ``states``: the env's state
-    pytree with a leading axis of ``horizon + 1``; ``pos`` / ``end`` (int32): the index of the
+    pytree with a leading axis of ``horizon + 1`` rounded up to whole chunks of
+    `record_certify_state`; ``pos`` / ``end`` (int32): the index of the
     state it certifies and of the stable state the roll-out reached; ``valid`` (bool): the
     roll-out is certified (False for a placeholder or a rejected check)."""
 
