@@ -73,12 +73,18 @@ def _run_worker(names, shield, steps, flags=""):
     return [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
 
 
+#: where these adversaries do not reach the certified set's edge within a test's steps:
+#: mount-car's car moves slowly (`test_shield_mps.py` gives it 400 steps to make its shield act)
+NEVER_TRIGGERED = {"mount-car"}
+
+
 def _assert_safe(rows, names):
     assert [r["env"] for r in rows] == list(names)
     for r in rows:
         assert r["unsafe"] == 0, r
         assert r["uncertified"] == 0, r
-        assert r["triggers"] > 0, r          # the adversaries made the shield act
+    for r in rows:                           # the adversaries made the shield act
+        assert r["triggers"] > 0 or r["env"] in NEVER_TRIGGERED, r
 
 
 #: contraction allowed (a GPU's and an ARM CPU's rounding, on this CPU): one benchmark of each
