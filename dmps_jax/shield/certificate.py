@@ -38,7 +38,7 @@ from flax import struct
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
 from dmps_jax.shield.recoverable import (
-    RECORD_CHUNK, Recoverability, check_recoverable, check_successor, record_certify_state,
+    Recoverability, check_recoverable, check_successor, record_certify_state, recorded_length,
 )
 
 
@@ -60,17 +60,11 @@ def _horizon(env: SafeEnv, horizon: int | None) -> int:
     return env.backup_horizon if horizon is None else int(horizon)
 
 
-def _length(horizon: int) -> int:
-    """The length of a recorded roll-out (`record_certify_state`: whole chunks, plus the start)."""
-    k = max(1, min(RECORD_CHUNK, horizon))
-    return -(-horizon // k) * k + 1
-
-
 def empty_certificate(env: SafeEnv, state: Any, horizon: int | None = None) -> Certificate:
     """An invalid certificate with the shapes of ``state``'s (a placeholder; covers nothing)."""
     h = _horizon(env, horizon)
     states = jax.tree_util.tree_map(
-        lambda x: jnp.zeros((_length(h),) + jnp.shape(x), jnp.asarray(x).dtype), state)
+        lambda x: jnp.zeros((recorded_length(h),) + jnp.shape(x), jnp.asarray(x).dtype), state)
     return Certificate(states=states, pos=jnp.int32(0), end=jnp.int32(0),
                        valid=jnp.zeros((), bool))
 
@@ -80,7 +74,7 @@ def stable_certificate(env: SafeEnv, state: Any, stable: jax.Array,
     """The certificate of a ``state`` that is itself stable (``stable``: it passed the check
     with 0 backup steps): a roll-out of length 0, valid where ``stable``."""
     h = _horizon(env, horizon)
-    states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (_length(h),) + jnp.shape(x)),
+    states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (recorded_length(h),) + jnp.shape(x)),
                                     state)
     return Certificate(states=states, pos=jnp.int32(0), end=jnp.int32(0),
                        valid=jnp.asarray(stable, bool))

@@ -73,11 +73,43 @@ def certify_state(env: SafeEnv, params: EnvParams, state: Any,
     samples (`SafeEnv.is_safe_between`, reason ``UNSAFE_BACKUP`` otherwise) and the stable set's
     look-ahead is judged the same way (``is_stable(..., continuous=True)``). False (the default)
     is the paper's sample-time check, unchanged."""
-    return _certify(env, params, state, horizon, continuous, record=False)[0]
+    horizon, continuous, stable = _setup(env, params, horizon, continuous)
+    status = jnp.where(
+        ~env.is_safe(state, params), UNSAFE_NEXT,
+        jnp.where(stable(state), CERTIFIED, _RUNNING)).astype(jnp.int32)
+
+    def cond(carry):
+        i, _, status = carry
+        return (status == _RUNNING) & (i < horizon)
+
+    def body(carry):
+        i, s_old, _ = carry
+        s = env.dynamics(s_old, env.backup_action(s_old, params), params)
+        safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
+        status = jnp.where(
+            ~safe, UNSAFE_BACKUP,
+            jnp.where(stable(s), CERTIFIED, _RUNNING)).astype(jnp.int32)
+        return i + 1, s, status
+
+    steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
+    status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
+    return Recoverability(certified=status == CERTIFIED, reason=status, backup_steps=steps)
 
 
 #: backup steps per chunk of `record_certify_state`'s roll-out
 RECORD_CHUNK = 16
+
+
+def _chunking(horizon: int) -> tuple[int, int]:
+    """``(steps per chunk, chunks)`` of a recorded roll-out of ``horizon`` backup steps."""
+    k = max(1, min(RECORD_CHUNK, horizon))
+    return k, -(-horizon // k)
+
+
+def recorded_length(horizon: int) -> int:
+    """The length of `record_certify_state`'s stacked roll-out: whole chunks, plus the start."""
+    k, chunks = _chunking(horizon)
+    return chunks * k + 1
 
 
 def record_certify_state(env: SafeEnv, params: EnvParams, state: Any,
@@ -94,8 +126,7 @@ def record_certify_state(env: SafeEnv, params: EnvParams, state: Any,
     state: under ``vmap`` a ``while_loop`` selects its whole carry on every iteration, so one
     iteration per backup step would copy the stacked roll-out once per step."""
     horizon, continuous, stable = _setup(env, params, horizon, continuous)
-    k = max(1, min(RECORD_CHUNK, horizon))
-    chunks = -(-horizon // k)
+    k, chunks = _chunking(horizon)
 
     def chunk(s_old, _):
         s = env.dynamics(s_old, env.backup_action(s_old, params), params)
@@ -119,7 +150,7 @@ def record_certify_state(env: SafeEnv, params: EnvParams, state: Any,
         return c + 1, s, found, c * k + at, safe[at], states
 
     states = jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, (chunks * k + 1,) + jnp.shape(x)), state)
+        lambda x: jnp.broadcast_to(x, (recorded_length(horizon),) + jnp.shape(x)), state)
     init = (jnp.int32(0), state, jnp.zeros((), bool), jnp.int32(0), jnp.ones((), bool),
             states)
     _, _, found, first, safe_first, states = jax.lax.while_loop(cond, body, init)
@@ -147,33 +178,6 @@ def _setup(env, params, horizon, continuous):
     return horizon, continuous, stable
 
 
-def _certify(env, params, state, horizon, continuous, record):
-    if record:
-        return record_certify_state(env, params, state, horizon, continuous)
-    horizon, continuous, stable = _setup(env, params, horizon, continuous)
-    status = jnp.where(
-        ~env.is_safe(state, params), UNSAFE_NEXT,
-        jnp.where(stable(state), CERTIFIED, _RUNNING)).astype(jnp.int32)
-
-    def cond(carry):
-        i, _, status = carry
-        return (status == _RUNNING) & (i < horizon)
-
-    def body(carry):
-        i, s_old, _ = carry
-        s = env.dynamics(s_old, env.backup_action(s_old, params), params)
-        safe = env.is_safe_between(s_old, s, params) if continuous else env.is_safe(s, params)
-        status = jnp.where(
-            ~safe, UNSAFE_BACKUP,
-            jnp.where(stable(s), CERTIFIED, _RUNNING)).astype(jnp.int32)
-        return i + 1, s, status
-
-    steps, _, status = jax.lax.while_loop(cond, body, (jnp.int32(0), state, status))
-    status = jnp.where(status == _RUNNING, HORIZON_EXHAUSTED, status).astype(jnp.int32)
-    return Recoverability(certified=status == CERTIFIED, reason=status,
-                          backup_steps=steps), None
-
-
 def check_successor(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
                     horizon: int | None = None, continuous: bool = False,
                     record: bool = False):
@@ -181,7 +185,8 @@ def check_successor(env: SafeEnv, params: EnvParams, state: Any, action: jax.Arr
     next_state, states)``, with ``next_state = dynamics(state, action)`` the successor judged
     and ``states`` its roll-out (`record_certify_state`; None unless ``record``)."""
     nxt = env.dynamics(state, action, params)
-    rec, states = _certify(env, params, nxt, horizon, continuous, record)
+    rec, states = (record_certify_state(env, params, nxt, horizon, continuous) if record
+                   else (certify_state(env, params, nxt, horizon, continuous), None))
     if not continuous:
         return rec, nxt, states
     step_ok = env.is_safe_between(state, nxt, params)
@@ -219,8 +224,10 @@ def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.A
 def check_fallback(env: SafeEnv, params: EnvParams, state: Any,
                    horizon: int | None = None, continuous: bool = False,
                    disturbance=None) -> Recoverability:
-    """Certify the successor of ``state`` under the backup action: the shields' own fallback
-    (``continuous`` and ``disturbance`` as in `check_recoverable`)."""
+    """Certify the successor of ``state`` under the backup action afresh (``continuous`` and
+    ``disturbance`` as in `check_recoverable`). The shields' fallback follows a carried
+    certificate where one covers ``state`` and runs this check otherwise
+    (`dmps_jax.shield.certificate.fallback`)."""
     return check_recoverable(env, params, state, env.backup_action(state, params), horizon,
                              continuous, disturbance)
 
