@@ -1,21 +1,23 @@
 """``python -m experiments.critic_health RUN [RUN ...]``: each run's critic values against the
 task's largest return (`dmps_jax.train.health`): the bound, how many chunks exceed it, the first
-and the largest. Reads ``config.json`` and ``metrics/train.jsonl``; writes nothing."""
+and the largest. Reads ``config.json`` and ``metrics/train.jsonl`` (rows checked against their
+checksums: a damaged row stops it with one line naming the file and line, exit 1); writes
+nothing."""
 from __future__ import annotations
 
-import argparse
 import json
+import sys
 from pathlib import Path
 
 
 def check(run: Path) -> dict:
     from dmps_jax.envs.registry import make
     from dmps_jax.train.health import exceedances, return_bound
+    from dmps_jax.train.results import read_jsonl
     config = json.loads((run / "config.json").read_text())
     env, params = make(config["env"])
     bound = return_bound(env, params)
-    rows = [json.loads(line) for line in (run / "metrics" / "train.jsonl").read_text().splitlines()
-            if line.strip()]
+    rows = read_jsonl(run / "metrics" / "train.jsonl")
     over = exceedances(rows, bound)
     return dict(run=str(run), env=config["env"], bound=bound, chunks=len(rows),
                 chunks_over=len(over), first=over[0] if over else None,
@@ -23,11 +25,17 @@ def check(run: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from dmps_jax.train.results import MetricsError
+    from experiments.cli import ArgumentParser
+    p = ArgumentParser(module="experiments.critic_health", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
     args = p.parse_args(argv)
     for run in args.runs:
-        r = check(run)
+        try:
+            r = check(run)
+        except (OSError, ValueError, MetricsError) as e:
+            print(f"error: {run}: {e}", file=sys.stderr)
+            return 1
         if r["bound"] is None:
             print(f"{r['run']}: {r['env']}: no return bound derived for this task")
             continue

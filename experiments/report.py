@@ -35,7 +35,9 @@ Steps: a TD3-family cell runs one env per seed, an on-policy cell (ppo-lag, cpo,
 and the curves count env steps (``cells.csv``'s ``steps`` stays the trainer's, which
 `experiments.reproduce` estimates times from).
 - ``episodes/<benchmark>_<method>.png``: the run folder's picture of one episode of its final agent
-  (first seed) through its shield, where the run has one (``plots/episode.png``).
+  (first seed) through its shield, where the run has one (``plots/episode.png``). Pictures an
+  earlier report left in ``--out`` for a cell or benchmark this report does not draw (removed,
+  or no longer completed) are deleted.
 
 ``--previous CELLS_CSV`` (repeatable) adds the cells of an earlier report's ``cells.csv`` for
 every benchmark / method that no run folder given here provides (a run folder wins): their
@@ -608,21 +610,32 @@ def write_report(paths: Sequence[str | Path], out: str | Path,
         return {"profile": profile, "cells": cells, "figures": [], "out": out}
     figures = [p for env in BENCHMARKS
                if (p := plot_benchmark(env, cells, out / "curves" / f"{env}.png", profile))]
+    keep = set()
     for (env, method), c in sorted(cells.items()):
         episode = c["run_dir"] / "plots" / "episode.png"
-        if c["completed"] and "previous" not in c and episode.exists():
+        name = f"{env}_{method}.png"
+        if "previous" in c:
+            keep.add(name)              # a cells.csv cell: whatever --out already holds
+        elif c["completed"] and episode.exists():
             (out / "episodes").mkdir(exist_ok=True)
-            shutil.copyfile(episode, out / "episodes" / f"{env}_{method}.png")
+            shutil.copyfile(episode, out / "episodes" / name)
+            keep.add(name)
+    # a picture of an earlier report whose cell is gone (or no longer complete) must not stay
+    for folder, kept in (("episodes", keep), ("curves", {p.name for p in figures})):
+        for stale in sorted((out / folder).glob("*.png")):
+            if stale.name not in kept:
+                stale.unlink()
     return {"profile": profile, "cells": cells, "figures": figures, "out": out}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from experiments.cli import ArgumentParser
+    from experiments.cli import ArgumentParser, folder
     p = ArgumentParser(prog="python -m experiments.report",
                                 description="Tables 1 and 2 and learning curves from run "
                                             "folders or grid folders.")
     p.add_argument("paths", nargs="+", metavar="RUN_OR_GRID")
-    p.add_argument("--out", default=None, help="output folder (default <first path>/report)")
+    p.add_argument("--out", default=None, type=folder,
+                   help="output folder (default <first path>/report)")
     p.add_argument("--previous", action="append", default=[], metavar="CELLS_CSV",
                    help="an earlier report's cells.csv: its cells fill the benchmarks / methods "
                         "that no run folder here provides (repeatable)")

@@ -296,10 +296,13 @@ def _option_value(v) -> str:
     return str(v)
 
 
-def worker_command(cell: Cell) -> list[str]:
+def worker_command(cell: Cell, allow_setup_change: bool = False) -> list[str]:
+    """The ``experiments.run`` command line of a cell: a new run, or ``--resume`` for a partial
+    one (with ``--allow-setup-change`` when asked for)."""
     cmd = [sys.executable, "-m", "experiments.run", "--no-progress"]
     if cell.status == "partial":
-        return cmd + ["--resume", str(cell.run_dir)]
+        return cmd + ["--resume", str(cell.run_dir)] + (
+            ["--allow-setup-change"] if allow_setup_change else [])
     cmd += ["--env", cell.env, "--method", cell.method, "--profile", cell.config.profile,
             "--seeds", str(len(cell.seeds)), "--run-dir", str(cell.run_dir)]
     for k, v in cell.overrides.items():
@@ -326,9 +329,17 @@ def _current_step(c: Cell) -> int:
     return c.step
 
 
-def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0) -> int:
+#: worker exit codes of a clean stop on a signal (SIGINT, SIGTERM: a checkpoint was saved)
+INTERRUPTED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
+
+
+def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0,
+             allow_setup_change: bool = False) -> int:
     """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
-    the number of failed cells."""
+    the number of failed cells. A worker that stopped cleanly on a signal (`INTERRUPTED_CODES`:
+    a Ctrl-C reaches the whole process group, also when this driver ignores it) counts as
+    interrupted, not failed: no further cell starts, the others finish their chunk, and
+    ``KeyboardInterrupt`` is raised as for a signal to the driver."""
     out.mkdir(parents=True, exist_ok=True)
     grid_lock = GridLock(out)
     pending = [c for c in cells if c.status != "completed"]
@@ -363,7 +374,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                 c = pending.pop(0)
                 c.run_dir.mkdir(parents=True, exist_ok=True)
                 log = open(c.run_dir / LOG_FILE, "a")
-                proc = subprocess.Popen(worker_command(c), stdout=log,
+                proc = subprocess.Popen(worker_command(c, allow_setup_change), stdout=log,
                                         stderr=subprocess.STDOUT, env=env, cwd=REPO)
                 log.close()
                 (c.run_dir / WORKER_PID_FILE).write_text(str(proc.pid))
@@ -376,6 +387,11 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                 (c.run_dir / WORKER_PID_FILE).unlink(missing_ok=True)
                 if rc == 0:
                     c.status, c.step = "completed", c.total
+                elif rc in INTERRUPTED_CODES:
+                    c.status = "partial"
+                    print(f"\ncell {c.name} was interrupted (exit {rc}; its checkpoint "
+                          "resumes it)", file=sys.stderr)
+                    raise KeyboardInterrupt
                 else:
                     failed.append(c)
                     tail = (c.run_dir / LOG_FILE).read_text(errors="ignore").strip()
@@ -422,7 +438,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import PROFILES, TrainConfig
     from experiments.run import OWN_OPTIONS, _field_choices, _positive_int, add_dataclass_options
 
-    from experiments.cli import ArgumentParser
+    from experiments.cli import ArgumentParser, folder
     p = ArgumentParser(
         prog="python -m experiments.reproduce",
         description="Run the paper's grid (benchmarks x methods x seeds) at a profile, "
@@ -439,10 +455,14 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                    help="env steps per seed (default: the profile's)")
     p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="worker processes (default: one per core)")
-    p.add_argument("--out", default=None, help="grid folder (default runs/grid_<profile>)")
-    p.add_argument("--report-out", default=None,
+    p.add_argument("--out", default=None, type=folder,
+                   help="grid folder (default runs/grid_<profile>)")
+    p.add_argument("--report-out", default=None, type=folder,
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
+    p.add_argument("--allow-setup-change", action="store_true",
+                   help="resume partial cells although the package code, jax, the backend or "
+                        "the rounding setting changed (experiments.run --allow-setup-change)")
     names = add_dataclass_options(
         p, TrainConfig, skip=tuple(OWN_OPTIONS) + ("seed_mode", "learner", "shield"),
         help_map=TrainConfig.field_help(), choices=_field_choices(),
@@ -471,7 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dry_run:
         return 0
     try:
-        failed = run_grid(cells, args.jobs, out)
+        failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change)
     except KeyboardInterrupt:
         return 130
     except GridError as e:              # another driver took the lock since the check

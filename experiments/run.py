@@ -24,6 +24,10 @@ run.json); a run whose losses or parameters turn non-finite ends ``diverged`` an
 """
 from __future__ import annotations
 
+if __name__ == "__main__":      # first of all: a Ctrl-C while JAX imports is recorded, not lost
+    from experiments.cli import defer_signals
+    defer_signals()
+
 import argparse
 import dataclasses
 import sys
@@ -228,7 +232,7 @@ def benchmarks_help() -> str:
 def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import TrainConfig
 
-    from experiments.cli import ArgumentParser
+    from experiments.cli import ArgumentParser, folder
     parser = ArgumentParser(
         prog="python -m experiments.run",
         description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, "
@@ -249,17 +253,22 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
                              "at most 1024)")
     parser.add_argument("--steps", type=_positive_int, default=None,
                         help="total env steps per seed (TrainConfig.total_steps)")
-    parser.add_argument("--out", default="runs",
+    parser.add_argument("--out", default="runs", type=folder,
                         help="parent folder of the run folder (default runs/, git-ignored)")
-    parser.add_argument("--run-dir", default=None,
+    parser.add_argument("--run-dir", default=None, type=folder,
                         help="the run folder itself (default <out>/<env>_<method>_<profile>_"
                              "<timestamp>)")
-    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None, type=folder,
                         help="continue a run from its newest intact checkpoint (its stored "
                              "config; any field given must match it)")
     parser.add_argument("--allow-config-change", metavar="FIELD,...", default=None,
                         help="with --resume: fields that may take a new value (only "
                              "eval_episodes); the change is recorded in run.json")
+    parser.add_argument("--allow-setup-change", action="store_true",
+                        help="with --resume: continue although the package code, jax, the "
+                             "backend or the rounding setting differ from the run's (its "
+                             "numbers then differ from an uninterrupted run's; recorded in "
+                             "run.json)")
     parser.add_argument("--on-divergence", choices=("stop", "continue"), default="stop",
                         help="when losses or learner parameters turn non-finite: stop (default) "
                              "or train on; either way the run ends 'diverged', exit 3")
@@ -390,15 +399,17 @@ def resolve(argv: Sequence[str] | None = None):
             config, _ = runner.check_resume(run_dir, TrainConfig.from_dict(d), args.seeds,
                                             allow)
             seeds = args.seeds
-            kwargs = dict(run_dir=run_dir, resume=True, allow_config_change=allow)
+            kwargs = dict(run_dir=run_dir, resume=True, allow_config_change=allow,
+                          allow_setup_change=args.allow_setup_change)
         else:
             env = canonical_name(args.env or DEFAULT_ENV)
             config = make_config(env, method=args.method or DEFAULT_METHOD,
                                  profile=args.profile or DEFAULT_PROFILE, **overrides)
             seeds = args.seeds or 1
             kwargs = dict(out=args.out, run_dir=args.run_dir, resume=False)
-            if args.allow_config_change:
-                parser.error("--allow-config-change applies to --resume only")
+            if args.allow_config_change or args.allow_setup_change:
+                parser.error(f"--allow-{'config' if args.allow_config_change else 'setup'}"
+                             "-change applies to --resume only")
             if args.run_dir is not None and (Path(args.run_dir) / runner.CONFIG_FILE).exists():
                 parser.error(f"--run-dir {args.run_dir} already holds a run (use --resume)")
         ck = args.checkpoint_every
@@ -433,13 +444,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dmps_jax.train import runner
     from dmps_jax.train.loop import make_train
 
-    _, config, seeds, kwargs = resolve(argv)
-    try:
-        kwargs["trainer"] = make_train(config)      # builds, compiles nothing
-    except (ValueError, TypeError) as e:
-        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
-              file=sys.stderr)
-        return 2
+    with runner.DeferredSignals() as signals:   # `run` shares it: a signal from now on counts
+        from experiments.cli import early_signal
+        if early_signal() is not None or signals.received is not None:
+            return _interrupted_before(early_signal() or signals.received)
+        _, config, seeds, kwargs = resolve(argv)
+        try:
+            kwargs["trainer"] = make_train(config)      # builds, compiles nothing
+        except (ValueError, TypeError) as e:
+            print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+                  file=sys.stderr)
+            return 2
+        if signals.received is not None:
+            return _interrupted_before(signals.received)
+        return _run(runner, config, seeds, kwargs)
+
+
+def _interrupted_before(signum) -> int:
+    import signal
+    name = signal.Signals(signum).name
+    print(f"{name}: interrupted before training started (nothing was written)",
+          file=sys.stderr)
+    return 128 + int(signum)
+
+
+def _run(runner, config, seeds, kwargs) -> int:
     try:
         result = runner.run(config, seeds, **kwargs)
     except runner.RunInterrupted as e:

@@ -332,7 +332,7 @@ def test_grid_signal_waits_for_the_workers_checkpoint(tmp_path, monkeypatch, wor
 
     config = make_config("single-gate-point", method="td3", profile="quick")
     cell = reproduce.Cell("single-gate-point", "td3", config, [0], tmp_path / "cell")
-    monkeypatch.setattr(reproduce, "worker_command", lambda c: [
+    monkeypatch.setattr(reproduce, "worker_command", lambda c, *_: [
         sys.executable, "-c", _STUB_WORKER, str(c.run_dir), worker])
 
     def signals():

@@ -269,3 +269,136 @@ def test_wall_times_are_not_negative(full):
     s = full.summary
     assert s["wall_time_s"] >= 0 and s["session_wall_time_s"] >= 0 and s["loop_time_s"] >= 0
     assert np.isfinite(s["wall_time_s"])
+
+
+# ------------------------------------------------------------------------------ 5. weak spots
+def test_on_policy_options_name_themselves():
+    """A NaN in any on-policy option is reported under its own name (it used to say gamma)."""
+    for field in ("ppo_lam", "ppo_clip", "lagrange_lr"):
+        with pytest.raises(ValueError, match=rf"^{field}: must be finite"):
+            from dmps_jax.train.config import make_config
+            make_config(ENV, "ppo-lag", "quick", **{field: float("nan")})
+
+
+def test_too_long_path_component_is_one_line(capsys):
+    from experiments import run
+
+    with pytest.raises(SystemExit) as e:
+        run.resolve(["--env", ENV, "--run-dir", "/tmp/" + "a" * 300])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is 300 bytes long, more than the file system" in err
+
+
+CLI_TINY = ["--env", ENV, "--method", "td3", "--steps", "1000", "--warmup-steps", "250",
+            "--update-every", "250", "--chunk-steps", "250", "--eval-every", "500",
+            "--no-progress"]
+
+
+def _cli(args, env=None, **kw):
+    import os
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", *args],
+                            cwd=Path(__file__).resolve().parents[1],
+                            env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_x64_is_refused_in_one_line(tmp_path):
+    p = _cli([*CLI_TINY, "--run-dir", str(tmp_path / "r")], env={"JAX_ENABLE_X64": "1"})
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 2, err
+    assert err.strip().splitlines() == [
+        "error: the trainer computes in float32 and does not run with jax_enable_x64 on "
+        "(JAX_ENABLE_X64=1 or jax.config.update): turn it off to train"]
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_ctrl_c_while_jax_imports_is_one_line_and_not_lost(tmp_path):
+    """SIGINT 0.3 s after start (Python and JAX still importing): exit 130, one line, no run
+    folder; it used to be a traceback, or swallowed inside jax's gc callback."""
+    import signal
+    import time
+    p = _cli([*CLI_TINY, "--run-dir", str(tmp_path / "r")])
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert err.strip().splitlines() == [
+        "SIGINT: interrupted before training started (nothing was written)"]
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_under_another_setup_is_refused_unless_asked(part, capsys):
+    """The code digest (another commit or an edited package) or the rounding setting differ
+    from the run's: refused in one line naming them; allowed with allow_setup_change, and then
+    recorded in run.json with the step."""
+    from dmps_jax.train import fingerprint
+    info = json.loads((part.run_dir / "run.json").read_text())
+    assert info["setup"]["code"] == fingerprint.code_digest()
+    _edit_json(part.run_dir / "run.json",
+               setup={**info["setup"], "code": "0" * 16, "fma_contraction": True})
+    with pytest.raises(runner.SetupMismatchError,
+                       match=r"another setup \(code 0{16} -> [0-9a-f]{16} \(commit .*\); "
+                             r"fma_contraction True -> False\)"):
+        runner.resume(part.run_dir, progress=False, trainer=part.trainer)
+    assert isinstance(runner.SetupMismatchError("x"), runner.ConfigMismatchError)  # exit 2
+    res = runner.resume(part.run_dir, progress=False, trainer=part.trainer,
+                        allow_setup_change=True)
+    assert res.completed
+    changes = json.loads((part.run_dir / "run.json").read_text())["setup_changes"]
+    assert [(c["field"], c["step"]) for c in changes] == [("code", 750),
+                                                         ("fma_contraction", 750)]
+    assert "resuming under another setup" in capsys.readouterr().err
+
+
+def test_interrupted_workers_are_not_failed_cells(tmp_path, monkeypatch, capsys):
+    """A worker that stopped cleanly on a signal (exit 130: Ctrl-C reaches the process group
+    also when the driver ignores it) is counted as interrupted: no further cell starts."""
+    import sys
+
+    from dmps_jax.train.config import make_config
+    from experiments import reproduce
+
+    cells = [reproduce.Cell(ENV, "td3", make_config(ENV, "td3", "quick"), [0], tmp_path / n)
+             for n in ("a", "b")]
+    started = []
+
+    def worker(cell, allow_setup_change=False):
+        started.append(cell.name)
+        return [sys.executable, "-c", "import sys; sys.exit(130)"]
+    monkeypatch.setattr(reproduce, "worker_command", worker)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.run_grid(cells, 1, tmp_path)
+    assert started == ["a"]
+    err = capsys.readouterr().err
+    assert "cell a was interrupted (exit 130" in err and "failed" not in err
+
+
+def test_report_removes_pictures_of_cells_it_no_longer_draws(full, tmp_path):
+    from experiments import report
+
+    grid = tmp_path / "grid"
+    shutil.copytree(full.run_dir, grid / "cell")
+    out = tmp_path / "out"
+    for stale in ("episodes/road_dmps.png", "curves/road.png"):
+        (out / stale).parent.mkdir(parents=True, exist_ok=True)
+        (out / stale).write_bytes(b"old")
+    report.write_report([grid], out)
+    assert sorted(p.name for p in (out / "curves").glob("*.png")) == [f"{ENV}.png"]
+    assert not (out / "episodes" / "road_dmps.png").exists()
+    assert (out / "episodes" / f"{ENV}_td3.png").exists() == \
+        (full.run_dir / "plots" / "episode.png").exists()
+
+
+def test_critic_health_checks_row_checksums(full, tmp_path, capsys):
+    from experiments import critic_health
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(full.run_dir, run_dir)
+    assert critic_health.main([str(run_dir)]) == 0
+    _change_row(run_dir / R.TRAIN_FILE, 1, b'"unsafe": 0', b'"unsafe": 1')
+    assert critic_health.main([str(run_dir)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train.jsonl line 1: the row differs from its crc32" in err[0]

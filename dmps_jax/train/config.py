@@ -270,27 +270,32 @@ _OPTIONAL_INT = ("ppo_update_epochs", "ppo_minibatch_size", "cpo_cg_iters",
                  "cpo_line_search_steps")
 
 
+def _coerce_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    if isinstance(value, float) and (not math.isfinite(value) or value != int(value)):
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    return int(value)
+
+
+def _coerce_float(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name}: must be finite, got {value!r}")
+    return value
+
+
 def _coerce(name: str, value: Any) -> Any:
     if name in ON_POLICY_FIELDS:
         if value is None:
             return None
-        if name in _OPTIONAL_INT:
-            return _coerce("num_envs", value)
-        return _coerce("gamma", value)
+        return (_coerce_int if name in _OPTIONAL_INT else _coerce_float)(name, value)
     if name in _INT_FIELDS:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name}: expected an integer, got {value!r}")
-        if isinstance(value, float):
-            if not math.isfinite(value) or value != int(value):
-                raise ValueError(f"{name}: expected an integer, got {value!r}")
-        return int(value)
+        return _coerce_int(name, value)
     if name in _FLOAT_FIELDS:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{name}: expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"{name}: must be finite, got {value!r}")
-        return value
+        return _coerce_float(name, value)
     if name in _STR_FIELDS:
         if not isinstance(value, str):
             raise ValueError(f"{name}: expected a string, got {value!r}")

@@ -170,6 +170,10 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
                  shield, actor_check=None):
+        if jax.config.jax_enable_x64:
+            raise ValueError("the trainer computes in float32 and does not run with "
+                             "jax_enable_x64 on (JAX_ENABLE_X64=1 or jax.config.update): "
+                             "turn it off to train")
         env.validate_params(env_params)
         if config.update_every != learner.update_every:
             raise ValueError(f"update_every: the learner updates every {learner.update_every} "

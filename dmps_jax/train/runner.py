@@ -96,6 +96,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.shield.protocol import describe as describe_shield
+from dmps_jax.train import fingerprint as FP
 from dmps_jax.train import results as R
 from dmps_jax.train.loop import seed_keys
 
@@ -145,6 +146,11 @@ class ConfigMismatchError(RunError):
     """Bad input found once the run folder is open: the checkpoint's stored config differs from
     ``config.json`` (or a change was asked for a field that is not safe to change), or the
     training state would not fit in memory. A command line exits 2 on it."""
+
+
+class SetupMismatchError(ConfigMismatchError):
+    """A resume under other code or another numerical setup than the session that saved the
+    run (`dmps_jax.train.fingerprint`), not asked for with ``allow_setup_change``."""
 
 
 class RunInterrupted(RunError):
@@ -495,21 +501,32 @@ class RunLock:
             self._fd = None
 
 
-class _Signals:
+class DeferredSignals:
     """While active (main thread only: Python sets signal handlers there alone), SIGTERM and
     SIGINT only record themselves in ``received``, so no exception is ever raised in the middle
-    of tracing, compiling, running a chunk or writing; the first one also restores the default
-    action, so a second signal ends the process at once. The previous handlers come back on
-    exit."""
+    of tracing, compiling, running a chunk or writing (nor inside a callback that would swallow
+    it, such as jax's garbage-collection hook); the first one also restores the default action,
+    so a second signal ends the process at once. The previous handlers come back on exit.
+
+    Nested use shares the outermost instance: a command line that enters it first thing keeps a
+    signal that arrives while it imports and builds, and `run` (which enters it too) sees that
+    signal and starts no chunk."""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
+    _active: "DeferredSignals | None" = None
 
     def __enter__(self):
+        outer = DeferredSignals._active
+        if outer is not None:
+            self._outer = outer
+            return outer
+        self._outer = None
         self.received: signal.Signals | None = None
         self._old = {}
         if threading.current_thread() is threading.main_thread():
             for sig in self.SIGNALS:
                 self._old[sig] = signal.signal(sig, self._handle)
+            DeferredSignals._active = self
         return self
 
     def _handle(self, signum, frame):
@@ -518,8 +535,12 @@ class _Signals:
             signal.signal(sig, signal.SIG_DFL)
 
     def __exit__(self, *exc):
+        if self._outer is not None:
+            return
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
+        if DeferredSignals._active is self:
+            DeferredSignals._active = None
 
 
 @contextlib.contextmanager
@@ -670,7 +691,8 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
         checkpoint_every: int | None = None, keep_checkpoints: int = 3,
         tensorboard: bool = False, progress: bool = True, stop_at_step: int | None = None,
         command: Sequence[str] | str | None = None, trainer=None,
-        allow_config_change: Sequence[str] = (), on_divergence: str = "stop") -> RunResult:
+        allow_config_change: Sequence[str] = (), on_divergence: str = "stop",
+        allow_setup_change: bool = False) -> RunResult:
     """Train ``config`` for ``seeds`` (a count, meaning 0..N-1, or a list; default 1, or the
     stored seeds on resume) and write the results folder; returns a `RunResult`.
 
@@ -687,6 +709,9 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
     ``config_changes``); any other difference from the stored config is refused.
     ``on_divergence``: "stop" (default) or "continue" when non-finite losses or learner
     parameters appear (`nonfinite_seeds`); either way the run's status is ``"diverged"``.
+    ``allow_setup_change``: resume although the code or the numerical setup differs from the
+    session that saved the run (`dmps_jax.train.fingerprint`; recorded in ``run.json``'s
+    ``setup_changes``); refused by default with `SetupMismatchError`.
 
     Raises (see the module docstring): `RunLockedError`, `CheckpointError`, `SaveError`,
     `RunInterrupted`, `dmps_jax.train.results.MetricsError`; ``ValueError`` for bad arguments
@@ -720,12 +745,12 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
             print(f"note: {run_dir}: taking over {LOCK_FILE} from pid {lock.stale.get('pid')} "
                   f"on {lock.stale.get('host')}, which ended without releasing it",
                   file=sys.stderr)
-        with _Signals() as signals, _quiet_orbax():
+        with DeferredSignals() as signals, _quiet_orbax():
             try:
                 return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
                                    keep_checkpoints, tensorboard, progress, stop_at_step,
                                    command, trainer, signals, t_start, allow_config_change,
-                                   on_divergence)
+                                   on_divergence, allow_setup_change)
             except RunInterrupted:
                 raise
             except Exception as e:
@@ -733,6 +758,28 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
                 raise
     finally:
         lock.release()
+
+
+def _check_setup(run_dir: Path, stored_run: dict, setup: dict, allow: bool) -> list[dict]:
+    """The setup changes since the session that wrote ``stored_run`` (`fingerprint`);
+    `SetupMismatchError` when there are any and ``allow`` is false."""
+    stored = stored_run.get("setup")
+    if stored is None:
+        print(f"note: {run_dir}: {RUN_FILE} records no setup (a run from before setups were "
+              "recorded): its code and rounding cannot be compared with this process's",
+              file=sys.stderr)
+        return []
+    changes = FP.differences(stored, setup)
+    if changes and not allow:
+        raise SetupMismatchError(
+            f"cannot resume {run_dir} exactly: it ran under another setup "
+            f"({FP.describe(changes, stored, setup)}), so the resumed steps would differ from "
+            "an uninterrupted run's; run it with the code and setting it started with, or "
+            "resume anyway with --allow-setup-change (recorded in run.json)")
+    for c in changes:
+        print(f"note: {run_dir}: resuming under another setup: "
+              f"{FP.describe([c], stored, setup)} (recorded in {RUN_FILE})", file=sys.stderr)
+    return changes
 
 
 def _mark_failed(run_dir: Path, e: BaseException) -> None:
@@ -778,16 +825,20 @@ def check_resume(run_dir: str | os.PathLike, config=None, seeds=None,
 
 
 def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
-                tensorboard, progress, stop_at_step, command, trainer, signals: _Signals,
-                t_start: float, allow_config_change=(), on_divergence="stop") -> RunResult:
+                tensorboard, progress, stop_at_step, command, trainer, signals: DeferredSignals,
+                t_start: float, allow_config_change=(), on_divergence="stop",
+                allow_setup_change=False) -> RunResult:
     """`run` once the folder's lock is held."""
     from dmps_jax.train.loop import make_train
 
     stored_run: dict = {}
+    setup = FP.setup()
+    setup_changes: list[dict] = []
     if resume:
         stored_cfg = _config_dict(config_from_run(run_dir))
         config, seeds = check_resume(run_dir, config, seeds, allow_config_change)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
+        setup_changes = _check_setup(run_dir, stored_run, setup, allow_setup_change)
         given_cfg = _config_dict(config)
         new_changes = [{"field": k, "from": stored_cfg.get(k), "to": given_cfg.get(k)}
                        for k in sorted(set(stored_cfg) | set(given_cfg))
@@ -867,8 +918,13 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
                 "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
                 "shield": describe_shield(trainer.shield), "on_divergence": on_divergence}
+    run_info["setup"] = setup
     if config_changes:
         run_info["config_changes"] = config_changes
+    setup_changes = stored_run.get("setup_changes", []) + [
+        {**c, "step": start_step} for c in setup_changes]
+    if setup_changes:
+        run_info["setup_changes"] = setup_changes
     divergence = stored_run.get("divergence") if resume else None
     if divergence and divergence.get("step", 0) > start_step:
         divergence = None                   # it happened after the checkpoint: found again
