@@ -190,12 +190,20 @@ def load_state(cell: Cell, live_ok: bool = False) -> Cell:
     run_dir = cell.run_dir
     if not (run_dir / runner.CONFIG_FILE).exists():
         return cell
-    stored = runner._config_dict(runner.config_from_run(run_dir))
+    try:
+        stored = runner._config_dict(runner.config_from_run(run_dir))
+        info = (R.read_json(run_dir / runner.RUN_FILE)
+                if (run_dir / runner.RUN_FILE).exists() else {})
+        if not isinstance(info, dict):
+            raise ValueError(f"{runner.RUN_FILE} holds no JSON object")
+    except (OSError, ValueError, TypeError) as e:      # torn or garbled, unreadable
+        raise GridError(f"{run_dir}: cannot read its {runner.CONFIG_FILE} or {runner.RUN_FILE} "
+                        f"({str(e).splitlines()[0] if str(e) else type(e).__name__}); repair "
+                        "or remove the cell folder") from None
     diff = runner._config_diff(stored, runner._config_dict(cell.config))
     if diff:
         raise GridError(f"{run_dir} holds a run with another config ({diff[0]}); "
                         "use another --out or the same options")
-    info = R.read_json(run_dir / runner.RUN_FILE) if (run_dir / runner.RUN_FILE).exists() else {}
     if info.get("seeds", cell.seeds) != cell.seeds:
         raise GridError(f"{run_dir} holds seeds {info['seeds']}, the grid asks for {cell.seeds}")
     worker = _read_pid(run_dir / WORKER_PID_FILE)

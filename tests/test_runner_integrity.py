@@ -402,3 +402,16 @@ def test_critic_health_checks_row_checksums(full, tmp_path, capsys):
     assert critic_health.main([str(run_dir)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "train.jsonl line 1: the row differs from its crc32" in err[0]
+
+
+@pytest.mark.parametrize("name,text", [("run.json", '{"seeds": [0'), ("config.json", "garbage"),
+                                       ("run.json", "[1, 2]")])
+def test_grid_refuses_a_torn_cell_file_in_one_line(full, tmp_path, name, text):
+    from experiments import reproduce
+
+    cell = reproduce.Cell(ENV, "td3", full.config, [0], tmp_path / "cell")
+    shutil.copytree(full.run_dir, cell.run_dir)
+    (cell.run_dir / name).write_text(text)
+    with pytest.raises(reproduce.GridError, match=r"cannot read its config.json or run.json "
+                                                  r"\(.*\); repair or remove the cell folder"):
+        reproduce.load_state(cell)
