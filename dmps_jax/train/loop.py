@@ -25,6 +25,9 @@ Shapes:
   ``cond``.
 - ``train(keys)`` = ``init`` + ``lax.scan`` of the same chunk body ``num_chunks`` times; the
   runner and ``--resume`` call ``run_chunk`` repeatedly; both give the same result on CPU.
+- ``mesh`` (`dmps_jax.train.sharding`; None by default): the seeds split over the mesh's
+  devices, each running the batching above on its ``S / d`` seeds under ``shard_map``; the
+  DMPS planner gate's psum then sums over one device's seeds.
 
 One step (per env): ``keys = split(key, 3 + learner.num_act_keys)`` (next key, the learner's
 keys, shield, env); the learner proposes (`Learner.act`), the shield executes the proposal or a
@@ -169,7 +172,7 @@ class Trainer:
     number of calls)."""
 
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
-                 shield, actor_check=None):
+                 shield, actor_check=None, mesh=None):
         if jax.config.jax_enable_x64:
             raise ValueError("the trainer computes in float32 and does not run with "
                              "jax_enable_x64 on (JAX_ENABLE_X64=1 or jax.config.update): "
@@ -195,8 +198,17 @@ class Trainer:
         self.num_chunks = config.total_steps // config.chunk_steps
         self.episode_slots = config.chunk_steps * (self.num_envs or 1)
         self.trace_count = 0
-        self.init = jax.jit(self._init)
-        self.run_chunk = jax.jit(self._run_chunk_traced, donate_argnums=0)
+        #: the seed mesh (`dmps_jax.train.sharding`; None: one device, nothing sharded)
+        self.mesh = mesh
+        if mesh is None:
+            self.init = jax.jit(self._init)
+            self.run_chunk = jax.jit(self._run_chunk_traced, donate_argnums=0)
+        else:
+            from dmps_jax.train.sharding import placed, state_shardings
+            sh = state_shardings(mesh, TrainState)
+            self.init = jax.jit(self._init, out_shardings=sh)
+            self.run_chunk = placed(jax.jit(self._run_chunk_traced, donate_argnums=0,
+                                            in_shardings=(sh,), out_shardings=(sh, None)), sh)
         self._train = jax.jit(self._train_impl)
 
     # ---- state ------------------------------------------------------------------------------
@@ -245,6 +257,9 @@ class Trainer:
                           episode_cost=f, extras=extras)
 
     def _init(self, keys) -> TrainState:
+        if self.mesh is not None:
+            from dmps_jax.train.sharding import check_divides
+            check_divides(keys.shape[0], self.mesh.devices.size)
         return TrainState(step=jnp.int32(0), seeds=jax.vmap(self._init_seed)(keys))
 
     # ---- one env step -----------------------------------------------------------------------
@@ -438,14 +453,21 @@ class Trainer:
             t_end == cfg.total_steps)
 
     # ---- one chunk for all seeds ------------------------------------------------------------
+    def _seeds_chunk(self, step, seeds: SeedState):
+        if self.config.seed_mode == "vmap":
+            return jax.vmap(functools.partial(self._seed_chunk, axis=SEED_AXIS),
+                            in_axes=(None, 0), axis_name=SEED_AXIS)(step, seeds)
+        return jax.lax.map(lambda s: self._seed_chunk(step, s, None), seeds)
+
     def _chunk(self, state: TrainState):
         step = state.step
-        if self.config.seed_mode == "vmap":
-            seeds, metrics = jax.vmap(
-                functools.partial(self._seed_chunk, axis=SEED_AXIS), in_axes=(None, 0),
-                axis_name=SEED_AXIS)(step, state.seeds)
-        else:
-            seeds, metrics = jax.lax.map(lambda s: self._seed_chunk(step, s, None), state.seeds)
+        if self.mesh is None:
+            seeds, metrics = self._seeds_chunk(step, state.seeds)
+        else:           # each device its seeds (`dmps_jax.train.sharding`)
+            from dmps_jax.train.sharding import check_divides, shard_seeds
+            check_divides(jax.tree_util.tree_leaves(state.seeds)[0].shape[0],
+                          self.mesh.devices.size)
+            seeds, metrics = shard_seeds(self._seeds_chunk, self.mesh)(step, state.seeds)
         t_end = step + self.config.chunk_steps
         return TrainState(step=t_end, seeds=seeds), ChunkMetrics(
             **metrics, eval_ran=self._eval_due(t_end), step=t_end)
@@ -488,10 +510,11 @@ class Trainer:
                         episodes=episodes or self.config.eval_episodes, planner=planner)
 
 
-def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
+def make_train(config: TrainConfig, env=None, env_params=None, mesh=None) -> Trainer:
     """A `Trainer` for ``config``, its learner, storage and shield built by
     `dmps_jax.train.registry`. ``env`` / ``env_params`` override the registry's env (for envs
-    outside the registry, e.g. test probes; ``config.env`` is then only a label)."""
+    outside the registry, e.g. test probes; ``config.env`` is then only a label). ``mesh``: the
+    seed mesh (`dmps_jax.train.sharding.seed_mesh`; None: one device)."""
     if not isinstance(config, TrainConfig):
         raise TypeError(f"make_train needs a TrainConfig, got {type(config).__name__}")
     if env is None:
@@ -502,7 +525,7 @@ def make_train(config: TrainConfig, env=None, env_params=None) -> Trainer:
         env_params = env.default_params()
     learner, storage = make_learner(config, env)
     return Trainer(config, env, env_params, learner, storage, make_shield(config),
-                   make_actor_check(config))
+                   make_actor_check(config), mesh=mesh)
 
 
 def seed_keys(seeds) -> jax.Array:

@@ -854,8 +854,9 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     checkpoint_every = validate_checkpoint_every(config, checkpoint_every)
     if stop_at_step is not None and stop_at_step % config.chunk_steps:
         raise ValueError(f"stop_at_step must be a multiple of chunk_steps={config.chunk_steps}")
-    if trainer is None:
-        trainer = make_train(config)
+    if trainer is None:     # seeds sharded over the local devices (`dmps_jax.train.sharding`)
+        from dmps_jax.train.sharding import runner_mesh
+        trainer = make_train(config, mesh=runner_mesh(len(seeds)))
     elif _config_dict(trainer.config) != _config_dict(config):
         raise ValueError("trainer.config differs from config")
     total, chunk = int(config.total_steps), int(config.chunk_steps)
@@ -930,8 +931,10 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         divergence = None                   # it happened after the checkpoint: found again
     if divergence:
         run_info["divergence"] = divergence
+    from dmps_jax.train.sharding import describe as describe_mesh
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
-        start_step if resume else None), **({"config_changes": new_changes}
+        start_step if resume else None), mesh=describe_mesh(getattr(trainer, "mesh", None),
+                                                            len(seeds)), **({"config_changes": new_changes}
                                             if resume and new_changes else {}))
     with _writing(f"the run files of {run_dir}"):
         if not resume:
