@@ -932,10 +932,10 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     if divergence:
         run_info["divergence"] = divergence
     from dmps_jax.train.sharding import describe as describe_mesh
+    mesh_info = describe_mesh(getattr(trainer, "mesh", None), len(seeds))
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
-        start_step if resume else None), mesh=describe_mesh(getattr(trainer, "mesh", None),
-                                                            len(seeds)), **({"config_changes": new_changes}
-                                            if resume and new_changes else {}))
+        start_step if resume else None), mesh=mesh_info, **({"config_changes": new_changes}
+                                                            if resume and new_changes else {}))
     with _writing(f"the run files of {run_dir}"):
         if not resume:
             for f in R.METRIC_FILES:
