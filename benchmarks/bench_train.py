@@ -62,10 +62,11 @@ def bench_config(env: str, method: str, steps: int, warmup: int, chunk: int,
     number of their 128-step rollouts (at least one); ``planner_slots`` applies to dmps with
     several envs per seed only; ``extra``: more config overrides (``--set``), applied to the
     learners that have the field. ``ValueError`` (from `make_config`) for a bad combination."""
-    from dmps_jax.train.config import ON_POLICY, make_config, profile_defaults, resolve_method
+    from dmps_jax.train.config import make_config, profile_defaults, resolve_method
+    from dmps_jax.train.registry import is_on_policy
 
     learner, shield = resolve_method(method)
-    if learner in ON_POLICY:
+    if is_on_policy(learner):
         warmup = 0
         rollout = profile_defaults(env, method, "paper")["update_every"]
         chunk = max(1, chunk // rollout) * rollout
@@ -75,10 +76,10 @@ def bench_config(env: str, method: str, steps: int, warmup: int, chunk: int,
                      eval_every=total)
     if seed_mode:
         overrides["seed_mode"] = seed_mode
-    if planner_slots and shield == "dmps" and learner in ON_POLICY:
+    if planner_slots and shield == "dmps" and is_on_policy(learner):
         overrides["planner_slots"] = planner_slots
     for k, v in (extra or {}).items():
-        if not (k.startswith(("ppo_", "cpo_")) and learner not in ON_POLICY):
+        if not (k.startswith(("ppo_", "cpo_")) and not is_on_policy(learner)):
             overrides[k] = v
     return make_config(env, method=method, profile="paper", **overrides), timed_chunks
 
@@ -414,10 +415,10 @@ def main(argv=None) -> int:
         bench_config(env_name, m, args.steps, args.warmup, args.chunk, None, args.planner_slots,
                      extra)
     env, _ = make(env_name)
-    from dmps_jax.train.config import ON_POLICY
+    from dmps_jax.train.registry import is_on_policy
     #: the on-policy learners in --methods, each timed alone once (their update-bound row)
     onpolicy_plain = sorted({resolve_method(m)[0] for m in methods
-                             if resolve_method(m)[0] in ON_POLICY})
+                             if is_on_policy(resolve_method(m)[0])})
     seed_counts = [1] if args.seeds <= 1 else [1, args.seeds]
     modes = [None] if args.seed_mode in (None,) else (
         ["vmap", "map"] if args.seed_mode == "both" else [args.seed_mode])

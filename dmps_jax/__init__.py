@@ -14,3 +14,14 @@ from dmps_jax.rounding import configure_cpu_rounding  # noqa: F401  (re-exported
 from dmps_jax.wrappers.registration import register_envs as _register_envs
 
 _register_envs()
+
+#: the registration functions of `dmps_jax.train.registry`, imported on first use (importing the
+#: trainer's parts is not needed to use an env or a shield)
+_REGISTRATION = ("register_learner", "register_shield", "register_planner")
+
+
+def __getattr__(name):
+    if name in _REGISTRATION:
+        from dmps_jax.train import registry
+        return getattr(registry, name)
+    raise AttributeError(f"module 'dmps_jax' has no attribute {name!r}")

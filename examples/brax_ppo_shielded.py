@@ -16,7 +16,7 @@ import time
 from brax.training.agents.ppo import train as ppo
 
 import dmps_jax
-from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat
+from dmps_jax.wrappers.brax import BraxEnv, ShieldWrapper, brax_compat
 
 
 def main() -> None:
@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=500)
     args = parser.parse_args()
     inner = BraxEnv(args.env)
-    env = MPSShieldWrapper(inner) if args.shield == "mps" else DMPSShieldWrapper(inner)
+    env = ShieldWrapper(inner, args.shield)
     start = time.perf_counter()
 
     def progress(step, metrics):

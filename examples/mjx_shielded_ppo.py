@@ -4,7 +4,7 @@ disc for its fingertip and a joint-speed limit (`dmps_jax.envs.mjx_reacher`).
     python examples/mjx_shielded_ppo.py [--shields none,mps] [--timesteps 3200]
 
 For each shield (``none``: plain PPO) it trains ``brax.training.agents.ppo`` through
-`dmps_jax.wrappers.brax` (``BraxEnv`` + ``MPSShieldWrapper`` / ``DMPSShieldWrapper``) and prints
+`dmps_jax.wrappers.brax` (``BraxEnv`` + ``ShieldWrapper``) and prints
 the unsafe steps counted on every environment step PPO took (training and evaluation), the
 evaluation episodes' cost and return, and the shield's trigger rate. On CPU the MJX step
 compiles slowly: expect minutes per shield (numbers: ``docs/physics_systems.md``).
@@ -24,7 +24,7 @@ from brax.training.agents.ppo import train as ppo
 import dmps_jax
 from dmps_jax.envs.mjx_reacher import MjxReacher
 from dmps_jax.shield.planners.shooting import ShootingPlanner
-from dmps_jax.wrappers.brax import BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat
+from dmps_jax.wrappers.brax import BraxEnv, ShieldWrapper, brax_compat
 
 
 class CostCounter(Wrapper):
@@ -53,9 +53,9 @@ def build(shield: str) -> CostCounter:
     if shield == "none":
         return CostCounter(inner)
     if shield == "mps":
-        return CostCounter(MPSShieldWrapper(inner))
+        return CostCounter(ShieldWrapper(inner, "mps"))
     if shield == "dmps":
-        return CostCounter(DMPSShieldWrapper(inner, planner=ShootingPlanner(
+        return CostCounter(ShieldWrapper(inner, "dmps", planner=ShootingPlanner(
             horizon=2, num_candidates=8, num_iters=1)))
     raise ValueError(f"unknown shield {shield!r} (none, mps, dmps)")
 

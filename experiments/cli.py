@@ -74,3 +74,26 @@ def defer_signals() -> None:
 def early_signal() -> int | None:
     """The first signal `defer_signals` recorded, or None."""
     return _early_signals[0] if _early_signals else None
+
+
+PLUGIN_HELP = ("import MODULE first (repeatable): a module that registers a learner, shield "
+               "or planner (dmps_jax.register_learner / register_shield / register_planner), "
+               "whose names are then valid --method / --shield / --planner values")
+
+
+def load_plugin_options(argv, prog: str) -> list[str]:
+    """Import the ``--plugin MODULE`` modules of ``argv`` (None: ``sys.argv[1:]``) before the
+    command's parser is built, so that the names they register are valid choices; a module that
+    cannot be imported exits 2 with one line. Returns the module names."""
+    import sys
+
+    from dmps_jax.train.registry import load_plugins
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--plugin", action="append", default=[])
+    known, _ = pre.parse_known_args(argv)
+    try:
+        load_plugins(known.plugin)
+    except ValueError as e:
+        print(f"{prog}: error: --plugin: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return known.plugin

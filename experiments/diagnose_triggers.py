@@ -37,9 +37,11 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from dmps_jax.shield.recoverable import REASONS, TRIGGER_REASONS
 from experiments.report import write_csv
 
-REASON_NAMES = ("unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
+#: the names of the trigger reason codes, in the order `run_episode(..., reasons=True)` counts
+REASON_NAMES = tuple(REASONS[code] for code in TRIGGER_REASONS)
 VARIANTS = ("package", "horizon x4", "reference")
 REFERENCE_HORIZON = 1000
 

@@ -29,7 +29,6 @@ evaluation horizon) to ``--report-out`` (default ``<out>/report``).
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import sys
@@ -225,20 +224,22 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
 # command line
 # ------------------------------------------------------------------------------------------
 def main(argv: Sequence[str] | None = None) -> int:
-    from dmps_jax.train.config import PLANNERS, PROFILES, TrainConfig
-    from dmps_jax.train.config import SHIELDS
+    from dmps_jax.train.config import PLANNERS, PROFILES, SHIELDS, TrainConfig
     from experiments import reproduce
     from experiments.run import _field_choices, _positive_int, add_dataclass_options
     from experiments.run import overrides_from
 
-    from experiments.cli import ArgumentParser
+    from experiments.cli import PLUGIN_HELP, ArgumentParser, load_plugin_options
+    load_plugin_options(argv, "python -m experiments.evaluate")
     p = ArgumentParser(prog="python -m experiments.evaluate",
-                                description="Evaluate a trained run under another shield or "
-                                            "planner, or run the horizon ablation.")
+                       description="Evaluate a trained run under another shield or planner, "
+                                   "or run the horizon ablation.")
     p.add_argument("run", nargs="?", metavar="RUN", help="a run folder")
-    p.add_argument("--shield", choices=SHIELDS, default=None,
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                   help=PLUGIN_HELP + " (a run folder's own plugins are imported anyway)")
+    p.add_argument("--shield", choices=tuple(SHIELDS), default=None,
                    help="default: the run's own")
-    p.add_argument("--planner", choices=PLANNERS, default=None)
+    p.add_argument("--planner", choices=tuple(PLANNERS), default=None)
     p.add_argument("--planner-horizon", type=_positive_int, default=None)
     p.add_argument("--planner-candidates", type=_positive_int, default=None)
     p.add_argument("--planner-iters", type=_positive_int, default=None)

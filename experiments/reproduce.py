@@ -304,10 +304,13 @@ def _option_value(v) -> str:
     return str(v)
 
 
-def worker_command(cell: Cell, allow_setup_change: bool = False) -> list[str]:
+def worker_command(cell: Cell, allow_setup_change: bool = False,
+                   plugins: Sequence[str] = ()) -> list[str]:
     """The ``experiments.run`` command line of a cell: a new run, or ``--resume`` for a partial
-    one (with ``--allow-setup-change`` when asked for)."""
+    one (with ``--allow-setup-change`` when asked for); ``--plugin`` for each of ``plugins``."""
     cmd = [sys.executable, "-m", "experiments.run", "--no-progress"]
+    for module in plugins:
+        cmd += ["--plugin", module]
     if cell.status == "partial":
         return cmd + ["--resume", str(cell.run_dir)] + (
             ["--allow-setup-change"] if allow_setup_change else [])
@@ -342,7 +345,7 @@ INTERRUPTED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
 
 
 def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0,
-             allow_setup_change: bool = False) -> int:
+             allow_setup_change: bool = False, plugins: Sequence[str] = ()) -> int:
     """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
     the number of failed cells. A worker that stopped cleanly on a signal (`INTERRUPTED_CODES`:
     a Ctrl-C reaches the whole process group, also when this driver ignores it) counts as
@@ -382,7 +385,8 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                 c = pending.pop(0)
                 c.run_dir.mkdir(parents=True, exist_ok=True)
                 log = open(c.run_dir / LOG_FILE, "a")
-                proc = subprocess.Popen(worker_command(c, allow_setup_change), stdout=log,
+                proc = subprocess.Popen(worker_command(c, allow_setup_change, plugins),
+                                        stdout=log,
                                         stderr=subprocess.STDOUT, env=env, cwd=REPO)
                 log.close()
                 (c.run_dir / WORKER_PID_FILE).write_text(str(proc.pid))
@@ -446,7 +450,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import PROFILES, TrainConfig
     from experiments.run import OWN_OPTIONS, _field_choices, _positive_int, add_dataclass_options
 
-    from experiments.cli import ArgumentParser, folder
+    from experiments.cli import PLUGIN_HELP, ArgumentParser, folder
     p = ArgumentParser(
         prog="python -m experiments.reproduce",
         description="Run the paper's grid (benchmarks x methods x seeds) at a profile, "
@@ -468,6 +472,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     p.add_argument("--report-out", default=None, type=folder,
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                   help=PLUGIN_HELP + " (passed on to every cell)")
     p.add_argument("--allow-setup-change", action="store_true",
                    help="resume partial cells although the package code, jax, the backend or "
                         "the rounding setting changed (experiments.run --allow-setup-change)")
@@ -481,6 +487,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
 def main(argv: Sequence[str] | None = None) -> int:
     from experiments.run import overrides_from
 
+    from experiments.cli import load_plugin_options
+    plugins = load_plugin_options(argv, "python -m experiments.reproduce")
     parser, names = build_parser()
     args = parser.parse_args(argv)
     overrides = overrides_from(args, names)
@@ -499,7 +507,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dry_run:
         return 0
     try:
-        failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change)
+        failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change,
+                          plugins=plugins)
     except KeyboardInterrupt:
         return 130
     except GridError as e:              # another driver took the lock since the check

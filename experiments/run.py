@@ -232,7 +232,7 @@ def benchmarks_help() -> str:
 def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     from dmps_jax.train.config import TrainConfig
 
-    from experiments.cli import ArgumentParser, folder
+    from experiments.cli import PLUGIN_HELP, ArgumentParser, folder
     parser = ArgumentParser(
         prog="python -m experiments.run",
         description="Train a learner (TD3, PPO, PPO-Lag, CPO) behind a shield (none, MPS, "
@@ -264,6 +264,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     parser.add_argument("--allow-config-change", metavar="FIELD,...", default=None,
                         help="with --resume: fields that may take a new value (only "
                              "eval_episodes); the change is recorded in run.json")
+    parser.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                        help=PLUGIN_HELP)
     parser.add_argument("--allow-setup-change", action="store_true",
                         help="with --resume: continue although the package code, jax, the "
                              "backend or the rounding setting differ from the run's (its "
@@ -298,16 +300,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
 
 
 def _field_choices() -> dict[str, tuple]:
-    """Choices of the string fields, where dmps_jax.train.config lists them."""
+    """Choices of the string fields: dmps_jax.train.config's tables, and the registry's names
+    (built-in and registered learners, shields and planners) at the time of the call."""
     from dmps_jax.train import config as C
-    out = {}
-    for field, const in (("exploration", "EXPLORATIONS"), ("planner", "PLANNERS"),
-                         ("seed_mode", "SEED_MODES"), ("learner", "LEARNERS"),
-                         ("shield", "SHIELDS"), ("trigger_penalty_on", "PENALTY_TARGETS")):
-        values = getattr(C, const, None)
-        if isinstance(values, tuple) and values:
-            out[field] = values
-    return out
+    from dmps_jax.train import registry
+    return {"exploration": C.EXPLORATIONS, "planner": tuple(registry.PLANNERS),
+            "seed_mode": C.SEED_MODES, "learner": tuple(registry.LEARNERS),
+            "shield": tuple(registry.SHIELDS), "trigger_penalty_on": C.PENALTY_TARGETS}
 
 
 def _method(text: str) -> str:
@@ -364,7 +363,9 @@ def resolve(argv: Sequence[str] | None = None):
     from dmps_jax.envs.registry import canonical_name
     from dmps_jax.train import runner
     from dmps_jax.train.config import TrainConfig, make_config
+    from experiments.cli import load_plugin_options
 
+    load_plugin_options(argv, "python -m experiments.run")
     parser, names = build_parser()
     args = parser.parse_args(argv)
     if args.list_envs:
@@ -450,7 +451,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _interrupted_before(early_signal() or signals.received)
         _, config, seeds, kwargs = resolve(argv)
         try:
-            kwargs["trainer"] = make_train(config)      # builds, compiles nothing
+            from dmps_jax.train.sharding import cli_mesh    # the seeds over the local devices
+            kwargs["trainer"] = make_train(             # builds, compiles nothing
+                config, mesh=cli_mesh(seeds, kwargs.get("run_dir") if kwargs.get("resume")
+                                      else None))
         except (ValueError, TypeError) as e:
             print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
                   file=sys.stderr)

@@ -21,7 +21,7 @@ from brax.training.agents.sac import train as sac  # noqa: E402
 from dmps_jax.shield import REASONS  # noqa: E402
 from dmps_jax.shield.planners.shooting import ShootingPlanner  # noqa: E402
 from dmps_jax.wrappers.brax import (  # noqa: E402
-    BraxEnv, DMPSShieldWrapper, MPSShieldWrapper, brax_compat)
+    BraxEnv, ShieldWrapper, brax_compat)
 
 
 class CountUnsafe(Wrapper):
@@ -43,7 +43,7 @@ class CountUnsafe(Wrapper):
 
 
 def test_brax_env_state_and_metrics():
-    env = MPSShieldWrapper(BraxEnv("road"))
+    env = ShieldWrapper(BraxEnv("road"), "mps")
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     assert isinstance(state, State)
     assert state.obs.shape == (env.observation_size,) and env.action_size == 1
@@ -57,7 +57,7 @@ def test_brax_env_state_and_metrics():
     with pytest.raises(ValueError, match="shape"):
         step(state, jnp.zeros(2))
     with pytest.raises(TypeError, match="BraxEnv"):
-        MPSShieldWrapper(brax_training.VmapWrapper(BraxEnv("road")))
+        ShieldWrapper(brax_training.VmapWrapper(BraxEnv("road")), "mps")
     # unshielded, full reverse goes unsafe (|v| >= 10 after 50 steps) and is costed
     raw = BraxEnv("road")
 
@@ -72,8 +72,8 @@ def test_brax_env_state_and_metrics():
 def _training_rollout(kind):
     """brax's training wrappers (vmap, time limit, auto-reset) around a shielded road."""
     inner = BraxEnv("road")
-    shielded = (MPSShieldWrapper(inner) if kind == "mps" else DMPSShieldWrapper(
-        inner, planner=ShootingPlanner(horizon=2, num_candidates=8, num_iters=1)))
+    shielded = ShieldWrapper(inner, kind, planner=ShootingPlanner(
+        horizon=2, num_candidates=8, num_iters=1) if kind == "dmps" else None)
     env = brax_training.wrap(shielded, episode_length=30)
 
     @jax.jit
@@ -128,7 +128,7 @@ def _tiny_ppo(obs_size, action_size, preprocess_observations_fn=None):
 
 
 def test_brax_ppo_trains_through_the_mps_shield():
-    env = CountUnsafe(MPSShieldWrapper(BraxEnv("road")))
+    env = CountUnsafe(ShieldWrapper(BraxEnv("road"), "mps"))
     log = []
     with brax_compat():
         _, _, metrics = ppo.train(
@@ -145,8 +145,8 @@ def test_brax_ppo_trains_through_the_mps_shield():
 @pytest.mark.parametrize("algo,kind", [("ppo", "dmps"), ("sac", "mps"), ("sac", "dmps")])
 def test_brax_trainers_on_single_gate(algo, kind):
     inner = BraxEnv("single-gate-point")
-    env = CountUnsafe(MPSShieldWrapper(inner) if kind == "mps" else DMPSShieldWrapper(
-        inner, planner=ShootingPlanner(horizon=3, num_candidates=32, num_iters=1)))
+    env = CountUnsafe(ShieldWrapper(inner, kind, planner=ShootingPlanner(
+        horizon=3, num_candidates=32, num_iters=1) if kind == "dmps" else None))
     with brax_compat():
         if algo == "ppo":
             _, _, metrics = ppo.train(

@@ -7,8 +7,9 @@ Part A needs no trainer. Part B trains three tiny runs through the command line'
 (`experiments.run.resolve`) and the runner: MPS robust (``--disturbance``), MPS in continuous time
 (``--continuous true``) and PPO + DMPS with planner slots; then checks `Trainer.evaluate`,
 `evaluate`, the episode picture's record (`episode_states`, `redraw_run_picture`), `load_agent`
-with `make_shield(config)`, `runner.evaluate_agent` and `experiments.evaluate` against the
-description the training recorded in ``run.json``.
+with `make_shield(config)`, `runner.evaluate_agent`, `experiments.evaluate` and the gymnasium
+wrapper given the trained shield object against the description the training recorded in
+``run.json``.
 """
 import dataclasses
 import json
@@ -158,6 +159,14 @@ def test_every_evaluation_path_reports_the_trained_shield(trained, monkeypatch, 
     assert cli.evaluate_run(r.run_dir, episodes=1)["shield"] == trained_with
     assert cli.main([str(r.run_dir), "--episodes", "1", "--out", str(tmp_path)]) == 0
     assert f"shield {trained_with}, 1 deterministic" in (tmp_path / "evaluation.md").read_text()
+
+    # the wrappers take the trained shield object itself, every option with it
+    from dmps_jax.wrappers.gymnasium import ShieldedGymEnv
+    g = ShieldedGymEnv(ENV, shield=r.trainer.shield)
+    assert g.shield.shield is r.trainer.shield and describe(g.shield.shield) == trained_with
+    g.reset(seed=0)
+    info = g.step(g.action_space.sample())[-1]
+    assert {"triggered", "reason", "fallback_certified"} <= set(info)
 
     # overrides change only what they name
     if case == "slots":

@@ -102,7 +102,7 @@ def _rollout(kind):
             action, info = mps_shield(ENV, PARAMS, s, a)
         elif kind == "dmps":
             action, info = dmps_shield(ENV, PARAMS, s, a, dmps.critic, dmps.actor, key,
-                                       dmps.planner)
+                                       dmps.shield.planner)
         else:
             return sanitize_action(a), jnp.array(False), jnp.array(True)
         return action, info.triggered, info.fallback_certified

@@ -365,7 +365,7 @@ def test_interrupted_workers_are_not_failed_cells(tmp_path, monkeypatch, capsys)
              for n in ("a", "b")]
     started = []
 
-    def worker(cell, allow_setup_change=False):
+    def worker(cell, allow_setup_change=False, plugins=()):
         started.append(cell.name)
         return [sys.executable, "-c", "import sys; sys.exit(130)"]
     monkeypatch.setattr(reproduce, "worker_command", worker)

@@ -127,7 +127,7 @@ def test_step_after_termination_raises_and_bad_input():
         ShieldedGymEnv("road", render_mode="human")
     with pytest.raises(ValueError, match="shield"):
         ShieldedGymEnv("road", shield="cbf")
-    with pytest.raises(ValueError, match="DMPS"):
+    with pytest.raises(ValueError, match="planning shield"):
         ShieldedGymEnv("road", shield="mps", critic=lambda o, a: 0.0)
     with pytest.raises(ValueError, match="unknown benchmark"):
         ShieldedGymEnv("no-such-env")

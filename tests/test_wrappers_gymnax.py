@@ -6,13 +6,16 @@ where gymnax is installed, gymnax's own wrappers (``LogWrapper``, ``FlattenObser
 ``GymnaxToGymWrapper``) over it.
 
 Compile budget: one benchmark (single-gate-point), short scans."""
+import dataclasses
+from typing import Any, ClassVar
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import dmps_jax.wrappers.gymnax as G
 from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.protocol import Shield, make_shield
 from dmps_jax.wrappers.gymnax import GymnaxEnv, GymnaxState
 from shield_harness import steer_into_hazard
 
@@ -100,33 +103,45 @@ def test_shielded_views_stay_safe_where_the_unshielded_one_does_not(shield):
         assert "plan" in info
 
 
-@pytest.mark.parametrize("shield", ["mps", "dmps"])
-def test_the_view_commits_the_shields_certified_successor(shield, monkeypatch):
-    """The state executed is the shield's ``info.next_state`` (tagged here: 1,000 steps
-    ahead), not the model stepped again, and the state carries the shield's certificate."""
-    real = {"mps": G.mps_shield, "dmps": G.dmps_shield}[shield]
-    seen = {}
+@dataclasses.dataclass(frozen=True)
+class Tagged(Shield):
+    """The real shield, with its successor tagged 1,000 steps ahead and its certificate's
+    position moved by 7: what the view commits and carries must be these."""
+    inner: Any
+    seen: dict = dataclasses.field(default_factory=dict, compare=False, hash=False)
+    name: ClassVar[str] = "tagged"
+    plans: ClassVar[bool] = True
 
-    def tagged(*args, **kwargs):
-        seen["certificate"] = kwargs.get("certificate")
-        action, info = real(*args, **kwargs)
+    def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
+                 axis_name=None, certificate=None):
+        self.seen["certificate"] = certificate
+        action, info = self.inner(env, params, state, proposed, actor_fn, critic_fn, key,
+                                  axis_name, certificate)
         cert = info.certificate.replace(pos=info.certificate.pos + 7)
         return action, info.replace(next_state=info.next_state.replace(
             steps=info.next_state.steps + 1000), certificate=cert)
-    monkeypatch.setattr(G, {"mps": "mps_shield", "dmps": "dmps_shield"}[shield], tagged)
-    view = _view(shield)
+
+    def initial_certificate(self, env, params, state):
+        return self.inner.initial_certificate(env, params, state)
+
+
+@pytest.mark.parametrize("shield", ["mps", "dmps"])
+def test_the_view_commits_the_shields_certified_successor(shield):
+    """The state executed is the shield's ``info.next_state`` (tagged here: 1,000 steps
+    ahead), not the model stepped again, and the state carries the shield's certificate."""
+    real = make_shield(shield, SMALL_PLANNER)
+    tagged = Tagged(real)
+    view = GymnaxEnv(ENV, shield=tagged)
     params = view.default_params.replace(max_steps=100_000)
     _, state = view.reset(jax.random.PRNGKey(0), params)
     step = jax.jit(view.step_env)
     _, state1, _, _, _ = step(jax.random.PRNGKey(1), state, jnp.zeros(2), params)
     assert int(state1.env_state.steps) == 1001
     _, fresh = view.reset(jax.random.PRNGKey(0), params)
-    assert seen["certificate"] is not None
+    assert tagged.seen["certificate"] is not None
     # the certificate returned is the shield's (tagged), to be passed to the next call
-    _, direct = real(view.env, params, state.env_state, jnp.zeros(2),
-                     *((view.shield.critic, view.shield.actor, jax.random.PRNGKey(0),
-                        view.shield.planner) if shield == "dmps" else ()),
-                     certificate=fresh.certificate)
+    _, direct = real(view.env, params, state.env_state, jnp.zeros(2), view.shield.actor,
+                     view.shield.critic, jax.random.PRNGKey(0), certificate=fresh.certificate)
     assert int(state1.certificate.pos) == int(direct.certificate.pos) + 7
 
 
@@ -144,8 +159,12 @@ def test_vmap_over_copies_and_typed_keys():
 def test_bad_arguments():
     with pytest.raises(ValueError, match="shield"):
         GymnaxEnv(ENV, shield="nope")
-    with pytest.raises(ValueError, match="DMPS"):
+    with pytest.raises(ValueError, match="planning shield"):
         GymnaxEnv(ENV, shield="mps", planner=SMALL_PLANNER)
+    with pytest.raises(TypeError, match="shield object"):
+        GymnaxEnv(ENV, shield=3)
+    with pytest.raises(ValueError, match="brings its own planner"):
+        GymnaxEnv(ENV, shield=make_shield("dmps"), planner=SMALL_PLANNER)
     with pytest.raises(ValueError):
         GymnaxEnv(ENV, params=GymnaxEnv(ENV).default_params.replace(max_steps=-1))
 

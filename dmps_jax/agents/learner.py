@@ -45,8 +45,9 @@ with; both are ``jax.tree_util.Partial`` (weights are leaves, so new weights do 
 recompile). TD3 gives its first critic ``Q1(obs, action)``; a state-value learner (PPO) gives
 ``V(obs)`` and ignores the action (``docs/trainer_contract.md`` discusses the choice).
 
-Adding a learner: a module implementing `Learner` (and, if it needs one, a `Storage`), its
-section of `dmps_jax.train.config`, and one line in `dmps_jax.train.registry.LEARNERS`.
+Adding a learner: a module implementing `Learner` (and, if it needs one, a `Storage`) and a
+builder registered by name with `dmps_jax.register_learner` (`dmps_jax.train.registry`), in this
+package or outside it (``docs/trainer_contract.md``, "Adding a part").
 """
 from __future__ import annotations
 
@@ -157,10 +158,6 @@ class Learner(abc.ABC):
     @abc.abstractmethod
     def critic_fn(self, state) -> jax.tree_util.Partial:
         """``critic(obs, action) -> scalar`` for the DMPS planner, as a pytree."""
-
-    def act_deterministic(self, state, obs) -> jax.Array:
-        """``actor_fn(state)(obs)``: the action evaluation proposes."""
-        return self.actor_fn(state)(obs)
 
     def record(self, storage: Storage, store, record: StepRecord):
         """Put one step into ``store`` (default: the record as it is)."""

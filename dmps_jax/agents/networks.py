@@ -14,6 +14,7 @@ equal across trainers: new weights never recompile a jitted function that takes 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Mapping, Sequence
 
 import flax.linen as nn
@@ -119,7 +120,7 @@ def torch_init(key, module: nn.Module, *example, stack: int | None = None):
                 visit(v)
 
     visit(shapes)
-    sizes = [int(np_prod(x.shape)) for x in leaves]
+    sizes = [math.prod(int(d) for d in x.shape) for x in leaves]
     lead = () if stack is None else (int(stack),)
     u = jax.random.uniform(key, lead + (sum(sizes),), jnp.float32, -1.0, 1.0)
     out, start = [], 0
@@ -130,13 +131,6 @@ def torch_init(key, module: nn.Module, *example, stack: int | None = None):
         out.append(bound * u[..., start:start + n].reshape(lead + tuple(x.shape)))
         start += n
     return jax.tree_util.tree_unflatten(treedef, out)
-
-
-def np_prod(shape) -> int:
-    n = 1
-    for s in shape:
-        n *= int(s)
-    return n
 
 
 def init_actor(key, hidden, obs_dim: int, action_dim: int):

@@ -28,10 +28,12 @@ None otherwise (``plans`` tells which, statically). ``actor_fn(obs) -> action`` 
 ``critic_fn(obs, action) -> scalar`` are ``jax.tree_util.Partial`` pytrees (`Learner.actor_fn`,
 `Learner.critic_fn`).
 
-Adding a shield: a class here with ``name`` and ``__call__``, and one line in ``SHIELDS``.
+Adding a shield: a subclass of `Shield` with ``name`` and ``__call__``, registered by name with
+`dmps_jax.register_shield` (`dmps_jax.train.registry`), in this package or outside it.
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 from typing import Any, ClassVar
 
@@ -54,9 +56,20 @@ def _names(axis_name, inner):
     return outer + (inner,) if outer else inner
 
 
-class _Batched:
+class Shield(abc.ABC):
+    """The base of every shield: subclasses give ``name`` (class attribute), ``plans`` (whether
+    ``ShieldInfo.plan`` is a `PlanInfo`) and ``__call__`` (the module docstring's signature);
+    `batch`, `initial_certificate` and `describe` have defaults here. A shield written outside
+    the package subclasses it and joins the trainer with `dmps_jax.register_shield`."""
+    name: ClassVar[str]
+    plans: ClassVar[bool] = False
     #: the recoverability check's horizon (None: ``env.backup_horizon``)
     horizon = None
+
+    @abc.abstractmethod
+    def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
+                 axis_name=None, certificate=None):
+        """``(action, ShieldInfo)`` for one env (the module docstring)."""
 
     def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None,
               certificates=None):
@@ -85,7 +98,7 @@ NUM_REASONS = len(REASONS)
 
 
 @dataclasses.dataclass(frozen=True)
-class NoShield(_Batched):
+class NoShield(Shield):
     name: ClassVar[str] = "none"
     plans: ClassVar[bool] = False
 
@@ -104,7 +117,7 @@ class NoShield(_Batched):
 
 
 @dataclasses.dataclass(frozen=True)
-class MPSShield(_Batched):
+class MPSShield(Shield):
     continuous: bool = False
     disturbance: float | None = None
     name: ClassVar[str] = "mps"
@@ -117,7 +130,7 @@ class MPSShield(_Batched):
 
 
 @dataclasses.dataclass(frozen=True)
-class DMPSShield(_Batched):
+class DMPSShield(Shield):
     planner: Any
     slots: int | None = None
     continuous: bool = False
@@ -206,11 +219,13 @@ def describe(shield) -> str:
     E.g. ``"mps (robust, disturbance 0.001)"``, ``"dmps (sample-time, ShootingPlanner(horizon=2,
     num_candidates=8), 2 planner slots)"``, ``"none (unshielded)"``. The trainer records it
     (``run.json``) and every evaluation reports it (``evaluate(...)["shield"]``), so a result
-    says which shield produced it. A shield of another class: its own ``describe()`` if it has
-    one, else its ``repr``."""
+    says which shield produced it. A shield of another class: its own ``describe()`` if it
+    overrides `Shield.describe`, else its ``repr`` (a dataclass's shows every option)."""
     if not isinstance(shield, (NoShield, MPSShield, DMPSShield)):
-        own = getattr(shield, "describe", None)
-        return own() if callable(own) else repr(shield)
+        own = getattr(type(shield), "describe", None)
+        if callable(own) and own is not Shield.describe:
+            return shield.describe()
+        return repr(shield)
     if shield.name == "none":
         return "none (unshielded)"
     if shield.disturbance is not None:

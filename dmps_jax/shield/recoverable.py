@@ -48,6 +48,8 @@ UNSAFE_BACKUP = 2
 HORIZON_EXHAUSTED = 3
 INVALID_ACTION = 4
 REASONS = ("certified", "unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
+#: the codes of a proposal the shield replaced (every code but `CERTIFIED`), in code order
+TRIGGER_REASONS = (UNSAFE_NEXT, UNSAFE_BACKUP, HORIZON_EXHAUSTED, INVALID_ACTION)
 _RUNNING = -1
 
 

@@ -38,11 +38,12 @@ import dataclasses
 import math
 from typing import Any
 
-#: the paper's method names, as presets of (learner, shield)
-METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps")}
-LEARNERS = ("td3", "ppo", "ppo-lag", "cpo")
-ON_POLICY = ("ppo", "ppo-lag", "cpo")
-METHODS.update({"ppo-lag": ("ppo-lag", "none"), "cpo": ("cpo", "none")})
+from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy
+
+#: the paper's method names, as presets of (learner, shield); the valid learner, shield and
+#: planner names are those of `dmps_jax.train.registry` (the built-in ones and any registered)
+METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps"),
+           "ppo-lag": ("ppo-lag", "none"), "cpo": ("cpo", "none")}
 #: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
 #: learner's own default, `dmps_jax.agents.ppo` / `dmps_jax.agents.cpo`, sources in
 #: docs/learners.md); the learner rejects what it does not have
@@ -55,17 +56,15 @@ ON_POLICY_FIELDS = {
     "cpo_cg_iters": "cg_iters", "cpo_cg_damping": "cg_damping",
     "cpo_line_search_steps": "line_search_steps", "cpo_line_search_decay": "line_search_decay",
 }
-SHIELDS = ("none", "mps", "dmps")
 PROFILES = ("paper", "quick")
 EXPLORATIONS = ("ou", "gaussian")
-PLANNERS = ("shooting", "mcts")
 SEED_MODES = ("vmap", "map")
 #: where a trigger's penalty transition goes (`TrainConfig.trigger_penalty_on`)
 PENALTY_TARGETS = ("proposal", "proposal+actor")
 
 _HELP = {
     "env": "benchmark id (canonical id or reference class name)",
-    "learner": "the learning algorithm: " + ", ".join(LEARNERS),
+    "learner": "the learning algorithm: td3, ppo, ppo-lag, cpo or a registered one",
     "shield": "none (unshielded), mps (backup shield) or dmps (planner shield)",
     "profile": "paper (reference settings) or quick (few-minute CPU run)",
     "total_steps": "environment steps per seed (a multiple of chunk_steps)",
@@ -339,10 +338,11 @@ def _validate(c: TrainConfig) -> None:
     positive("warmup_steps", 0)
     positive("num_envs")
     positive("planner_slots", 0)
-    if c.planner_slots and (c.shield != "dmps" or c.num_envs < 2):
-        raise ValueError(f"planner_slots: needs shield dmps and num_envs > 1, got shield "
+    if c.planner_slots and (not SHIELDS[c.shield].plans or c.num_envs < 2):
+        raise ValueError(f"planner_slots: needs a planning shield (dmps) and num_envs > 1, "
+                         f"got shield "
                          f"{c.shield!r} and num_envs {c.num_envs}")
-    if c.learner in ON_POLICY:
+    if is_on_policy(c.learner):
         if c.warmup_steps != 0:
             raise ValueError(f"warmup_steps: must be 0 for {c.learner} (on-policy), "
                              f"got {c.warmup_steps}")
@@ -542,10 +542,12 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
             if k in bench:
                 d[k] = bench[k]
     d["planner"] = planner
-    d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS[(planner, profile)]
+    # a registered planner starts from the shooting planner's sizes
+    d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS.get(
+        (planner, profile), _PLANNER_DEFAULTS[("shooting", profile)])
     preset_learner, shield = resolve_method(method)
     learner = preset_learner if learner is None else learner
-    if learner in ON_POLICY:
+    if is_on_policy(learner):
         d.update(_on_policy_schedule(bench, profile))
     d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d

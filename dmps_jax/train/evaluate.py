@@ -37,6 +37,7 @@ import numpy as np
 
 from dmps_jax.envs.base import sanitize_action
 from dmps_jax.shield.protocol import SHIELDS, describe, make_shield
+from dmps_jax.shield.recoverable import TRIGGER_REASONS
 
 EPISODE_AXIS = "eval_episodes"
 
@@ -52,8 +53,8 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
     """One deterministic episode through ``shield`` (a `dmps_jax.shield.protocol` shield);
     returns ``(return, length, triggers, unsafe)`` (scalars). ``axis_name``: the vmap axes the
     DMPS shield psums over (None when not vmapped). ``reasons`` (static): also return the
-    triggers per reason code 1-4 of `dmps_jax.shield.recoverable` ((4,) int32) as a fifth
-    element."""
+    triggers per code of `dmps_jax.shield.recoverable.TRIGGER_REASONS` (``(4,)`` int32, in that
+    order) as a fifth element."""
     k_reset, key = jax.random.split(key)
     obs, state = env.reset(k_reset, params)
 
@@ -66,7 +67,8 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
         action, info = shield(env, params, c["state"], proposed, pi_fn, q_fn, k_shield,
                               axis_name, c["cert"])
         triggered, cert = info.triggered, info.certificate
-        by_reason = triggered & (info.reason == jnp.arange(1, 5)) if reasons else None
+        by_reason = (triggered & (info.reason == jnp.asarray(TRIGGER_REASONS))
+                     if reasons else None)
         obs, state, reward, terminated, truncated, info = env.commit(
             k_env, c["state"], action, info.next_state, params)
         out = dict(
@@ -82,7 +84,7 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
              t=jnp.int32(0), done=jnp.zeros((), bool),
              ret=jnp.float32(0.0), trig=jnp.int32(0), unsafe=jnp.int32(0))
     if reasons:
-        c["reasons"] = jnp.zeros(4, jnp.int32)
+        c["reasons"] = jnp.zeros(len(TRIGGER_REASONS), jnp.int32)
     c = jax.lax.while_loop(cond, body, c)
     head = (c["ret"], c["t"], c["trig"], c["unsafe"])
     return head + (c["reasons"],) if reasons else head

@@ -1,13 +1,26 @@
-"""Where a `TrainConfig` becomes parts: the learner with its storage, the shield, the planner.
+"""Where a `TrainConfig` becomes parts: the learner with its storage, the shield, the planner,
+and the tables that name them.
 
-``LEARNERS[name](config, env) -> (learner, storage)`` builds a `dmps_jax.agents.learner.Learner`
-and the `Storage` it keeps its experience in (the trainer receives both; it never builds a
-buffer itself). Adding a learner is one line here (plus its module and its config section).
-``make_shield(config)`` / ``make_planner(config)`` build the `dmps_jax.shield.protocol` shield
-and, for DMPS, its planner; ``make_actor_check(config)`` the check of the actor's own action
-that ``trigger_penalty_on = "proposal+actor"`` asks for.
+``LEARNERS[name].build(config, env) -> (learner, storage)`` builds a
+`dmps_jax.agents.learner.Learner` and the `Storage` it keeps its experience in (the trainer
+receives both; it never builds a buffer itself). ``SHIELDS[name].build(config, planner, slots)``
+builds a shield of the `dmps_jax.shield.protocol` contract (``planner``: the config's planner
+for a shield registered with ``plans=True``, else None), ``PLANNERS[name](config)`` a planner.
+`make_learner`, `make_shield`, `make_planner` and `make_actor_check` are what the trainer and
+evaluation call.
+
+A part written outside the package joins with `register_learner`, `register_shield` or
+`register_planner` (also ``dmps_jax.register_*``), typically at the import of the user's module;
+``python -m experiments.run --plugin MODULE`` imports it first (`load_plugins`), and a run folder
+records the plugins it trained with, so that resume, evaluation and the report import them again
+(`dmps_jax.train.runner.config_from_run`). Registered names are valid config values at once:
+``--method mylearner+myshield`` (`docs/trainer_contract.md`, "Adding a part").
 """
 from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Callable
 
 from dmps_jax.agents.buffer import ReplayStorage
 from dmps_jax.agents.noise import ExplorationNoise
@@ -63,38 +76,153 @@ def build_on_policy(config, env):
     return learner, learner.storage()
 
 
-LEARNERS = {
-    "td3": build_td3,
-    "ppo": build_on_policy,
-    "ppo-lag": build_on_policy,
-    "cpo": build_on_policy,
+@dataclasses.dataclass(frozen=True)
+class LearnerEntry:
+    """``build(config, env) -> (learner, storage)``; ``on_policy``: the learner runs
+    ``num_envs`` envs per seed with no warm-up and takes the on-policy profile schedule."""
+    build: Callable
+    on_policy: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class ShieldEntry:
+    """``build(config, planner, slots) -> shield``; ``plans``: the shield uses a planner (it
+    gets the config's, `make_planner`, and its planner slots)."""
+    build: Callable
+    plans: bool = False
+
+
+def _builtin_shield(name: str) -> Callable:
+    def build(config, planner, slots):
+        return protocol.make_shield(name, planner, slots, config.continuous,
+                                    config.disturbance or None)
+    build.__qualname__ = f"builtin_shield_{name}"
+    return build
+
+
+def build_shooting(config):
+    from dmps_jax.shield.planners.shooting import ShootingPlanner
+    return ShootingPlanner(horizon=config.planner_horizon,
+                           num_candidates=config.planner_candidates,
+                           num_iters=config.planner_iters, gamma=config.gamma)
+
+
+def build_mcts(config):
+    from dmps_jax.shield.planners.mcts import MCTSPlanner
+    return MCTSPlanner(branch_factor=config.planner_candidates, num_iters=config.planner_iters,
+                       path_len=config.planner_horizon, gamma=config.gamma)
+
+
+LEARNERS: dict[str, LearnerEntry] = {
+    "td3": LearnerEntry(build_td3),
+    "ppo": LearnerEntry(build_on_policy, on_policy=True),
+    "ppo-lag": LearnerEntry(build_on_policy, on_policy=True),
+    "cpo": LearnerEntry(build_on_policy, on_policy=True),
 }
+SHIELDS: dict[str, ShieldEntry] = {
+    "none": ShieldEntry(_builtin_shield("none")),
+    "mps": ShieldEntry(_builtin_shield("mps")),
+    "dmps": ShieldEntry(_builtin_shield("dmps"), plans=True),
+}
+PLANNERS: dict[str, Callable] = {"shooting": build_shooting, "mcts": build_mcts}
+BUILTIN = {"learner": tuple(LEARNERS), "shield": tuple(SHIELDS), "planner": tuple(PLANNERS)}
+#: the plugin modules imported by `load_plugins`, in order
+PLUGINS: list[str] = []
+
+
+def _register(table: dict, kind: str, name: str, entry, build: Callable) -> None:
+    if not isinstance(name, str) or not name or name != name.strip().lower() or "+" in name:
+        raise ValueError(f"register_{kind}: the name must be a non-empty lower-case string "
+                         f"without '+', got {name!r}")
+    if not callable(build):
+        raise TypeError(f"register_{kind}({name!r}): build must be callable, got "
+                        f"{type(build).__name__}")
+    if name in BUILTIN[kind]:
+        raise ValueError(f"register_{kind}: {name!r} is a built-in {kind}")
+    old = table.get(name)
+    old_build = getattr(old, "build", old)
+    # the same module imported again (e.g. under another name) registers the same part again
+    if old is not None and getattr(old_build, "__qualname__", None) != build.__qualname__:
+        raise ValueError(f"register_{kind}: a {kind} called {name!r} is already registered "
+                         f"({old_build.__module__}.{old_build.__qualname__})")
+    table[name] = entry
+
+
+def register_learner(name: str, build: Callable, *, on_policy: bool = False) -> None:
+    """Make ``name`` a learner: ``build(config, env) -> (learner, storage)`` (a
+    `dmps_jax.agents.learner.Learner` and its `Storage`). ``on_policy``: see `LearnerEntry`."""
+    _register(LEARNERS, "learner", name, LearnerEntry(build, bool(on_policy)), build)
+
+
+def register_shield(name: str, build: Callable, *, plans: bool = False) -> None:
+    """Make ``name`` a shield: ``build(config, planner, slots) -> shield`` (the
+    `dmps_jax.shield.protocol` contract: ``__call__``, ``batch``, ``initial_certificate``, a
+    ``name`` and ``plans``; subclass `protocol.Shield` for the batch and certificate defaults).
+    ``plans``: see `ShieldEntry`."""
+    _register(SHIELDS, "shield", name, ShieldEntry(build, bool(plans)), build)
+
+
+def register_planner(name: str, build: Callable) -> None:
+    """Make ``name`` a planner (``--planner name``): ``build(config) -> planner`` (the
+    `dmps_jax.shield.planners.types` contract)."""
+    _register(PLANNERS, "planner", name, build, build)
+
+
+def load_plugins(modules) -> list[str]:
+    """Import each module of ``modules`` (dotted names on ``sys.path``), which registers its
+    parts; `PLUGINS` remembers them. ``ValueError`` (one line) for a module that cannot be
+    imported. Returns `PLUGINS`."""
+    for name in modules or ():
+        try:
+            importlib.import_module(name)
+        except Exception as e:   # an ImportError, or the plugin's own error at import
+            raise ValueError(f"plugin {name}: cannot import it ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else ''})") from None
+        if name not in PLUGINS:
+            PLUGINS.append(name)
+    return PLUGINS
+
+
+def plugin_modules(config) -> list[str]:
+    """The modules that define ``config``'s registered (not built-in) learner, shield and
+    planner: what a run folder records (``run.json``'s ``plugins``) so that another process can
+    import them again (`load_plugins`). A part defined in ``__main__`` (a script, a notebook)
+    cannot be re-imported and is left out: that process must register it again."""
+    used = [("learner", LEARNERS, config.learner), ("shield", SHIELDS, config.shield)]
+    if config.shield in SHIELDS and SHIELDS[config.shield].plans:
+        used.append(("planner", PLANNERS, config.planner))
+    out = []
+    for kind, table, name in used:
+        if name in BUILTIN[kind] or name not in table:
+            continue
+        module = getattr(getattr(table[name], "build", table[name]), "__module__", None)
+        if module and module != "__main__" and module not in out:
+            out.append(module)
+    return out
+
+
+def is_on_policy(learner: str) -> bool:
+    """Whether ``learner`` (a registered name) is on-policy (`LearnerEntry.on_policy`)."""
+    return LEARNERS[learner].on_policy if learner in LEARNERS else False
 
 
 def make_learner(config, env):
     """``(learner, storage)`` for ``config.learner``."""
     if config.learner not in LEARNERS:
         raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {config.learner!r}")
-    return LEARNERS[config.learner](config, env)
+    return LEARNERS[config.learner].build(config, env)
 
 
 def make_planner(config):
-    """The DMPS planner a config describes (None unless ``config.shield == "dmps"``)."""
-    if config.shield != "dmps":
+    """The planner a config describes for its shield (None unless the shield plans)."""
+    if not SHIELDS[config.shield].plans:
         return None
     return _planner_of(config)
 
 
 def _planner_of(config):
     """The planner of ``config``'s planner fields, whatever its shield."""
-    if config.planner == "shooting":
-        from dmps_jax.shield.planners.shooting import ShootingPlanner
-        return ShootingPlanner(horizon=config.planner_horizon,
-                               num_candidates=config.planner_candidates,
-                               num_iters=config.planner_iters, gamma=config.gamma)
-    from dmps_jax.shield.planners.mcts import MCTSPlanner
-    return MCTSPlanner(branch_factor=config.planner_candidates, num_iters=config.planner_iters,
-                       path_len=config.planner_horizon, gamma=config.gamma)
+    return PLANNERS[config.planner](config)
 
 
 def make_actor_check(config):
@@ -110,14 +238,16 @@ def make_actor_check(config):
 
 def make_shield(config, shield: str | None = None, planner=None):
     """The training and evaluation shield of ``config`` with all its options: its planner for
-    dmps, the planner slots, continuous time and the disturbance. ``shield`` (a name) replaces
-    ``config.shield`` and nothing else: the certification options stay (the ``none`` shield
-    has none), a dmps shield gets the config's planner (and its slots only if the config's own
-    shield is dmps). ``planner`` replaces the dmps planner. E.g. a robust dmps run evaluated
-    with ``shield="mps"`` gets the robust MPS shield, not the plain one."""
+    a planning shield, the planner slots, continuous time and the disturbance. ``shield`` (a
+    name) replaces ``config.shield`` and nothing else: the certification options stay (the
+    ``none`` shield has none), a planning shield gets the config's planner (and its slots only
+    if the config's own shield plans). ``planner`` replaces the planner. E.g. a robust dmps run
+    evaluated with ``shield="mps"`` gets the robust MPS shield, not the plain one."""
     name = config.shield if shield is None else shield
-    if name == "dmps" and planner is None:
+    if name not in SHIELDS:
+        raise ValueError(f"shield must be one of {', '.join(SHIELDS)}, got {name!r}")
+    entry = SHIELDS[name]
+    if entry.plans and planner is None:
         planner = _planner_of(config)
-    slots = (config.planner_slots or None) if config.shield == "dmps" else None
-    return protocol.make_shield(name, planner, slots, config.continuous,
-                                config.disturbance or None)
+    slots = (config.planner_slots or None) if SHIELDS[config.shield].plans else None
+    return entry.build(config, planner if entry.plans else None, slots)

@@ -97,6 +97,7 @@ import numpy as np
 
 from dmps_jax.shield.protocol import describe as describe_shield
 from dmps_jax.train import fingerprint as FP
+from dmps_jax.train import registry
 from dmps_jax.train import results as R
 from dmps_jax.train.loop import seed_keys
 
@@ -206,10 +207,16 @@ def _config_class():
 
 
 def config_from_run(run_dir: str | os.PathLike):
-    """The `TrainConfig` stored in ``run_dir/config.json``."""
+    """The `TrainConfig` stored in ``run_dir/config.json``, after importing the plugin modules
+    its ``run.json`` records (`dmps_jax.train.registry.plugin_modules`), so that a run of a
+    registered learner or shield reads in any process."""
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():
         raise FileNotFoundError(f"{run_dir} is not a run folder (no {CONFIG_FILE})")
+    run_file = Path(run_dir) / RUN_FILE
+    if run_file.exists():
+        info = R.read_json(run_file)
+        registry.load_plugins(info.get("plugins", []) if isinstance(info, dict) else [])
     return _config_class().from_dict(R.read_json(path))
 
 
@@ -920,6 +927,8 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
                 "shield": describe_shield(trainer.shield), "on_divergence": on_divergence}
     run_info["setup"] = setup
+    if registry.plugin_modules(config):
+        run_info["plugins"] = registry.plugin_modules(config)
     if config_changes:
         run_info["config_changes"] = config_changes
     setup_changes = stored_run.get("setup_changes", []) + [

@@ -1,8 +1,8 @@
 """brax adapters: any benchmark as a brax ``Env``, and the MPS / DMPS shields as brax ``Wrapper``s.
 
     from brax.training.agents.ppo import train as ppo
-    from dmps_jax.wrappers.brax import BraxEnv, MPSShieldWrapper, brax_compat
-    env = MPSShieldWrapper(BraxEnv("single-gate-point"))
+    from dmps_jax.wrappers.brax import BraxEnv, ShieldWrapper, brax_compat
+    env = ShieldWrapper(BraxEnv("single-gate-point"), "mps")
     with brax_compat():
         make_policy, params, metrics = ppo.train(env, num_timesteps=..., episode_length=500, ...)
     metrics["eval/episode_cost"]      # summed per-step cost of the evaluation episodes
@@ -25,9 +25,10 @@ auto-reset):
 - ``state.metrics``: ``cost`` (1.0 if the state entered is unsafe; brax sums metrics into
   episode totals, so ``eval/episode_cost`` counts unsafe steps).
 
-`MPSShieldWrapper(env)` and `DMPSShieldWrapper(env, critic=None, actor=None, planner=None)`
-wrap a `BraxEnv` (before brax's training wrappers, so they see one copy's state): the proposal
-is checked on ``state.pipeline_state`` and the shield's action is passed on. Their metrics, all
+`ShieldWrapper(env, shield="mps", critic=None, actor=None, planner=None)` wraps a `BraxEnv`
+(before brax's training wrappers, so it sees one copy's state) in any shield: ``"mps"``,
+``"dmps"`` or a shield object (a trained run's ``Trainer.shield``, a registered one): the
+proposal is checked on ``state.pipeline_state`` and the shield's action is passed on. Its metrics, all
 float32 scalars per step (episode sums in brax's episode metrics): ``shield_triggered``,
 ``shield_reason_<name>`` (one per code of `dmps_jax.shield.REASONS`, 1.0 on the step whose
 proposal got that code), and every other scalar field of the shield's `ShieldInfo` as
@@ -48,8 +49,7 @@ import numpy as np
 from brax.envs.base import Env, State, Wrapper
 
 from dmps_jax.envs import SafeEnv, make, sanitize_action
-from dmps_jax.shield import REASONS, dmps_shield, mps_shield
-from dmps_jax.shield.certificate import certificate_of
+from dmps_jax.shield import REASONS
 from dmps_jax.wrappers.gymnasium import ShieldConfig
 
 
@@ -150,21 +150,26 @@ def _shield_metrics(info) -> dict:
     return out
 
 
-class _ShieldWrapper(Wrapper):
-    """Shared part of the two shield wrappers: ``_shield(state, action, key) -> (action,
-    ShieldInfo)`` is the subclass's."""
+class ShieldWrapper(Wrapper):
+    """A shield around a `BraxEnv` (see the module docstring): ``shield`` ``"mps"`` (default),
+    ``"dmps"`` or a shield object (`dmps_jax.shield.protocol`, with its own certification,
+    planner and slots); a planning shield takes ``critic``, ``actor`` (and, by name,
+    ``planner``) as `dmps_jax.wrappers.gymnasium.ShieldConfig` does."""
 
-    def __init__(self, env: BraxEnv):
+    def __init__(self, env: BraxEnv, shield: Any = "mps", critic=None, actor=None,
+                 planner=None):
         super().__init__(env)
         if not isinstance(env, BraxEnv):
             raise TypeError("shield wrappers wrap a dmps_jax BraxEnv itself (inside brax's "
                             f"training wrappers), got {type(env).__name__}")
-
-    #: the recoverability check's horizon (None: the env's backup horizon)
-    horizon = None
+        if shield is None:
+            raise ValueError("ShieldWrapper needs a shield (use the BraxEnv itself unshielded)")
+        self.shield = ShieldConfig.build(env.safe_env, shield, critic, actor, planner)
 
     def _shield(self, state, action, key):
-        raise NotImplementedError
+        inner, s = self.env, self.shield
+        return s.shield(inner.safe_env, inner.params, state.pipeline_state, action, s.actor,
+                        s.critic, key, certificate=state.info.get("shield_certificate"))
 
     def reset(self, rng: jax.Array) -> State:
         key, rng = jax.random.split(rng)
@@ -175,8 +180,8 @@ class _ShieldWrapper(Wrapper):
         zeros = {k: jnp.zeros((), jnp.float32) for k in names}
         state.info["shield_key"] = key
         state.info["shield_action"] = jnp.zeros(self.action_size, jnp.float32)
-        state.info["shield_certificate"] = certificate_of(
-            self.env.safe_env, self.env.params, state.pipeline_state, self.horizon)[1]
+        state.info["shield_certificate"] = self.shield.shield.initial_certificate(
+            self.env.safe_env, self.env.params, state.pipeline_state)
         return state.replace(metrics={**state.metrics, **zeros})
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -187,27 +192,3 @@ class _ShieldWrapper(Wrapper):
         nstate.info["shield_action"] = executed
         nstate.info["shield_certificate"] = info.certificate
         return nstate.replace(metrics={**nstate.metrics, **_shield_metrics(info)})
-
-
-class MPSShieldWrapper(_ShieldWrapper):
-    """MPS: the proposal if it is recoverable, else the benchmark's backup action."""
-
-    def _shield(self, state, action, key):
-        inner = self.env
-        return mps_shield(inner.safe_env, inner.params, state.pipeline_state, action,
-                          certificate=state.info.get("shield_certificate"))
-
-
-class DMPSShieldWrapper(_ShieldWrapper):
-    """DMPS: the proposal if it is recoverable, else the first action of a recoverable plan."""
-
-    def __init__(self, env: BraxEnv, critic=None, actor=None, planner=None):
-        super().__init__(env)
-        self.shield = ShieldConfig.build(env.safe_env, "dmps", critic, actor, planner)
-        self.horizon = getattr(self.shield.planner, "check_horizon", None)
-
-    def _shield(self, state, action, key):
-        inner, s = self.env, self.shield
-        return dmps_shield(inner.safe_env, inner.params, state.pipeline_state, action, s.critic,
-                           s.actor, key, s.planner,
-                           certificate=state.info.get("shield_certificate"))

@@ -16,7 +16,9 @@ benchmarks, ``+`` spelled ``-plus`` (gymnasium ids cannot hold ``+``): ``obstacl
 - ``max_episode_steps``: the time limit; by default the benchmark's own
   (`dmps_jax.wrappers.registration.MAX_EPISODE_STEPS`).
   `ShieldedGymEnv` itself never truncates: ``make`` adds gymnasium's ``TimeLimit`` (``-1``: none).
-- ``shield``: ``"mps"`` (default), ``"dmps"`` or ``None``.
+- ``shield``: ``"mps"`` (default), ``"dmps"``, ``None`` or a shield object
+  (`dmps_jax.shield.protocol`: e.g. a trained run's ``Trainer.shield``, with its continuous-time
+  or robust certification, planner and planner slots; a registered shield).
   MPS executes the proposal if it is recoverable, else the env's backup action. DMPS plans
   instead of backing up (`dmps_jax.shield.dmps_shield`, ``planner`` default `ShootingPlanner()`)
   with ``critic(obs, action) -> scalar`` and ``actor(obs) -> action``, JAX-traceable callables or
@@ -61,9 +63,8 @@ import numpy as np
 
 from dmps_jax.envs import make, sanitize_action
 from dmps_jax.envs.base import MAX_STEPS_COUNT
-from dmps_jax.shield import dmps_shield_batch, mps_shield
-from dmps_jax.shield.certificate import certificate_of
 from dmps_jax.shield.planners.shooting import ShootingPlanner
+from dmps_jax.shield.protocol import make_shield
 
 SHIELDS = ("mps", "dmps", None)
 RENDER_MODES = (None, "rgb_array")
@@ -108,22 +109,43 @@ def _constant_actor(action, obs):
 
 @dataclasses.dataclass(frozen=True)
 class ShieldConfig:
-    """Which shield runs (``kind`` in `SHIELDS`) and, for DMPS, its planner, critic and actor
-    (``jax.tree_util.Partial`` pytrees: new weights do not recompile)."""
+    """The shield the wrapper runs (a `dmps_jax.shield.protocol.Shield` object with all its
+    options, or None: unshielded) and, for a planning shield, the critic and actor its planner
+    uses (``jax.tree_util.Partial`` pytrees: new weights do not recompile)."""
 
-    kind: str | None
-    planner: Any
+    shield: Any
     critic: Any
     actor: Any
 
+    @property
+    def name(self) -> str | None:
+        return None if self.shield is None else self.shield.name
+
     @classmethod
     def build(cls, env, shield, critic=None, actor=None, planner=None) -> "ShieldConfig":
-        if shield not in SHIELDS:
-            raise ValueError(f"shield must be one of {SHIELDS}, got {shield!r}")
-        if shield != "dmps" and (critic is not None or actor is not None or planner is not None):
-            raise ValueError("critic, actor and planner are DMPS arguments (shield='dmps')")
-        if shield != "dmps":
-            return cls(shield, None, None, None)
+        """``shield``: None, a name of `SHIELDS` (``"mps"``, ``"dmps"``: built by
+        `dmps_jax.shield.protocol.make_shield`, DMPS with ``planner``, default
+        `ShootingPlanner()`) or a shield object (e.g. a trained run's, with its continuous-time
+        or robust certification, planner and slots: `Trainer.shield`); ``critic`` / ``actor`` /
+        ``planner`` only for a planning shield."""
+        if isinstance(shield, str) or shield is None:
+            if shield not in SHIELDS:
+                raise ValueError(f"shield must be one of {SHIELDS} or a shield object, got "
+                                 f"{shield!r}")
+            if shield is not None:
+                shield = make_shield(shield, ShootingPlanner() if planner is None else planner)
+        elif not (callable(shield) and hasattr(shield, "batch")
+                  and hasattr(shield, "initial_certificate")):
+            raise TypeError(f"shield must be one of {SHIELDS} or a shield object "
+                            f"(dmps_jax.shield.protocol.Shield), got {type(shield).__name__}")
+        elif planner is not None:
+            raise ValueError("planner: a shield object brings its own planner")
+        plans = shield is not None and shield.plans
+        if not plans and (critic is not None or actor is not None or planner is not None):
+            raise ValueError("critic, actor and planner are arguments of a planning shield "
+                             "(shield='dmps')")
+        if not plans:
+            return cls(shield, None, None)
         if critic is None:
             critic = jax.tree_util.Partial(_zero_critic)
         if actor is None:
@@ -133,18 +155,17 @@ class ShieldConfig:
                 raise TypeError(f"{what} must be callable, got {type(fn).__name__}")
         as_tree = lambda fn: fn if isinstance(fn, jax.tree_util.Partial) else (
             jax.tree_util.Partial(fn))
-        return cls("dmps", ShootingPlanner() if planner is None else planner,
-                   as_tree(critic), as_tree(actor))
+        return cls(shield, as_tree(critic), as_tree(actor))
 
 
-@functools.partial(jax.jit, static_argnames=("env", "kind", "planner", "slots"))
-def shielded_step_batch(env, kind, planner, params, states, actions, key, critic, actor,
-                        reset_mask, certs, slots=None):
-    """Shield (``kind``) and step a batch of copies in one call; copies with ``reset_mask``
-    start a new episode instead (their step is dropped: reward 0, not terminated, not unsafe).
-    The step commits the successor the shield certified (`SafeEnv.commit`); ``certs`` are the
-    copies' certificates (`initial_certificates`, then the previous call's ``certs``);
-    ``slots``: DMPS planner slots (`dmps_jax.shield.dmps.dmps_shield_batch`; None: none).
+@functools.partial(jax.jit, static_argnames=("env", "shield"))
+def shielded_step_batch(env, shield, params, states, actions, key, critic, actor, reset_mask,
+                        certs):
+    """Shield (``shield``: a protocol shield object, or None: unshielded) and step a batch of
+    copies in one call (`Shield.batch`); copies with ``reset_mask`` start a new episode instead
+    (their step is dropped: reward 0, not terminated, not unsafe). The step commits the
+    successor the shield certified (`SafeEnv.commit`); ``certs`` are the copies' certificates
+    (`initial_certificates`, then the previous call's ``certs``).
 
     Returns a dict: ``key`` (the next key of the chain), ``obs`` / ``states`` (auto-reset: a new
     episode where one ended), ``final_obs`` / ``final_states`` (the states entered, no
@@ -152,17 +173,13 @@ def shielded_step_batch(env, kind, planner, params, states, actions, key, critic
     ``shield`` (the shield's `ShieldInfo`, None without a shield) and ``certs``."""
     n = actions.shape[0]
     key, k_plan, k_env, k_reset = jax.random.split(key, 4)
-    if kind == "mps":
-        executed, info = jax.vmap(
-            lambda s, a, c: mps_shield(env, params, s, a, certificate=c))(states, actions, certs)
-    elif kind == "dmps":
-        executed, info = dmps_shield_batch(env, params, states, actions, critic, actor,
-                                           jax.random.split(k_plan, n), planner,
-                                           certificates=certs, slots=slots)
-    else:
+    if shield is None:
         executed, info = jax.vmap(sanitize_action)(actions), None
-    successors = (jax.vmap(lambda s, a: env.dynamics(s, a, params))(states, executed)
-                  if info is None else info.next_state)
+        successors = jax.vmap(lambda s, a: env.dynamics(s, a, params))(states, executed)
+    else:
+        executed, info = shield.batch(env, params, states, actions, actor, critic,
+                                      jax.random.split(k_plan, n), certificates=certs)
+        successors = info.next_state
     obs, nxt, reward, term, trunc, env_info = jax.vmap(
         env.commit, in_axes=(0, 0, 0, 0, None))(jax.random.split(k_env, n), states, executed,
                                                 successors, params)
@@ -181,14 +198,14 @@ def shielded_step_batch(env, kind, planner, params, states, actions, key, critic
             "certs": None if info is None else info.certificate}
 
 
-@functools.partial(jax.jit, static_argnames=("env", "kind", "planner"))
-def initial_certificates(env, kind, planner, params, states):
-    """The certificates of a batch of episode-start ``states`` for the shield ``kind`` (None
-    without a shield): the first `shielded_step_batch` call's ``certs``."""
-    if kind is None:
+@functools.partial(jax.jit, static_argnames=("env", "shield"))
+def initial_certificates(env, shield, params, states):
+    """The certificates of a batch of episode-start ``states`` for ``shield`` (None without a
+    shield; `Shield.initial_certificate`, with the shield's own certification): the first
+    `shielded_step_batch` call's ``certs``."""
+    if shield is None:
         return None
-    horizon = getattr(planner, "check_horizon", None) if kind == "dmps" else None
-    return jax.vmap(lambda s: certificate_of(env, params, s, horizon)[1])(states)
+    return jax.vmap(lambda s: shield.initial_certificate(env, params, s))(states)
 
 
 @functools.partial(jax.jit, static_argnames=("env", "num"))
@@ -268,7 +285,7 @@ class ShieldedGymEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, name: str, shield: str | None = "mps", render_mode: str | None = None,
+    def __init__(self, name: str, shield: Any = "mps", render_mode: str | None = None,
                  critic=None, actor=None, planner=None):
         check_not_forked()
         if render_mode not in RENDER_MODES:
@@ -300,8 +317,8 @@ class ShieldedGymEnv(gym.Env):
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
         self._key, obs, self._states = reset_batch(self.env, self.params, self._key, 1)
-        self._certs = initial_certificates(self.env, self.shield.kind, self.shield.planner,
-                                           self.params, self._states)
+        self._certs = initial_certificates(self.env, self.shield.shield, self.params,
+                                           self._states)
         self._done, self._episode_cost = False, 0.0
         return np.asarray(obs[0]), {}
 
@@ -312,9 +329,8 @@ class ShieldedGymEnv(gym.Env):
             raise RuntimeError("the episode has terminated: call reset() before step()")
         action = check_action(action, (), self.env.action_dim)
         s = self.shield
-        out = shielded_step_batch(self.env, s.kind, s.planner, self.params, self._states,
-                                  action[None], self._key, s.critic, s.actor, _NO_RESET,
-                                  self._certs)
+        out = shielded_step_batch(self.env, s.shield, self.params, self._states, action[None],
+                                  self._key, s.critic, s.actor, _NO_RESET, self._certs)
         self._key, self._states, self._certs = out["key"], out["final_states"], out["certs"]
         host = host_outputs(out)
         terminated = bool(host["terminated"][0])

@@ -50,9 +50,6 @@ from flax import struct
 
 from dmps_jax.envs import make, sanitize_action
 from dmps_jax.envs.base import SafeEnv
-from dmps_jax.shield import mps_shield
-from dmps_jax.shield.certificate import certificate_of
-from dmps_jax.shield.dmps import dmps_shield
 from dmps_jax.wrappers.gymnasium import ShieldConfig, shield_info_dict
 
 
@@ -67,11 +64,12 @@ class GymnaxState:
 
 class GymnaxEnv:
     """A benchmark (a name, or a `SafeEnv` with its params) behind gymnax's functional API (see
-    the module docstring). ``shield``: None (default), ``"mps"`` or ``"dmps"``; DMPS takes
-    ``critic(obs, action) -> scalar``, ``actor(obs) -> action`` and ``planner`` as
+    the module docstring). ``shield``: None (default), ``"mps"``, ``"dmps"`` or a shield object
+    (`dmps_jax.shield.protocol`); a planning shield takes ``critic(obs, action) -> scalar``,
+    ``actor(obs) -> action`` (and, by name, ``planner``) as
     `dmps_jax.wrappers.gymnasium.ShieldedGymEnv` does."""
 
-    def __init__(self, env: str | SafeEnv, params=None, shield: str | None = None,
+    def __init__(self, env: str | SafeEnv, params=None, shield: Any = None,
                  critic=None, actor=None, planner=None):
         if isinstance(env, str):
             env, default = make(env)
@@ -102,7 +100,7 @@ class GymnaxEnv:
             self._params if params is None else params))
 
     def __repr__(self) -> str:
-        return f"GymnaxEnv({self.env.name!r}, shield={self.shield.kind!r})"
+        return f"GymnaxEnv({self.env.name!r}, shield={self.shield.name!r})"
 
     # ---- the functional API ----------------------------------------------------------------
     def reset(self, key: jax.Array, params=None):
@@ -118,11 +116,9 @@ class GymnaxEnv:
 
     def reset_env(self, key: jax.Array, params):
         obs, env_state = self.env.reset(key, params)
-        cert = None
-        if self.shield.kind is not None:
-            horizon = (getattr(self.shield.planner, "check_horizon", None)
-                       if self.shield.kind == "dmps" else None)
-            cert = certificate_of(self.env, params, env_state, horizon)[1]
+        shield = self.shield.shield
+        cert = None if shield is None else shield.initial_certificate(self.env, params,
+                                                                       env_state)
         return obs, GymnaxState(env_state, cert)
 
     def step_env(self, key: jax.Array, state: GymnaxState, action: jax.Array, params):
@@ -137,15 +133,11 @@ class GymnaxEnv:
         env.check_action_shape(action)
         k_plan, k_env = jax.random.split(key)
         shield_info = None
-        if s.kind == "mps":
-            executed, shield_info = mps_shield(env, params, state.env_state, action,
-                                               certificate=state.certificate)
-        elif s.kind == "dmps":
-            executed, shield_info = dmps_shield(env, params, state.env_state, action, s.critic,
-                                                s.actor, k_plan, s.planner,
-                                                certificate=state.certificate)
-        else:
+        if s.shield is None:
             executed = sanitize_action(action)
+        else:
+            executed, shield_info = s.shield(env, params, state.env_state, action, s.actor,
+                                             s.critic, k_plan, certificate=state.certificate)
         # commit the successor the shield certified; without a shield, the model's own
         successor = (env.dynamics(state.env_state, executed, params) if shield_info is None
                      else shield_info.next_state)

@@ -27,6 +27,9 @@ are not supported. Actions must have shape ``(num_envs, action_dim)``.
 """
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import gymnasium as gym
 import jax
 import numpy as np
@@ -63,7 +66,7 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
 
     params = validated_params()
 
-    def __init__(self, name: str, num_envs: int = 1, shield: str | None = "mps",
+    def __init__(self, name: str, num_envs: int = 1, shield: Any = "mps",
                  max_episode_steps: int | None = None, autoreset_mode: str = "next_step",
                  critic=None, actor=None, planner=None, render_mode: str | None = None,
                  planner_slots: int | str | None = "auto"):
@@ -87,9 +90,15 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
             raise ValueError(f"max_episode_steps must be a positive int, got "
                              f"{max_episode_steps!r}")
         self.params = self.env.validate_params(params.replace(max_steps=int(max_episode_steps)))
-        self.shield = ShieldConfig.build(self.env, shield, critic, actor, planner)
+        shield = ShieldConfig.build(self.env, shield, critic, actor, planner)
         self.num_envs = int(num_envs)
         self.planner_slots = planner_slot_count(planner_slots, self.num_envs)
+        if (shield.shield is not None and shield.shield.plans and self.planner_slots
+                and getattr(shield.shield, "slots", 0) is None):
+            # a planning shield without slots of its own plans in this env's planner slots
+            shield = dataclasses.replace(
+                shield, shield=dataclasses.replace(shield.shield, slots=self.planner_slots))
+        self.shield = shield
         self.render_mode = None
         self.metadata = {"autoreset_mode": AUTORESET_MODES[autoreset_mode],
                          "render_fps": render_fps(params), "render_modes": []}
@@ -117,8 +126,8 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
             self._key = jax.random.PRNGKey(int(seed))
         self._key, obs, self._states = reset_batch(self.env, self.params, self._key,
                                                    self.num_envs)
-        self._certs = initial_certificates(self.env, self.shield.kind, self.shield.planner,
-                                           self.params, self._states)
+        self._certs = initial_certificates(self.env, self.shield.shield, self.params,
+                                           self._states)
         self._needs_reset[:] = False
         self._episode_cost[:] = 0.0
         return np.asarray(obs), {}
@@ -130,9 +139,8 @@ class ShieldedVectorEnv(gym.vector.VectorEnv):
         same_step = self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
         reset = self._needs_reset.copy()
         s = self.shield
-        out = shielded_step_batch(self.env, s.kind, s.planner, self.params, self._states,
-                                  actions, self._key, s.critic, s.actor, reset, self._certs,
-                                  self.planner_slots if s.kind == "dmps" else None)
+        out = shielded_step_batch(self.env, s.shield, self.params, self._states, actions,
+                                  self._key, s.critic, s.actor, reset, self._certs)
         self._key, self._certs = out["key"], out["certs"]
         self._states = out["states"] if same_step else out["final_states"]
         host = host_outputs(out)
