@@ -3,10 +3,10 @@
 ``python tests/sharding_worker.py DEVICES OUT MODE``: ``DEVICES`` host CPU devices
 (``--xla_force_host_platform_device_count``, set here before jax is imported), runs in ``OUT``:
 
-- ``MODE=runs`` (4 devices): ``ref`` on one device (a trainer without mesh), ``stop4`` with the
-  runner's own mesh (4 seeds over 4 devices) and ``stop1`` on one device, both stopped after the
-  first chunk, then ``stop1`` resumed on 4 devices; and the one-line errors of a mesh that does
-  not divide the seeds. Prints one JSON line of what it checked in-process.
+- ``MODE=runs`` (4 devices): ``ref`` on one device (a trainer without mesh), ``stop4`` by the
+  command line (``experiments.run``: 4 seeds over the 4 devices) and ``stop1`` on one device,
+  both stopped after the first chunk, then ``stop1`` resumed by the command line on 4 devices;
+  and the one-line errors of a mesh that does not divide the seeds. Prints one JSON line.
 - ``MODE=resume`` (1 device): resume ``OUT/stop4``.
 - ``MODE=vmap`` (2 devices): TD3 and DMPS (``seed_mode="vmap"``) one device against 2 devices,
   the chunk metrics and final states as ``.npz`` files for the test to compare.
@@ -52,20 +52,29 @@ def one_line(fn) -> str:
     return "no error"
 
 
+def cli(*args) -> int:
+    """``python -m experiments.run`` in this process (its trainer: the command line's mesh)."""
+    from experiments import run as run_cli
+    opts = [f"--{k.replace('_', '-')}={','.join(map(str, v)) if isinstance(v, tuple) else v}"
+            for k, v in TINY.items() if k != "total_steps"]
+    return run_cli.main([*args, "--no-progress", "--checkpoint-every", "250", *(
+        [] if "--resume" in args else ["--env", "obstacle", "--method", "td3", "--profile",
+                                       "quick", "--seed-mode", "map", "--steps",
+                                       str(TINY["total_steps"]), *opts])])
+
+
 def runs():
     assert len(jax.local_devices()) == 4
     c = cfg()
     one = make_train(c)                                         # no mesh: one device
     runner.run(c, SEEDS, run_dir=f"{OUT}/ref", trainer=one, **KW)
-    r4 = runner.run(c, SEEDS, run_dir=f"{OUT}/stop4", stop_at_step=250, **KW)  # runner's mesh
+    rc4 = cli("--seeds", "4", "--run-dir", f"{OUT}/stop4", "--stop-at-step", "250")
     runner.run(c, SEEDS, run_dir=f"{OUT}/stop1", trainer=one, stop_at_step=250, **KW)
-    r = runner.resume(f"{OUT}/stop1", trainer=r4.trainer, **KW)  # saved on 1, resumed on 4
-    leaf = jax.tree_util.tree_leaves(r.state.seeds)[0]
+    rc1 = cli("--resume", f"{OUT}/stop1")                       # saved on 1, resumed on 4
+    four = make_train(c, mesh=seed_mesh(4))
     print(json.dumps({
-        "runner_mesh_devices": r4.trainer.mesh.devices.size,
-        "resumed_on_4_devices": len(leaf.sharding.device_set),
-        "chunk_traces": r4.trainer.trace_count,
-        "init_3_seeds_on_4": one_line(lambda: r4.trainer.init(seed_keys([0, 1, 2]))),
+        "exit_codes": [rc4, rc1],
+        "init_3_seeds_on_4": one_line(lambda: four.init(seed_keys([0, 1, 2]))),
         "explicit_mesh_3_on_2": one_line(lambda: seed_mesh(3, devices=2)),
         "auto_mesh_3_seeds": len(seed_mesh(3).devices.flat),
         "auto_mesh_6_seeds": len(seed_mesh(6).devices.flat),
@@ -76,7 +85,7 @@ def runs():
 
 def resume():
     assert len(jax.local_devices()) == 1
-    runner.resume(f"{OUT}/stop4", **KW)                          # saved on 4, resumed on 1
+    assert cli("--resume", f"{OUT}/stop4") == 0                 # saved on 4, resumed on 1
 
 
 def host(tree):

@@ -43,7 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 MESH_AXIS = "seed_shards"
 
 __all__ = ["MESH_AXIS", "check_divides", "describe", "largest_divisor", "mesh_note", "placed",
-           "runner_mesh", "seed_mesh", "shard_seeds", "state_shardings"]
+           "cli_mesh", "runner_mesh", "seed_mesh", "shard_seeds", "state_shardings"]
 
 
 def largest_divisor(n_seeds: int, n_devices: int) -> int:
@@ -94,6 +94,15 @@ def mesh_note(n_seeds: int, mesh: Mesh | None) -> str | None:
         return None
     return (f"note: {n_seeds} seed(s) over {used} of {n_local} local devices (seeds are sharded "
             f"evenly and not padded; {n_local} devices need a multiple of {n_local} seeds)")
+
+
+def cli_mesh(seeds, run_dir=None) -> Mesh | None:
+    """`runner_mesh` for a command line's ``seeds`` (a count, a list, or None on a resume: the
+    seeds stored in ``run_dir``)."""
+    from dmps_jax.train import runner
+    if seeds is None:
+        seeds = runner.check_resume(run_dir)[1] if run_dir is not None else 1
+    return runner_mesh(len(runner.seed_list(seeds)))
 
 
 def describe(mesh: Mesh | None, n_seeds: int | None = None) -> dict:
