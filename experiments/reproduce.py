@@ -305,10 +305,13 @@ def _option_value(v) -> str:
 
 
 def worker_command(cell: Cell, allow_setup_change: bool = False,
-                   plugins: Sequence[str] = ()) -> list[str]:
+                   plugins: Sequence[str] = (), tensorboard: bool = False) -> list[str]:
     """The ``experiments.run`` command line of a cell: a new run, or ``--resume`` for a partial
-    one (with ``--allow-setup-change`` when asked for); ``--plugin`` for each of ``plugins``."""
+    one (with ``--allow-setup-change`` when asked for); ``--plugin`` for each of ``plugins``;
+    ``--tensorboard``: TensorBoard logs in the cell's ``tb/``."""
     cmd = [sys.executable, "-m", "experiments.run", "--no-progress"]
+    if tensorboard:
+        cmd.append("--tensorboard")
     for module in plugins:
         cmd += ["--plugin", module]
     if cell.status == "partial":
@@ -345,7 +348,8 @@ INTERRUPTED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
 
 
 def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0,
-             allow_setup_change: bool = False, plugins: Sequence[str] = ()) -> int:
+             allow_setup_change: bool = False, plugins: Sequence[str] = (),
+             tensorboard: bool = False) -> int:
     """Train the cells that are not completed, ``jobs`` worker processes at a time; returns
     the number of failed cells. A worker that stopped cleanly on a signal (`INTERRUPTED_CODES`:
     a Ctrl-C reaches the whole process group, also when this driver ignores it) counts as
@@ -385,7 +389,8 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                 c = pending.pop(0)
                 c.run_dir.mkdir(parents=True, exist_ok=True)
                 log = open(c.run_dir / LOG_FILE, "a")
-                proc = subprocess.Popen(worker_command(c, allow_setup_change, plugins),
+                proc = subprocess.Popen(worker_command(c, allow_setup_change, plugins,
+                                                       tensorboard),
                                         stdout=log,
                                         stderr=subprocess.STDOUT, env=env, cwd=REPO)
                 log.close()
@@ -472,6 +477,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     p.add_argument("--report-out", default=None, type=folder,
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="TensorBoard logs in every cell's tb/ (the tensorboard extra; view the "
+                        "grid with tensorboard --logdir OUT)")
     p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
                    help=PLUGIN_HELP + " (passed on to every cell)")
     p.add_argument("--allow-setup-change", action="store_true",
@@ -508,7 +516,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change,
-                          plugins=plugins)
+                          plugins=plugins, tensorboard=args.tensorboard)
     except KeyboardInterrupt:
         return 130
     except GridError as e:              # another driver took the lock since the check

@@ -140,6 +140,9 @@ def test_summary_and_markdown():
     md = R.summary_markdown(s)
     assert "single-gate-point / dmps / quick" in md and "mean +- std" in md
     assert md.count("\n| ") >= 4        # header + 2 seeds + mean row
+    one = R.summarize([e for e in evals if e["seed"] == 0], [t for t in trains if t["seed"] == 0],
+                      [0], eval_episodes=4, info={"final_step": 1000})
+    assert "mean +- std" not in R.summary_markdown(one)    # one seed: no spread over seeds
     json.dumps(R.to_jsonable(s))
 
 
@@ -348,6 +351,25 @@ def test_tiny_run_writes_all_files(dmps_run):
     assert p["final_step"] == c.total_steps and p["wall_time_s"] > 0
     assert runner.checkpoint_steps(d) == [500, 1000]
     assert any(f.name.startswith("events.out.tfevents") for f in (d / "tb").iterdir())
+
+
+def test_tensorboard_logs_every_evaluation_and_no_nan(dmps_run):
+    """Read back with TensorBoard's own reader: one point per evaluation, and the values a row
+    does not have (losses before the first update: NaN in the rows) are skipped, not logged."""
+    import math
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(dmps_run.run_dir / "tb"))
+    acc.Reload()
+    evals = R.read_jsonl(dmps_run.run_dir / R.EVAL_FILE)
+    steps = sorted(e["step"] for e in evals if e["seed"] == 0)
+    assert [e.step for e in acc.Scalars("eval/return_mean/seed0")] == steps
+    tags = acc.Tags()["scalars"]
+    assert any(t.startswith("train/") for t in tags)
+    assert all(math.isfinite(e.value) for t in tags for e in acc.Scalars(t))
+    nan_rows = [r for r in R.read_jsonl(dmps_run.run_dir / R.TRAIN_FILE)
+                if any(v is None for v in r["learner"].values())]
+    assert nan_rows                                  # the warm-up chunk has no losses
 
 
 def test_shielded_run_records_zero_unsafe(dmps_run):

@@ -582,7 +582,8 @@ def _fmt(fmt: str, v) -> str:
 
 
 def summary_markdown(summary: Mapping[str, Any]) -> str:
-    """The summary as a Markdown table: one row per seed, then mean +- std over seeds."""
+    """The summary as a Markdown table: one row per seed, then (several seeds) mean +- std
+    over seeds."""
     title = " / ".join(str(summary[k]) for k in ("env", "method", "profile") if k in summary)
     lines = []
     if title:
@@ -630,11 +631,12 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
             else:
                 cells.append(_fmt(fmt, v))
         lines.append("| " + " | ".join(cells) + " |")
-    cells = ["mean +- std"]
-    for key, _, fmt in SUMMARY_COLUMNS:
-        m, s = summary["mean"].get(key), summary["std"].get(key)
-        cells.append("-" if m is None else f"{fmt.format(m)} +- {fmt.format(s)}")
-    lines.append("| " + " | ".join(cells) + " |")
+    if len(summary["per_seed"]) > 1:        # one seed has no spread over seeds
+        cells = ["mean +- std"]
+        for key, _, fmt in SUMMARY_COLUMNS:
+            m, s = summary["mean"].get(key), summary["std"].get(key)
+            cells.append("-" if m is None else f"{fmt.format(m)} +- {fmt.format(s)}")
+        lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("return: final evaluation's mean return (per seed +- std over its episodes); "
                  "triggers / ep: shield triggers per evaluation episode; unsafe (eval): unsafe "
@@ -846,7 +848,11 @@ def peak_rss_mb() -> float | None:
 # TensorBoard
 # ------------------------------------------------------------------------------------------
 class TensorBoardLogger:
-    """Scalars per seed into ``<run>/tb`` with tensorboardX (``pip install tensorboardX``)."""
+    """Scalars per seed into ``<run>/tb`` with tensorboardX (the ``tensorboard`` extra, which
+    also installs the viewer: ``tensorboard --logdir runs/``): every evaluation row (one point
+    per evaluation), every train row (one per chunk) and the mean of each chunk's training
+    episodes. A value that is absent in a row (None, or NaN: a loss before the first update, a
+    planner statistic of a shield that does not plan) is skipped, not logged."""
 
     def __init__(self, log_dir: str | os.PathLike):
         try:
@@ -858,18 +864,20 @@ class TensorBoardLogger:
     def log(self, evals: Sequence[Mapping], episodes: Sequence[Mapping],
             trains: Sequence[Mapping]) -> None:
         w = self.writer
+
+        def add(tag, value, step):
+            if value is not None and math.isfinite(float(value)):
+                w.add_scalar(tag, value, step)
         for r in evals:
             for k in ("return_mean", "return_std", "length", "triggers_per_episode",
                       "unsafe_per_episode"):
-                if r.get(k) is not None:
-                    w.add_scalar(f"eval/{k}/seed{r['seed']}", r[k], r["step"])
+                add(f"eval/{k}/seed{r['seed']}", r.get(k), r["step"])
         for r in trains:
             scalars = {k: r.get(k) for k in ("triggers", "unsafe", "episode_cost",
                                              "plan_first_certified", "plan_score")}
             scalars.update(r.get("learner", {}))
             for k, v in scalars.items():
-                if v is not None:
-                    w.add_scalar(f"train/{k}/seed{r['seed']}", v, r["step"])
+                add(f"train/{k}/seed{r['seed']}", v, r["step"])
         by_seed: dict[int, list] = {}
         for r in episodes:
             by_seed.setdefault(r["seed"], []).append(r)
