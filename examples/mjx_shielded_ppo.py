@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import sys
 import time
 
 import jax
@@ -71,7 +72,10 @@ def train(shield: str, timesteps: int, episode_length: int, seed: int) -> dict:
             env, num_timesteps=timesteps, episode_length=episode_length, num_envs=8,
             batch_size=8, num_minibatches=4, unroll_length=10, num_updates_per_batch=4,
             num_evals=2, num_eval_envs=8, learning_rate=3e-4, entropy_cost=1e-3, seed=seed,
-            network_factory=networks)
+            network_factory=networks, progress_fn=lambda step, m: print(
+                f"  {shield}: {step} steps, eval return "
+                f"{float(m.get('eval/episode_reward', float('nan'))):.2f}, "
+                f"{time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True))
     return {
         "shield": shield, "seconds": time.perf_counter() - start, "steps": env.steps,
         "unsafe": env.unsafe, "eval_cost": float(metrics["eval/episode_cost"]),

@@ -7,6 +7,7 @@ and count unsafe steps (``info["cost"]``) and shield triggers over all of traini
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import gymnasium as gym
@@ -19,11 +20,13 @@ gym.register_envs(dmps_jax)
 
 
 class CostCounter(BaseCallback):
-    """Sums ``info["cost"]`` and ``info["triggered"]`` over every training step."""
+    """Sums ``info["cost"]`` and ``info["triggered"]`` over every training step, and prints a
+    progress line after each rollout."""
 
     def __init__(self):
         super().__init__()
         self.steps = self.cost = self.triggers = 0
+        self.start = time.perf_counter()
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -31,6 +34,10 @@ class CostCounter(BaseCallback):
             self.cost += info["cost"]
             self.triggers += info["triggered"]
         return True
+
+    def _on_rollout_end(self) -> None:
+        print(f"  {self.steps} steps, unsafe {self.cost:.0f}, triggers {self.triggers}, "
+              f"{time.perf_counter() - self.start:.0f} s", file=sys.stderr, flush=True)
 
 
 def main() -> None:

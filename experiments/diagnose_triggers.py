@@ -112,6 +112,8 @@ def diagnose(run_dir, seeds: Sequence[int] | None = None, episodes: int = 10,
             row.update({name: float(reasons[:, i].mean())
                         for i, name in enumerate(REASON_NAMES)})
             rows.append(row)
+            print(f"seed {seed}, {variant}: {row['triggers']:.2f} triggers / episode, return "
+                  f"{row['return']:.2f}", file=sys.stderr, flush=True)
     return rows, critic
 
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import sys
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -53,13 +54,15 @@ def _planner(config, **changes):
 
 
 def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None = None,
-                 episodes: int | None = None, key: int = 0, **planner_changes) -> dict:
+                 episodes: int | None = None, key: int = 0, progress: bool = False,
+                 **planner_changes) -> dict:
     """Evaluate the run's seeds through the shield the run trained with, rebuilt from its
     config with every option (`dmps_jax.train.registry.make_shield`: planner, slots,
     continuous time, disturbance); ``shield`` (a name) and ``planner_changes`` replace only
     what they name. Returns ``{"rows": [per-seed dicts], "mean": .., "std": .., "config":
     TrainConfig, "shield": the shield's description (`dmps_jax.shield.protocol.describe`),
-    "planner": planner or None}``."""
+    "planner": planner or None}``. ``progress``: one line per seed on stderr as it finishes
+    (the first includes compilation)."""
     import jax
 
     from dmps_jax.shield.dmps import planner_for
@@ -67,7 +70,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
     from dmps_jax.train.evaluate import evaluate
-    from dmps_jax.train.registry import make_shield
+    from dmps_jax.train.registry import SHIELDS, make_shield
 
     run_dir = Path(run_dir)
     config = runner.config_from_run(run_dir)
@@ -77,7 +80,9 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     if bad:
         raise ValueError(f"seeds {bad} are not in {run_dir} (it has {stored})")
     shield = shield or config.shield
-    planner = _planner(config, **planner_changes) if shield == "dmps" else None
+    if shield not in SHIELDS:
+        raise ValueError(f"shield must be one of {', '.join(SHIELDS)}, got {shield!r}")
+    planner = _planner(config, **planner_changes) if SHIELDS[shield].plans else None
     shield = make_shield(config, shield, planner)
     if planner is not None:
         try:
@@ -87,11 +92,17 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     episodes = int(episodes or config.eval_episodes)
     trainer, state, _, stored, step = runner.load_state(run_dir)
     rows = []
-    for seed in seeds:
+    for i, seed in enumerate(seeds):
+        t0 = time.monotonic()
         pi_fn, q_fn = trainer.agent_fns(state, stored.index(seed))
         res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(key),
                        shield=shield, episodes=episodes, planner=planner)
         rows.append({"seed": seed, "step": step, **{k: res[k] for k, _ in METRICS}})
+        if progress:
+            print(f"seed {seed} ({i + 1}/{len(seeds)}): return {res['return_mean']:.2f}, "
+                  f"{res['triggers']:.2f} triggers / episode, "
+                  f"{time.monotonic() - t0:.1f} s{' (with compilation)' if i == 0 else ''}",
+                  file=sys.stderr, flush=True)
     mean = {k: float(np.mean([r[k] for r in rows])) for k, _ in METRICS}
     std = {k: float(np.std([r[k] for r in rows])) for k, _ in METRICS}
     return {"rows": rows, "mean": mean, "std": std, "config": config,
@@ -297,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         seeds = None if args.seeds is None else [int(s) for s in args.seeds.split(",") if s]
-        res = evaluate_run(args.run, seeds, args.shield, args.episodes,
+        res = evaluate_run(args.run, seeds, args.shield, args.episodes, progress=True,
                            **{f: getattr(args, f) for f in fields})
     except (ValueError, FileNotFoundError) as e:
         p.exit(2, f"error: {e}\n")
