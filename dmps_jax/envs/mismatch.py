@@ -77,7 +77,8 @@ class TrueSystem:
         parts = [f"gain {self.gain:g}"] if self.gain != 1.0 else []
         parts += [f"drag {self.drag:g}"] if self.drag else []
         parts += ["delay 1"] if self.delay else []
-        parts += [f"gain x{self.drift_gain:g} from step {self.drift_at}"] if self.drift_at >= 0 else []
+        if self.drift_at >= 0:
+            parts.append(f"gain x{self.drift_gain:g} from step {self.drift_at}")
         return f"{self.env.name} [{', '.join(parts) or 'exact'}]"
 
     def init_memory(self) -> Array:
@@ -131,7 +132,8 @@ def _true_brax_reacher(damping: float, armature: float, gear: float, link_mass: 
     with jax.ensure_compile_time_eval():
         sys = base.sys
         arm = jnp.array([1.0, 1.0, 0.0, 0.0], jnp.float32)        # the two hinges, not the target
-        links = jnp.array([0.0, 1.0, 1.0, 0.0], jnp.float32)      # body0 (world), link0, link1, fingertip
+        # bodies: world, link0, link1, fingertip
+        links = jnp.array([0.0, 1.0, 1.0, 0.0], jnp.float32)
         new = copy.copy(base)
         new.sys = sys.replace(
             dof_damping=sys.dof_damping * (1.0 + (damping - 1.0) * arm),
@@ -195,9 +197,12 @@ PRESETS = {
     # one step of actuator delay (the residual is the change of action: too large to certify)
     "single-gate-point/delay": ("single-gate-point", "dyn", dict(delay=True)),
     # the MJX reacher: motors' gear 15 % low, joint damping halved, armature (rotor inertia)
-    # 20 % high, links 20 % heavier
+    # 20 % high, links 20 % heavier (a slower arm than modelled)
     "mjx-reacher/weak": ("mjx-reacher", "mjx",
                          dict(gear=0.85, damping=0.5, armature=1.2, link_mass=1.2)),
+    # a faster arm than modelled: gear 15 % high, damping halved, armature and links 20 % lighter
+    "mjx-reacher/light": ("mjx-reacher", "mjx",
+                          dict(gear=1.15, damping=0.5, armature=0.8, link_mass=0.8)),
 }
 
 
