@@ -14,7 +14,7 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 #: notebook -> the fewest image outputs it must produce
 MIN_IMAGES = {"quickstart.ipynb": 3, "shield_anatomy.ipynb": 1, "reproduce_paper.ipynb": 2,
-              "your_own_system.ipynb": 1}
+              "your_own_system.ipynb": 1, "model_error.ipynb": 2}
 #: notebook -> parameter overrides for the test
 SMALL: dict = {
     "shield_anatomy.ipynb": {"CANDIDATES": 16},
@@ -47,8 +47,9 @@ def image_outputs(nb) -> int:
                for c in nb.cells if c.cell_type == "code" for out in c.get("outputs", []))
 
 
-#: notebooks that train a run first (a minute or more of CPU even with tiny settings)
-SLOW = {"reproduce_paper.ipynb"}
+#: notebooks that train a run first or compile long roll-outs (a minute or more of CPU even with
+#: tiny settings)
+SLOW = {"reproduce_paper.ipynb", "model_error.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW
