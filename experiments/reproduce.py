@@ -477,6 +477,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     p.add_argument("--report-out", default=None, type=folder,
                    help="where the report goes at the end (default <out>/report)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimate")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run each cell as a Ray task (experiments.ray_grid) on the cluster at "
+                        "ADDRESS (host:port, ray://host:port or auto), without ADDRESS on a "
+                        "local Ray cluster started here; --jobs does not apply")
+    p.add_argument("--ray-cpus", type=float, default=1.0, metavar="N",
+                   help="CPUs one cell's Ray task asks for (default 1)")
+    p.add_argument("--ray-gpus", type=float, default=0.0, metavar="F",
+                   help="GPUs one cell's Ray task asks for, fractions allowed (default 0)")
+    p.add_argument("--ray-retries", type=_positive_int, default=3, metavar="N",
+                   help="times Ray retries a cell whose worker died (default 3)")
     p.add_argument("--tensorboard", action="store_true",
                    help="TensorBoard logs in every cell's tb/ (the tensorboard extra; view the "
                         "grid with tensorboard --logdir OUT)")
@@ -515,8 +525,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.dry_run:
         return 0
     try:
-        failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change,
-                          plugins=plugins, tensorboard=args.tensorboard)
+        if args.ray is not None:        # the cells as Ray tasks (experiments.ray_grid)
+            from experiments import ray_grid
+            try:
+                failed = ray_grid.run_grid_ray(
+                    cells, out, args.ray or None, args.ray_cpus, args.ray_gpus,
+                    args.ray_retries, allow_setup_change=args.allow_setup_change,
+                    plugins=plugins, tensorboard=args.tensorboard)
+            except ray_grid.GridError as e:     # experiments.reproduce's, also under -m
+                parser.exit(2, f"error: {e}\n")
+        else:
+            failed = run_grid(cells, args.jobs, out, allow_setup_change=args.allow_setup_change,
+                              plugins=plugins, tensorboard=args.tensorboard)
     except KeyboardInterrupt:
         return 130
     except GridError as e:              # another driver took the lock since the check
