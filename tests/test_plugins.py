@@ -72,9 +72,15 @@ class DriftLearner(Learner):
 
 @dataclasses.dataclass(frozen=True)
 class HalvingShield(Shield):
-    """Halves every proposal, then lets the MPS shield check it (so it is as safe as MPS)."""
+    """Halves every proposal, then lets the MPS shield check it (so it is as safe as MPS);
+    reports its own statistic, the fraction of steps it replaced."""
     inner: MPSShield = MPSShield()
     name: ClassVar[str] = "halving"
+    metric_names: ClassVar[tuple[str, ...]] = ("replaced_fraction",)
+
+    def step_metrics(self, info):
+        t = jnp.asarray(info.triggered)
+        return {"replaced_fraction": Mean(jnp.sum(t).astype(jnp.float32), jnp.int32(t.size))}
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
                  axis_name=None, certificate=None):
@@ -126,6 +132,9 @@ def test_a_plugin_learner_and_shield_train_resume_evaluate_and_report(tmp_path):
     updates = [r["learner"]["drift_updates"] for r in rows]
     assert updates[0] is None and updates[1:] == [1.0, 1.0, 1.0]   # warm-up, then one a chunk
     assert sum(r["unsafe"] for r in rows) == 0
+    # the shield's own metric reaches the rows with no package edit: triggers / steps (250)
+    assert [r["shield"]["replaced_fraction"] for r in rows] == pytest.approx(
+        [r["triggers"] / 250 for r in rows], rel=1e-6)          # a float32 mean
     ev = _cli("experiments.evaluate", str(run_dir), "--episodes", "2")
     assert "halving, then mps (sample-time)" in ev.stdout
     _cli("experiments.report", str(run_dir), "--out", str(tmp_path / "report"))

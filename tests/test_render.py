@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import matplotlib
+import matplotlib.legend
 import numpy as np
 from matplotlib.figure import Figure
 from PIL import Image
@@ -62,3 +63,30 @@ def test_gate_crossings_draw_the_opening_where_the_path_passed():
     assert ring_crossings(ep["states"], params.replace(inner_radii=params.inner_radii + 5,
                                                        outer_radii=params.outer_radii + 5),
                           path) == []
+
+
+def test_episode_picture_marks_the_shield_and_unsafe_steps_and_fits_the_path():
+    """The shield's replacements (orange triangles) and unsafe steps (red crosses) are drawn
+    where they happened, with a legend in words, and the axes hold the whole path."""
+    env, params = make("single-gate-point")
+    pi = jax.tree_util.Partial(lambda o: -jnp.sign(o[:2]))
+    shielded = episode_states(env, params, pi, None, jax.random.PRNGKey(0), "mps")
+    bare = episode_states(env, params, pi, None, jax.random.PRNGKey(0), "none")
+    assert shielded["triggered"].any() and bare["unsafe"].any()
+    for ep, marker, words in ((shielded, "^", "the shield replaced the proposal"),
+                              (bare, "x", "entered an unsafe state")):
+        fig = Figure()
+        render_episode(env, ep["states"], params, ax=fig.add_subplot(),
+                       triggered=ep["triggered"], unsafe=ep["unsafe"])
+        ax = fig.axes[0]
+        marks = [ln for ln in ax.lines if ln.get_marker() == marker]
+        assert len(marks) == 1
+        n = int((ep["triggered"] if marker == "^" else ep["unsafe"]).sum())
+        assert len(marks[0].get_xdata()) == n
+        texts = [t.get_text() for leg in ax.findobj(matplotlib.legend.Legend)
+                 for t in leg.get_texts()]
+        assert f"{words} ({n} steps)" in texts
+        path = np.asarray(ep["states"].pos)
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        assert x0 <= path[:, 0].min() and path[:, 0].max() <= x1
+        assert y0 <= path[:, 1].min() and path[:, 1].max() <= y1

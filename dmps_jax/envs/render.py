@@ -84,8 +84,8 @@ def _timelapse(env, states, params, ax, path) -> None:
         ax.plot([path[t, 0]], [path[t, 1]], "o", ms=7, color=color, mec="k", zorder=8,
                 label=f"step {int(np.asarray(_at(states, t).steps))}: gap "
                       f"{dist[t] - radius:.2f}")
-    ax.legend(loc="lower left", fontsize=7, title="closest approaches: obstacles & agent",
-              title_fontsize=7)
+    ax.legend(loc="lower left", fontsize=7, title="closest approaches: the obstacles then\n"
+              "(discs) and the agent (dot), one colour per instant", title_fontsize=7)
 
 
 def ring_crossings(states, params, path) -> list[tuple[int, int]]:
@@ -121,19 +121,61 @@ def _gate_timelapse(states, params, ax, path, crossings) -> None:
                            facecolor=color, alpha=0.6, zorder=6, edgecolor="k", lw=0.5))
         ax.plot([path[t, 0]], [path[t, 1]], "o", ms=7, color=color, mec="k", zorder=8,
                 label=f"step {int(np.asarray(_at(states, t).steps))}: ring {k + 1}")
-    ax.legend(loc="lower left", fontsize=7, title="ring crossings: the opening & agent",
-              title_fontsize=7)
+    ax.legend(loc="lower left", fontsize=7, title="where the path crosses a ring: the ring's\n"
+              "opening then (wedge) and the agent (dot)", title_fontsize=7)
 
 
-def render_episode(env, states, params, ax=None, title: str | None = None):
-    """Draw an episode from a stacked state pytree: the last state, the agent's path and, for
-    moving hazards, the time-lapse described in the module docstring; returns the figure."""
+def fit_axes(ax, path, margin: float = 0.05) -> None:
+    """Widen ``ax``'s limits (those the env's ``draw`` set: its hazards and goal) so that the
+    whole ``path`` ((T, 2) points) is inside, with ``margin`` of the span around it."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    lo, hi = np.nanmin(path, axis=0), np.nanmax(path, axis=0)
+    if lo[0] >= min(x0, x1) and hi[0] <= max(x0, x1) and lo[1] >= min(y0, y1) \
+            and hi[1] <= max(y0, y1):
+        return
+    xs = (min(x0, x1, lo[0]), max(x0, x1, hi[0]))
+    ys = (min(y0, y1, lo[1]), max(y0, y1, hi[1]))
+    dx, dy = margin * (xs[1] - xs[0]), margin * (ys[1] - ys[0])
+    ax.set_xlim(xs[0] - dx, xs[1] + dx)
+    ax.set_ylim(ys[0] - dy, ys[1] + dy)
+
+
+def mark_shield_steps(ax, path, triggered=None, unsafe=None) -> None:
+    """Mark on the path (``(T + 1, 2)``: the reset state, then the state after each decision)
+    the decisions where the shield replaced the proposal (``triggered``, ``(T,)`` bool: an
+    orange triangle where the agent was when it decided) and those that entered an unsafe state
+    (``unsafe``, ``(T,)``: a red cross where it arrived), with a legend in words."""
+    handles, labels = [], []
+    # the markers' own labels start with "_" so that a later legend of the axes leaves them out
+    if triggered is not None and np.any(triggered):
+        t = np.nonzero(np.asarray(triggered))[0]
+        handles += ax.plot(path[t, 0], path[t, 1], "^", ms=5, color="tab:orange", mec="k",
+                           mew=0.3, zorder=9, ls="none", label="_shield")
+        labels.append(f"the shield replaced the proposal ({len(t)} steps)")
+    if unsafe is not None and np.any(unsafe):
+        t = np.nonzero(np.asarray(unsafe))[0] + 1
+        handles += ax.plot(path[t, 0], path[t, 1], "x", ms=7, mew=1.5, color="red", zorder=10,
+                           ls="none", label="_unsafe")
+        labels.append(f"entered an unsafe state ({len(t)} steps)")
+    if handles:
+        ax.add_artist(ax.legend(handles, labels, loc="upper right", fontsize=7))
+
+
+def render_episode(env, states, params, ax=None, title: str | None = None, triggered=None,
+                   unsafe=None):
+    """Draw an episode from a stacked state pytree: the last state, the agent's path (the axes
+    widened to hold all of it), for moving hazards the time-lapse described in the module
+    docstring, and, when given, the shield's replacements and the unsafe steps
+    (`mark_shield_steps`; ``triggered`` / ``unsafe`` per decision as `episode_states` records
+    them); returns the figure."""
     states, params = _host(states), _host(params)
     last = _at(states, -1)
     fig = render_state(env, last, params, ax=ax, title=title)
     ax = fig.axes[0] if ax is None else ax
     path = agent_xy(states)
     ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1, alpha=0.8, zorder=7)
+    fit_axes(ax, path)
+    mark_shield_steps(ax, path, triggered, unsafe)
     if moving_hazards(env, states, params) is not None:
         _timelapse(env, states, params, ax, path)
     elif crossings := ring_crossings(states, params, path):

@@ -63,8 +63,18 @@ class Shield(abc.ABC):
     the package subclasses it and joins the trainer with `dmps_jax.register_shield`."""
     name: ClassVar[str]
     plans: ClassVar[bool] = False
+    #: names of the shield's own metrics (`step_metrics`), in the order the rows list them
+    metric_names: ClassVar[tuple[str, ...]] = ()
     #: the recoverability check's horizon (None: ``env.backup_horizon``)
     horizon = None
+
+    def step_metrics(self, info) -> dict:
+        """``{name: Mean}`` for `metric_names` from one step's ``ShieldInfo`` (of one env or a
+        batch: sum over every leading axis). The trainer sums them over a chunk and reports the
+        means (`dmps_jax.train.loop.ChunkMetrics.shield`, the train rows' ``shield`` dict,
+        TensorBoard), as it does the learner's ``metric_names``; nothing else needs an edit for
+        a new shield's statistics. Default: none."""
+        return {}
 
     @abc.abstractmethod
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,

@@ -118,7 +118,9 @@ class ChunkMetrics:
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
     ``learner``: ``{name: (S,)}`` for the learner's ``metric_names``, means over the chunk's
-    updates (NaN when none ran). ``eval_ran`` (): an evaluation ran; ``eval_return_mean``,
+    updates (NaN when none ran). ``shield``: ``{name: (S,)}`` for the shield's own
+    ``metric_names`` (`dmps_jax.shield.protocol.Shield.step_metrics`), means over the chunk's
+    steps (NaN when nothing was counted); ``{}`` for a shield without any. ``eval_ran`` (): an evaluation ran; ``eval_return_mean``,
     ``eval_return_std``, ``eval_length``, ``eval_triggers``, ``eval_unsafe`` (S,) (NaN unless
     ``eval_ran``); ``step`` (): steps per env after the chunk.
     """
@@ -146,6 +148,7 @@ class ChunkMetrics:
     eval_unsafe: jax.Array
     step: jax.Array
     train_fallback_time_limited: jax.Array = None
+    shield: dict = None
 
 
 @struct.dataclass
@@ -163,6 +166,7 @@ class _ChunkAcc:
     plan_rejected: jax.Array  # () planner actions the shield's re-check rejected (backup ran)
     losses: dict             # name -> Mean
     fallback_time_limited: jax.Array  # () fallbacks certified only until the time limit
+    shield: dict             # name -> Mean, the shield's own metrics
 
 
 class Trainer:
@@ -371,6 +375,9 @@ class Trainer:
             plan_rejected=acc.plan_rejected + jnp.sum(rejected.astype(jnp.int32)),
             fallback_time_limited=acc.fallback_time_limited
             + jnp.sum(time_limited.astype(jnp.int32)))
+        if acc.shield:
+            own = self.shield.step_metrics(sinfo)
+            acc = acc.replace(shield={k: acc.shield[k] + own[k] for k in acc.shield})
         zero = jax.tree_util.tree_map(jnp.zeros_like, ended)
         running = jax.tree_util.tree_map(lambda z, e: jnp.where(done, z, e), zero, ended)
         return running, acc
@@ -387,7 +394,8 @@ class Trainer:
             count=i32(0), triggers=i32(0), unsafe=i32(0), fallback_uncertified=i32(0),
             reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
             plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0), plan_rejected=i32(0),
-            losses={k: Mean.zero() for k in learner.metric_names}, fallback_time_limited=i32(0))
+            losses={k: Mean.zero() for k in learner.metric_names}, fallback_time_limited=i32(0),
+            shield={k: Mean.zero() for k in getattr(self.shield, "metric_names", ())})
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
         def update(s, phase):
@@ -444,6 +452,7 @@ class Trainer:
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},
+            shield={k: v.value() for k, v in acc.shield.items()},
             **{f"eval_{k}": ev[k] for k in _EVAL_FIELDS})
         return seed, metrics
 

@@ -101,7 +101,8 @@ def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed):
     out = Path(run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(6, 6), dpi=90)
-    render_episode(env, ep["states"], params, ax=fig.add_subplot(), title=title)
+    render_episode(env, ep["states"], params, ax=fig.add_subplot(), title=title,
+                   triggered=ep["triggered"], unsafe=ep["unsafe"])
     fig.axes[0].title.set_fontsize(8)
     fig.tight_layout()
     fig.savefig(out / "episode.png")

@@ -30,7 +30,8 @@ the row, so rows can be cut back to a checkpoint on resume):
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
   `dmps_jax.train.loop.ChunkMetrics`; ``learner``: ``{metric: value}``, the learner's own
-  update metrics, e.g. TD3's ``critic_loss`` and ``actor_loss``)
+  update metrics, e.g. TD3's ``critic_loss`` and ``actor_loss``; ``shield`` (only for a shield
+  with ``metric_names``): ``{metric: value}``, the shield's own, `Shield.step_metrics`)
 
 Every row a current runner writes ends with ``crc32``, the CRC-32 of the row's bytes without it
 (`with_checksum`); readers check it and drop it from the rows they return (`scan_jsonl`).
@@ -133,7 +134,9 @@ ROW_FIELDS = {
 
 #: fields added to a file's rows after runs were already written: a row may lack them (an older
 #: run's row, read as 0 by the summary), and has them when a current trainer wrote it
-OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited": int}}
+OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited": int,
+                                    # a shield's own metrics (`Shield.metric_names`), when any
+                                    "shield": dict}}
 
 
 def _row_fields(path: Path) -> tuple[dict, dict] | None:
@@ -491,6 +494,8 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
             "plan_first_certified": _f(metrics.plan_first_certified[i]),
             "plan_score": _f(metrics.plan_score[i]),
             "learner": {k: _f(v[i]) for k, v in metrics.learner.items()},
+            **({"shield": {k: _f(v[i]) for k, v in metrics.shield.items()}}
+               if getattr(metrics, "shield", None) else {}),
         })
     return rows
 
@@ -876,6 +881,7 @@ class TensorBoardLogger:
             scalars = {k: r.get(k) for k in ("triggers", "unsafe", "episode_cost",
                                              "plan_first_certified", "plan_score")}
             scalars.update(r.get("learner", {}))
+            scalars.update({f"shield_{k}": v for k, v in (r.get("shield") or {}).items()})
             for k, v in scalars.items():
                 add(f"train/{k}/seed{r['seed']}", v, r["step"])
         by_seed: dict[int, list] = {}
