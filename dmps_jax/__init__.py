@@ -7,8 +7,12 @@ nothing else outside it: no environment variable, no attribute of ``jax``.
 `configure_cpu_rounding()` (from `dmps_jax.rounding`) is the one process-wide setting, made
 explicitly, before the program's first JAX computation: it caps XLA's CPU code generation below
 FMA (``--xla_cpu_max_isa=AVX`` appended to ``XLA_FLAGS``) so that every compilation rounds the
-model once per float32 operation, as the shields' certificates assume. The package's own entry
+model once per float32 operation: reproducible numbers, not the guarantee (the shields commit
+the successor they certified, ``docs/safety.md``). The package's own entry
 points (``experiments``, ``benchmarks``, ``examples``, the notebooks, the test session) call it.
+
+`register_learner`, `register_shield` and `register_planner` (`dmps_jax.train.registry`,
+imported on first use) add a part of your own to the trainer (``docs/trainer_contract.md``).
 """
 from dmps_jax.rounding import configure_cpu_rounding  # noqa: F401  (re-exported)
 from dmps_jax.wrappers.registration import register_envs as _register_envs

@@ -1,4 +1,5 @@
-"""TD3 agent: networks (tanh actor, twin critics), pure updates, replay buffer, exploration noise."""
+"""Learners (`learner.Learner` contract): TD3 (networks, pure updates, replay buffer, exploration
+noise), PPO / PPO-Lagrangian and CPO (on-policy rollouts)."""
 from dmps_jax.agents.buffer import ReplayBuffer, add, init_buffer, sample
 from dmps_jax.agents.networks import Actor, ActorApply, Critic, CriticApply, first_critic, twin_q
 from dmps_jax.agents.noise import ExplorationNoise

@@ -46,12 +46,11 @@ Test-time horizon: ``horizon`` is just a config field, so a planner with a short
 training used runs with the same ``q_fn`` / ``pi_fn`` (the critic bootstraps earlier). The paper's
 ablation reports that H = 1 or 2 at test time keeps most of the return of H = 5.
 
-Defaults and cost (2-core CPU, 256-256 actor + critic; see ``benchmarks/bench_planners.py``):
-``num_candidates=128, num_iters=2, horizon=5`` evaluates 1,280 candidate look-ahead states per call
-while calling the actor+critic at only 256 prefix ends (plus 32 x 5 closed-loop actor calls): the
-networks, not the env, dominate the cost (~1.4 of ~2 ms on single-gate-point), and a call took
-1.5-4.2 ms on the 13 dynamic envs and obstacle2 (measured on a shared, loaded 2-core machine).
-All iterations run in one ``lax.scan`` (the checks and networks are compiled once).
+Defaults: ``num_candidates=128, num_iters=2, horizon=5`` evaluates 1,280 candidate look-ahead
+states per call while calling the actor+critic at only 256 prefix ends (plus 32 x 5 closed-loop
+actor calls), so the networks, not the env, dominate the cost. All iterations run in one
+``lax.scan`` (the checks and networks are compiled once). Measured costs:
+``benchmarks/bench_planners.py``, ``benchmarks/results/planners_cpu.md``.
 
 Random numbers: two seed words are derived from ``key`` (any PRNG implementation) and the samples
 come from a counter-based integer hash; jax.random's threefry added ~3 s of XLA compile time per
