@@ -3,6 +3,7 @@
     python -m experiments.reproduce --profile quick                        # 13 x 3 x 3 seeds
     python -m experiments.reproduce --profile paper --envs double-gates-point --methods td3,dmps
     python -m experiments.reproduce --profile quick --dry-run              # the plan and its ETA
+    python -m experiments.reproduce --profile paper --ray HEAD:6379 --ray-gpus 0.5  # on Ray
 
 Each cell (one benchmark and method, all seeds in one program) is an ordinary run folder
 ``<out>/<env>_<method>/`` trained by ``python -m experiments.run`` in its own worker process
@@ -14,7 +15,8 @@ worker finishes its chunk in flight and saves a checkpoint before the grid exits
 signal stops the workers at once (as ``kill -9`` would: they resume from their previous
 checkpoint). While it runs, one progress line covers the whole grid with an ETA; at the end
 `experiments.report` writes the tables and learning curves from the cells (``--report-out``,
-default ``<out>/report``).
+default ``<out>/report``). ``--ray [ADDRESS]``: each cell a Ray task instead, on a local Ray
+cluster or the one at ADDRESS (`experiments.ray_grid`, ``docs/scaling.md``).
 
 Every `TrainConfig` field can be overridden for all cells (``--hidden 16,16``, ``--steps 2000``);
 the same overrides must be given to resume a grid. Bad input (an unknown benchmark or method, a
