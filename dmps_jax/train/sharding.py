@@ -9,8 +9,9 @@ axis `MESH_AXIS`: every device trains ``S / d`` seeds of the ``TrainState`` (lea
 ``lax.map`` exactly as on one device. Nothing crosses devices inside a chunk: the DMPS shield's
 planner gate (a ``psum`` over the named vmap axis `dmps_jax.train.loop.SEED_AXIS`) sums over the
 seeds of one device only, so each device runs its planner branch when one of *its* seeds
-triggers. That changes no number: a seed that did not trigger discards the planner's output
-(`dmps_jax.shield.dmps`), so a seed's trajectory never depends on which seeds share its batch.
+triggers. That changes no decision: a seed that did not trigger discards the planner's output
+(`dmps_jax.shield.dmps`), so what a seed executes does not depend on which seeds share its
+device (up to the rounding below).
 
 Seed counts that the devices do not divide: not padded (a dummy seed would cost a real seed's
 memory and compute and need stripping from every metric, checkpoint and picture) and not
@@ -25,10 +26,15 @@ versa, the restored host arrays being laid out again by the chunk's ``in_shardin
 `describe` is what ``provenance.json`` records as ``"mesh"``.
 
 Arithmetic: each device compiles the chunk for ``S / d`` seeds instead of S. With
-``seed_mode="map"`` the per-seed program is the same loop body, so the numbers are the same;
-with ``"vmap"`` the batch dimension of every operation changes, which on the CPU (tested,
-``tests/test_sharding.py``) still gives the same numbers bit for bit; on a GPU a batched matrix
-product may pick another algorithm for another batch size (not measured).
+``seed_mode="map"`` (the CPU default) the per-seed program is the same loop body, and the
+metrics and the final state equal the one-device run's bit for bit (tested on 4 host CPU
+devices, ``tests/test_sharding.py``). With ``"vmap"`` (the accelerator default) the batch
+dimension of every operation changes with ``S / d``, and XLA's code for another batch size
+rounds differently in the last bits: on the CPU the parameters after one update phase differed
+by at most 6e-8 between 2 seeds on one device and 1 seed on each of 2 (the same happens on one
+device between a run of 1 seed and one of 2), so there the test compares within
+``rtol=1e-5, atol=1e-6`` and the counts exactly. Such differences can grow over a long run, as
+between any two runs whose arithmetic differs; on a GPU this is not measured.
 """
 from __future__ import annotations
 
