@@ -22,7 +22,8 @@ not divide S is refused with a one-line ``ValueError``.
 
 Checkpoints hold host copies of whole arrays (`dmps_jax.train.runner.state_to_host` gathers
 every shard), so they do not depend on the mesh: a run saved on 4 devices resumes on 1 and vice
-versa, the restored host arrays being laid out again by the chunk's ``in_shardings``.
+versa, the restored host arrays being laid out again by the chunk's ``in_shardings``: there is
+no device count a checkpoint cannot follow (the mesh is chosen anew for S on every start).
 `describe` is what ``provenance.json`` records as ``"mesh"``.
 
 Arithmetic: each device compiles the chunk for ``S / d`` seeds instead of S. With
