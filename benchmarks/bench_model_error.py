@@ -4,6 +4,7 @@ shield with a box calibrated from data, on mismatched true systems (`dmps_jax.en
     python benchmarks/bench_model_error.py                       # the point and car presets
     python benchmarks/bench_model_error.py --policy single-gate-point/slight=runs/<run> ...
     python benchmarks/bench_model_error.py --reacher             # the MJX reacher (slow compile)
+    python benchmarks/bench_model_error.py --drift               # the monitor under a drift
 
 Per preset: calibration data are ``batch x steps`` transitions of the true system under random
 proposals through the nominal shield (key 1); `calibrate(method="max", factor=1.5)` gives ``W``
@@ -12,6 +13,11 @@ random proposals, full force into the nearest hazard, the border lander, and a t
 where one is given (``--policy preset=run-folder``: its seed 0 actor); the nominal shield and
 the robust shield with the calibrated ``W`` and the runtime monitor (mode ``backup``). Unsafe
 states are judged by the float64 oracle (`tests/oracle.py`).
+
+``--drift``: the true point follows the model until step 60 of each episode, then its gain
+halves (`tests/test_model_error.py`'s ``drift_rollouts``, 16 rollouts x 200 steps, key 7); robust
+MPS with ``W = (0, 0, W_v, W_v)`` watched by a ``"report"`` monitor (the plain robust shield)
+and by a ``"backup"`` one.
 """
 from __future__ import annotations
 
@@ -101,6 +107,32 @@ def run_dyn(preset, steps, batch, policy_dir):
     print(f"\n({batch} rollouts x {steps} steps per cell; {time.time() - t0:.0f} s)")
 
 
+def run_drift():
+    """The drift table of ``docs/model_error.md``."""
+    from robust_harness import oracle_unsafe
+    from model_error_harness import zero_policy
+    from test_model_error import BATCH, DRIFT_AT, drift_rollouts
+
+    env, params, plain, guarded = drift_rollouts()
+    print(f"\n### gain halves at step {DRIFT_AT} ({2 * BATCH} rollouts x 200 steps per row)\n")
+    print("| W_v | proposals | unsafe, plain robust (rollouts) | unsafe, backup mode (rollouts) "
+          "| steps from the drift to the first flag | flags, plain | triggers / step, backup |")
+    print("|---|---|---|---|---|---|---|")
+    for w in (0.004, 0.001, 0.0):
+        for mode in (1, 0, 2):
+            modes = jnp.full(2 * BATCH, mode, jnp.int32)
+            W = jnp.asarray([0, 0, w, w], jnp.float32)
+            (op, mp), (og, mg) = (f(jax.random.PRNGKey(7), modes, W, zero_policy(env))
+                                  for f in (plain, guarded))
+            lag = np.asarray(mg.first) - DRIFT_AT
+            cells = [f"{oracle_unsafe(env.name, o)} "
+                     f"({int(np.asarray(o['unsafe']).any(1).sum())}/{2 * BATCH})"
+                     for o in (op, og)]
+            print(f"| {w:g} | {MODES[mode]} | {cells[0]} | {cells[1]} | {lag.min()}-{lag.max()} "
+                  f"(median {np.median(lag):g}) | {int(np.asarray(mp.violations).sum())} | "
+                  f"{np.asarray(og['triggered']).mean():.3f} |", flush=True)
+
+
 def run_reacher(steps, batch, preset):
     """The nominal MPS shield on the true MJX reacher; residuals of (q0, q1, qd0, qd1)."""
     from dmps_jax.envs import mjx_reacher as mr
@@ -161,10 +193,13 @@ def main():
     ap.add_argument("--policy", action="append", default=[],
                     help="preset=run-folder: also evaluate that run's seed-0 actor")
     ap.add_argument("--reacher", action="store_true", help="only the MJX reacher")
+    ap.add_argument("--drift", action="store_true", help="only the monitor under a drift")
     args = ap.parse_args()
     print(f"# bench_model_error ({platform.machine()}, {os.cpu_count()} CPUs, jax "
           f"{jax.__version__} {jax.default_backend()}, load {os.getloadavg()[0]:.1f})")
-    if args.reacher:
+    if args.drift:
+        run_drift()
+    elif args.reacher:
         for preset in ("mjx-reacher/weak", "mjx-reacher/light"):
             run_reacher(args.steps, args.batch, preset)
     else:
