@@ -18,9 +18,6 @@ MIN_IMAGES = {"quickstart.ipynb": 3, "shield_anatomy.ipynb": 1, "reproduce_paper
 #: notebook -> parameter overrides for the test
 SMALL: dict = {
     "shield_anatomy.ipynb": {"CANDIDATES": 16},
-    "reproduce_paper.ipynb": {"OVERRIDES": dict(
-        total_steps=1000, warmup_steps=500, chunk_steps=500, eval_every=500, hidden=(16, 16),
-        buffer_size=2000, eval_episodes=2, batch_size=32, planner_candidates=8)},
 }
 
 
@@ -47,18 +44,15 @@ def image_outputs(nb) -> int:
                for c in nb.cells if c.cell_type == "code" for out in c.get("outputs", []))
 
 
-#: notebooks that train a run first or compile long roll-outs (a minute or more of CPU even with
-#: tiny settings)
-SLOW = {"reproduce_paper.ipynb", "model_error.ipynb"}
+#: notebooks that compile long roll-outs (a minute or more of CPU even with tiny settings)
+SLOW = {"model_error.ipynb"}
 
 
 @pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW
                                   else p for p in NOTEBOOKS], ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs_and_shows_pictures(path, tmp_path):
+def test_notebook_runs_and_shows_pictures(path):
     assert path.name in MIN_IMAGES, f"say how many pictures {path.name} must show"
     overrides = dict(SMALL.get(path.name, {}))
-    if path.name == "reproduce_paper.ipynb":
-        overrides["OUT"] = str(tmp_path)
     nb = execute(path, overrides)
     assert image_outputs(nb) >= MIN_IMAGES[path.name], (
         f"{path.name}: {image_outputs(nb)} image outputs, expected >= {MIN_IMAGES[path.name]}")
