@@ -250,3 +250,31 @@ def test_conservative_mode_after_a_drift_without_a_margin():
     env, out_p, mon_p, out_g = _drift(0.0)
     bad_plain, bad_guard = oracle_unsafe(env.name, out_p), oracle_unsafe(env.name, out_g)
     assert bad_plain > 0 and bad_guard * 10 <= bad_plain, (bad_plain, bad_guard)
+
+
+def test_gymnasium_env_reports_the_monitor_in_info():
+    """`TrueSystemGymEnv`: the monitor's fields in ``info``; a gain that halves from step 5 is
+    flagged on the first step after it that moves the actuator (full force here), the backup
+    runs from then on, and ``reset(options={"W": ...})`` re-calibrates."""
+    from dmps_jax.wrappers.model_error import TrueSystemGymEnv
+    _, env, params, hp, cal = setup("single-gate-point/slight")
+    drifting = TrueSystem(env, gain=0.95, drag=0.02, drift_at=5, drift_gain=0.5)
+    genv = TrueSystemGymEnv(drifting, params, cal, mode="backup")
+    obs, _ = genv.reset(seed=3)
+    assert genv.observation_space.contains(obs)
+    flags = []
+    for t in range(12):
+        state = genv._state
+        obs, reward, terminated, truncated, info = genv.step(np.array([1.0, 1.0], np.float32))
+        flags.append(info["monitor_outside"])
+        if t >= 6:
+            assert info["monitor_conservative"] and info["monitor_backup_only"]
+            np.testing.assert_allclose(info["action"], env.backup_action(state, params),
+                                       rtol=1e-6)   # eager vs jitted: one rounding apart
+        assert not info["unsafe"] and info["cost"] == 0.0
+    assert not any(flags[:5]) and flags[5] and info["monitor_first"] == 5
+    assert info["monitor_violations"] >= 1 and info["monitor_W"].shape == (4,)
+    genv.reset(options={"W": cal.W})
+    assert genv.monitor_state.violations == 0 and not genv.monitor_state.conservative
+    with pytest.raises(ValueError, match="velocity disturbance"):
+        TrueSystemGymEnv(drifting, params, np.float32([0, 0, 0.3, 0.3]))
