@@ -146,8 +146,15 @@ class GridLock:
 
     def __init__(self, out: Path):
         import fcntl
-        out.mkdir(parents=True, exist_ok=True)
         path = out / LOCK_FILE
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:    # a read-only or unwritable folder: the grid cannot run there
+            raise GridError(f"{out}: cannot take the grid lock ({e.strerror or e}); a grid "
+                            "writes into its folder: copy it somewhere writable, or report it "
+                            "with python -m experiments.report") from None
+        os.close(fd)
         while True:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
             try:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from dmps_jax.train import results as R
-from dmps_jax.train import runner
+from dmps_jax.train import checkpoints, runner
 from dmps_jax.train.loop import ChunkMetrics
 from experiments import run as cli
 
@@ -255,8 +255,8 @@ def _assert_bitwise(a, b):
     lb, tb = jax.tree_util.tree_flatten(b)
     assert ta == tb
     for x, y in zip(la, lb):
-        if runner._is_key(x):
-            assert runner._is_key(y)
+        if checkpoints.is_key(x):
+            assert checkpoints.is_key(y)
             x, y = jax.random.key_data(x), jax.random.key_data(y)
         x, y = np.asarray(x), np.asarray(y)
         assert x.dtype == y.dtype and x.shape == y.shape
@@ -265,20 +265,20 @@ def _assert_bitwise(a, b):
 
 def test_checkpoint_roundtrip_synthetic(tmp_path):
     state = _synthetic_state()
-    mgr = runner._manager(tmp_path, keep=2)
+    mgr = checkpoints.manager(tmp_path, keep=2)
     for step in (250, 500, 750):
-        runner._save(mgr, state, {"step": step, "seeds": [0, 1]})
+        checkpoints.save(mgr, state, {"step": step, "seeds": [0, 1]})
     mgr.wait_until_finished()
     mgr.close()
     assert runner.checkpoint_steps(tmp_path) == [500, 750]          # keeps the last two
-    mgr = runner._manager(tmp_path, keep=2)
+    mgr = checkpoints.manager(tmp_path, keep=2)
     template = jax.tree_util.tree_map(
-        lambda x: x if runner._is_key(x) else jnp.zeros_like(x), state)
-    restored, meta = runner._restore(mgr, 750, template)
+        lambda x: x if checkpoints.is_key(x) else jnp.zeros_like(x), state)
+    restored, meta = checkpoints.restore(mgr, 750, template)
     assert meta == {"step": 750, "seeds": [0, 1]}
     _assert_bitwise(state, restored)
     # an abstract template (what resume and load_agent use: no compilation)
-    restored, _ = runner._restore(mgr, 500, jax.eval_shape(lambda: state))
+    restored, _ = checkpoints.restore(mgr, 500, jax.eval_shape(lambda: state))
     mgr.close()
     _assert_bitwise(state, restored)
 

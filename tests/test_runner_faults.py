@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from dmps_jax.train import results as R
-from dmps_jax.train import runner
+from dmps_jax.train import checkpoints, runner
 
 #: one xdist worker for the whole module, so that its module fixtures are built once
 pytestmark = pytest.mark.xdist_group("runner-faults")
@@ -79,7 +79,7 @@ def _assert_same_as_full(full, result):
     lb, tb = jax.tree_util.tree_flatten(result.state)
     assert ta == tb
     for x, y in zip(la, lb):
-        if runner._is_key(x):
+        if checkpoints.is_key(x):
             x, y = jax.random.key_data(x), jax.random.key_data(y)
         assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
     for f in R.METRIC_FILES:
@@ -204,8 +204,8 @@ def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
     rng = np.random.default_rng(0)
     host = {"buffer": rng.normal(size=(4000, 4)).astype(np.float32),
             "count": np.arange(7, dtype=np.int32), "step": np.int32(250)}
-    mgr = runner._manager(tmp_path, keep=1)
-    runner._save(mgr, host, {"step": 250})
+    mgr = checkpoints.manager(tmp_path, keep=1)
+    checkpoints.save(mgr, host, {"step": 250})
     mgr.wait_until_finished()
     files = sorted((tmp_path / "checkpoints" / "250").glob("state/ocdbt.process_0/d/*"))
     places = [(f, i) for f in files for i in np.linspace(0, f.stat().st_size - 1, 24 // len(
@@ -216,7 +216,7 @@ def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
         data[i] ^= 0x5A
         f.write_bytes(bytes(data))
         try:
-            restored, _ = runner._restore(mgr, 250, host)
+            restored, _ = checkpoints.restore(mgr, 250, host)
             for k in host:
                 assert np.asarray(restored[k]).tobytes() == host[k].tobytes(), (f, i, k)
             outcomes.append("harmless")

@@ -365,7 +365,7 @@ def test_interrupted_workers_are_not_failed_cells(tmp_path, monkeypatch, capsys)
              for n in ("a", "b")]
     started = []
 
-    def worker(cell, allow_setup_change=False, plugins=()):
+    def worker(cell, *_):
         started.append(cell.name)
         return [sys.executable, "-c", "import sys; sys.exit(130)"]
     monkeypatch.setattr(reproduce, "worker_command", worker)
@@ -415,3 +415,23 @@ def test_grid_refuses_a_torn_cell_file_in_one_line(full, tmp_path, name, text):
     with pytest.raises(reproduce.GridError, match=r"cannot read its config.json or run.json "
                                                   r"\(.*\); repair or remove the cell folder"):
         reproduce.load_state(cell)
+
+
+def test_a_read_only_grid_folder_is_one_line(tmp_path):
+    import subprocess
+
+    from experiments import reproduce
+
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)
+    if p.returncode:
+        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip()})")
+    try:
+        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
+        with pytest.raises(reproduce.GridError, match="cannot take the grid lock "
+                                                      r"\(Read-only file system\)"):
+            reproduce.GridLock(mnt)
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=True)

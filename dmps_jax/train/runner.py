@@ -66,6 +66,11 @@ grid; every cell resumes later from its own checkpoint), `CheckpointError`, `Sav
 of the runner's own errors. A worker killed outright needs nothing: resuming the cell continues
 it exactly.
 
+The runner's two helper modules: `dmps_jax.train.run_folder` (file names, the errors above,
+the folder lock, deferred signals, the write guard) and `dmps_jax.train.checkpoints` (the state
+on disk: host arrays, orbax, checksums, the walk to the newest intact checkpoint); their public
+names are importable from here too (`__all__`).
+
 ``load_agent(run_dir, seed)`` gives back ``(env, params, pi_fn, q_fn, config)`` for evaluation
 with `dmps_jax.train.evaluate.evaluate` through ``registry.make_shield(config)``, the shield the
 run trained with (see `evaluate_agent`); ``run.json``'s ``shield`` records its description
@@ -76,18 +81,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
-import fcntl
 import json
-import logging
 import os
-import re
 import shutil
-import signal
-import socket
 import sys
-import threading
 import time
-import zlib
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -96,78 +94,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.shield.protocol import describe as describe_shield
+from dmps_jax.train import checkpoints as CK
 from dmps_jax.train import fingerprint as FP
 from dmps_jax.train import registry
 from dmps_jax.train import results as R
+from dmps_jax.train.checkpoints import (abstract_state, checkpoint_steps, state_from_host,
+                                        state_to_host)
 from dmps_jax.train.loop import seed_keys
+from dmps_jax.train.run_folder import (
+    CHECKPOINT_DIR, CONFIG_FILE, DEFAULT_OUT, LOCK_FILE, PLOTS_DIR, PROVENANCE_FILE, RUN_FILE,
+    SUMMARY_JSON, SUMMARY_MD, TB_DIR, CheckpointError, ConfigMismatchError, DeferredSignals,
+    RunError, RunInterrupted, RunLock, RunLockedError, SaveError, SetupMismatchError, writing)
 
-DEFAULT_OUT = "runs"
-CHECKPOINT_DIR = "checkpoints"
-CONFIG_FILE = "config.json"
-RUN_FILE = "run.json"
-SUMMARY_JSON = "summary.json"
-SUMMARY_MD = "summary.md"
-PROVENANCE_FILE = "provenance.json"
-PLOTS_DIR = "plots"
-TB_DIR = "tb"
-LOCK_FILE = "run.lock"
-DAMAGED_DIR = "checkpoints_damaged"
-
-
-# ------------------------------------------------------------------------------------------
-# errors
-# ------------------------------------------------------------------------------------------
-class RunError(RuntimeError):
-    """The run cannot go on; ``str(error)`` is one line saying why."""
-
-
-class RunLockedError(RunError):
-    """Another live process writes into ``run_dir``; ``holder`` is what it recorded in the lock
-    file (pid, host, started, command; empty if it had not written it yet)."""
-
-    def __init__(self, run_dir: Path, holder: dict):
-        self.run_dir, self.holder = Path(run_dir), holder
-        who = (f"pid {holder.get('pid')} on {holder.get('host')} since {holder.get('started')}"
-               f" ({holder.get('command')})" if holder else "another process")
-        super().__init__(f"{run_dir} is in use by {who}; one writer per run folder")
-
-
-class CheckpointError(RunError):
-    """A checkpoint cannot be restored (unreadable, checksum mismatch, inconsistent), or a run
-    folder has no intact checkpoint to resume from."""
-
-
-class SaveError(RunError):
-    """Writing a checkpoint, a metrics row or a run file failed (disk full, permission, ...).
-    The run stopped at once; its last confirmed checkpoint (``run.json``'s ``"checkpoint"``) and
-    the metrics up to it are intact, so it can be resumed once the cause is fixed."""
-
-
-class ConfigMismatchError(RunError):
-    """Bad input found once the run folder is open: the checkpoint's stored config differs from
-    ``config.json`` (or a change was asked for a field that is not safe to change), or the
-    training state would not fit in memory. A command line exits 2 on it."""
-
-
-class SetupMismatchError(ConfigMismatchError):
-    """A resume under other code or another numerical setup than the session that saved the
-    run (`dmps_jax.train.fingerprint`), not asked for with ``allow_setup_change``."""
-
-
-class RunInterrupted(RunError):
-    """SIGTERM or SIGINT stopped the run cleanly. ``run_dir``; ``step`` reached; ``checkpoint``:
-    the step a resume continues from (None: from the start); ``signal``: its name;
-    ``exit_code``: 128 + the signal number (what a command-line tool should exit with)."""
-
-    def __init__(self, run_dir: Path, step: int, checkpoint: int | None,
-                 signum: signal.Signals):
-        self.run_dir, self.step, self.checkpoint = Path(run_dir), step, checkpoint
-        self.signal, self.exit_code = signum.name, 128 + int(signum)
-        ck = (f"checkpoint at step {checkpoint}" if checkpoint is not None
-              else "no checkpoint yet (a resume starts from step 0)")
-        super().__init__(f"{signum.name}: run interrupted at step {step}, {ck}; resume with: "
-                         f"python -m experiments.run --resume {run_dir}")
-
+#: the runner's public names, those of its two helpers modules (`run_folder`: file names,
+#: errors, the lock and signals; `checkpoints`: the state on disk) included
+__all__ = [
+    "CHECKPOINT_DIR", "CONFIG_FILE", "DEFAULT_OUT", "LOCK_FILE", "PLOTS_DIR", "PROVENANCE_FILE",
+    "RUN_FILE", "SUMMARY_JSON", "SUMMARY_MD", "TB_DIR", "CheckpointError", "ConfigMismatchError",
+    "DeferredSignals", "RunError", "RunInterrupted", "RunLock", "RunLockedError", "SaveError",
+    "SetupMismatchError", "MAX_SEEDS", "SAFE_TO_CHANGE", "RunResult", "abstract_state",
+    "check_memory", "check_resume", "checkpoint_steps", "config_from_run", "default_run_dir",
+    "eval_steps", "evaluate_agent", "load_agent", "load_state", "nonfinite_seeds", "resume",
+    "run", "seed_list", "state_bytes", "state_from_host", "state_to_host",
+    "validate_checkpoint_every", "write_results",
+]
 
 # ------------------------------------------------------------------------------------------
 # small helpers
@@ -252,313 +202,6 @@ def _config_diff(a: dict, b: dict) -> list[str]:
 # ------------------------------------------------------------------------------------------
 # TrainState <-> host trees (what orbax writes)
 # ------------------------------------------------------------------------------------------
-def _is_key(x) -> bool:
-    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-def _key_data_shape(x):
-    return jax.eval_shape(jax.random.key_data, x)
-
-
-def state_to_host(state):
-    """A host copy of ``state`` (numpy arrays, typed PRNG keys as their key data). A real copy:
-    the device buffers may be donated to the next chunk while orbax writes in the background.
-    Abstract leaves (``jax.ShapeDtypeStruct``) become zero arrays of their shape (a restore
-    template that costs no compilation)."""
-    def leaf(x):
-        if isinstance(x, jax.ShapeDtypeStruct):
-            if _is_key(x):
-                x = _key_data_shape(x)
-            return np.zeros(x.shape, x.dtype)
-        if _is_key(x):
-            x = jax.random.key_data(x)
-        return np.array(x, copy=True)
-    return jax.tree_util.tree_map(leaf, state)
-
-
-def state_from_host(host, template):
-    """Device arrays with ``template``'s dtypes (and key types) from a restored host tree;
-    ``template`` may be concrete or abstract (``jax.eval_shape(trainer.init, keys)``)."""
-    def leaf(h, t):
-        if _is_key(t):
-            impl = (jax.random.key_impl(t) if isinstance(t, jax.Array)
-                    else t.dtype._impl)  # abstract: the dtype carries the impl
-            return jax.random.wrap_key_data(jnp.asarray(h), impl=impl)
-        return jnp.asarray(h, dtype=getattr(t, "dtype", None))
-    return jax.tree_util.tree_map(leaf, host, template)
-
-
-def abstract_state(trainer, seeds: Sequence[int]):
-    """The ``TrainState`` shapes and dtypes, traced but not compiled or run."""
-    return jax.eval_shape(trainer.init, seed_keys(seeds))
-
-
-def _manager(run_dir: Path, keep: int | None = 3, read_only: bool = False):
-    import orbax.checkpoint as ocp
-    # read_only=True makes orbax log warnings on every open; a manager that never saves and has
-    # max_to_keep=None deletes nothing, which is all a reader needs
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=None if read_only else keep, create=not read_only,
-        enable_async_checkpointing=True)
-    return ocp.CheckpointManager((run_dir / CHECKPOINT_DIR).resolve(), options=options)
-
-
-def checkpoint_steps(run_dir: str | os.PathLike) -> list[int]:
-    """The steps that have a (complete) checkpoint in ``run_dir``."""
-    path = Path(run_dir) / CHECKPOINT_DIR
-    if not path.exists():
-        return []
-    mgr = _manager(Path(run_dir), keep=None, read_only=True)
-    try:
-        return sorted(mgr.all_steps())
-    finally:
-        mgr.close()
-
-
-def _cause(e: BaseException) -> str:
-    """One line for the innermost cause of ``e``: the OS error first where there is one
-    (tensorstore reports it as ``os_error_code``), its spec dump cut off."""
-    while (e.__cause__ or e.__context__) is not None:
-        e = e.__cause__ or e.__context__
-    if isinstance(e, OSError) and e.errno:
-        return f"{e.strerror} (errno {e.errno})"
-    text = str(e)
-    code = re.search(r"os_error_code='(\d+)'", text)
-    lines = text.split(" [tensorstore_spec=")[0].splitlines()
-    text = lines[0] if lines else ""
-    if len(text) > 200:
-        text = text[:200] + "..."
-    if code:
-        errno = int(code.group(1))
-        return f"{os.strerror(errno)} (errno {errno}): {text}"
-    return f"{type(e).__name__}: {text}" if text else type(e).__name__
-
-
-class _DropOrbaxLogs(logging.Filter):
-    """Orbax logs every failed save or restore as a full traceback through absl; the runner
-    reports those failures itself, in one line."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "orbax" not in Path(record.pathname).parts
-
-
-@contextlib.contextmanager
-def _quiet_orbax():
-    logger, flt = logging.getLogger("absl"), _DropOrbaxLogs()
-    logger.addFilter(flt)
-    try:
-        yield
-    finally:
-        logger.removeFilter(flt)
-
-
-def array_checksums(host) -> dict[str, str]:
-    """``{tree path: "<dtype><shape>:<crc32>"}`` of every leaf of a host tree. CRC-32 catches
-    every burst of damage up to 32 bits and any other accidental change but for 1 in 2^32, and
-    runs at memory speed (a paper-profile state of 5 seeds is 0.4-0.8 GB)."""
-    out = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(host)[0]:
-        a = np.ascontiguousarray(leaf)
-        crc = zlib.crc32(memoryview(a.reshape(-1).view(np.uint8)))
-        out[jax.tree_util.keystr(path)] = f"{a.dtype.str}{list(a.shape)}:{crc:08x}"
-    return out
-
-
-def _save(mgr, state, meta: dict) -> None:
-    """Start an asynchronous save of ``state`` with ``meta`` and the checksums of its arrays."""
-    import orbax.checkpoint as ocp
-    step = int(meta["step"])
-    host = state_to_host(state)
-    mgr.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(host),
-        meta=ocp.args.JsonSave(R.to_jsonable(meta)),
-        checksum=ocp.args.JsonSave(array_checksums(host))), force=True)
-
-
-def _restore(mgr, step: int, template):
-    """``(state, meta)`` of checkpoint ``step``, verified against its checksums;
-    `CheckpointError` (one line) if it cannot be read or an array differs."""
-    import orbax.checkpoint as ocp
-    try:
-        restored = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(state_to_host(template)),
-            meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
-    except Exception as e:      # orbax and tensorstore raise many types for a damaged file
-        if "tree structures do not match" in str(e):
-            raise CheckpointError(
-                f"checkpoint {step} holds another state layout than this config's trainer "
-                f"(written by another learner, or by the trainer before learners and shields "
-                f"were separate parts; such runs load with that version)") from None
-        raise CheckpointError(f"checkpoint {step} cannot be read ({_cause(e)})") from None
-    want, got = dict(restored["checksum"] or {}), array_checksums(restored["state"])
-    bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
-    if bad:
-        raise CheckpointError(f"checkpoint {step} is damaged: {len(bad)} array(s) differ from "
-                              f"their saved checksum, the first {bad[0]}")
-    return state_from_host(restored["state"], template), dict(restored["meta"])
-
-
-def _read_meta(run_dir: Path, step: int) -> dict | None:
-    """The metadata item of checkpoint ``step`` alone (None if it cannot be read)."""
-    import orbax.checkpoint as ocp
-    mgr = _manager(run_dir, keep=None, read_only=True)
-    try:
-        with _quiet_orbax():
-            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        return dict(meta) if meta else None
-    except Exception:
-        return None
-    finally:
-        with contextlib.suppress(Exception):
-            mgr.close()
-
-
-def _restore_newest_intact(run_dir: Path, template, seeds: Sequence[int], quarantine: bool):
-    """``(state, step, meta)`` from the newest checkpoint of ``run_dir`` that restores, verifies and
-    matches ``seeds``; None if there is no checkpoint. Each damaged one is reported on stderr in
-    one line; with ``quarantine`` the damaged ones and every newer step folder are moved to
-    ``<run>/checkpoints_damaged/`` (so the resumed run can save those steps again). Raises
-    `CheckpointError` when checkpoints exist but none is intact (nothing is moved then)."""
-    steps = checkpoint_steps(run_dir)
-    if not steps:
-        return None
-    mgr = _manager(run_dir, keep=None, read_only=True)
-    found, damaged = None, []
-    try:
-        for step in reversed(steps):
-            try:
-                state, meta = _restore(mgr, step, template)
-                if int(np.asarray(state.step)) != step or meta.get("seeds") != list(seeds):
-                    raise CheckpointError(
-                        f"checkpoint {step} is inconsistent (state step "
-                        f"{int(np.asarray(state.step))}, seeds {meta.get('seeds')})")
-            except CheckpointError as e:
-                damaged.append(step)
-                print(f"warning: {run_dir}: {e}", file=sys.stderr)
-                continue
-            found = (state, step, meta)
-            break
-    finally:
-        mgr.close()
-    if found is None:
-        raise CheckpointError(f"{run_dir} has no checkpoint this trainer can restore (steps "
-                              f"{', '.join(map(str, damaged))}; see the warnings above)")
-    if quarantine:
-        ck_dir = run_dir / CHECKPOINT_DIR
-        for d in sorted(ck_dir.iterdir()):
-            if d.name.isdigit() and int(d.name) > found[1]:
-                dest = run_dir / DAMAGED_DIR / d.name
-                n = 1
-                while dest.exists():
-                    dest, n = run_dir / DAMAGED_DIR / f"{d.name}-{n}", n + 1
-                dest.parent.mkdir(exist_ok=True)
-                shutil.move(str(d), str(dest))
-                print(f"warning: {run_dir}: moved {d.relative_to(run_dir)} to "
-                      f"{dest.relative_to(run_dir)}", file=sys.stderr)
-    return found
-
-
-# ------------------------------------------------------------------------------------------
-# one writer per folder, signals, failed writes
-# ------------------------------------------------------------------------------------------
-def _lock_holder(fd: int) -> dict:
-    os.lseek(fd, 0, os.SEEK_SET)
-    raw = os.read(fd, 65536)
-    try:
-        holder = json.loads(raw.decode("utf-8")) if raw.strip() else {}
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        holder = {"unreadable": raw[:80].decode("utf-8", "replace")}
-    return holder if isinstance(holder, dict) else {}
-
-
-class RunLock:
-    """An exclusive ``flock`` on ``<run_dir>/run.lock``, held until `release` or the end of the
-    process (the OS then drops it, so the lock file of a killed process is simply taken over).
-    The holder writes its pid, host, start time and command into the file and empties it on
-    release. Raises `RunLockedError` while another open file holds the lock (a lock is per open
-    file, so this includes a second `run` in the same process). ``stale``: what a previous
-    holder that ended without releasing left in the file (empty dict if nothing)."""
-
-    def __init__(self, run_dir: str | os.PathLike, command: Sequence[str] | str | None = None):
-        run_dir = Path(run_dir)
-        self.path = run_dir / LOCK_FILE
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _lock_holder(fd)
-            os.close(fd)
-            raise RunLockedError(run_dir, holder) from None
-        self.stale = _lock_holder(fd)
-        if isinstance(command, (list, tuple)):
-            command = " ".join(map(str, command))
-        info = {"pid": os.getpid(), "host": socket.gethostname(),
-                "started": _dt.datetime.now().isoformat(timespec="seconds"),
-                "command": command or " ".join(sys.argv)}
-        os.ftruncate(fd, 0)
-        os.lseek(fd, 0, os.SEEK_SET)
-        os.write(fd, (json.dumps(info) + "\n").encode("utf-8"))
-        self._fd = fd
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.ftruncate(self._fd, 0)
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
-
-
-class DeferredSignals:
-    """While active (main thread only: Python sets signal handlers there alone), SIGTERM and
-    SIGINT only record themselves in ``received``, so no exception is ever raised in the middle
-    of tracing, compiling, running a chunk or writing (nor inside a callback that would swallow
-    it, such as jax's garbage-collection hook); the first one also restores the default action,
-    so a second signal ends the process at once. The previous handlers come back on exit.
-
-    Nested use shares the outermost instance: a command line that enters it first thing keeps a
-    signal that arrives while it imports and builds, and `run` (which enters it too) sees that
-    signal and starts no chunk."""
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT)
-    _active: "DeferredSignals | None" = None
-
-    def __enter__(self):
-        outer = DeferredSignals._active
-        if outer is not None:
-            self._outer = outer
-            return outer
-        self._outer = None
-        self.received: signal.Signals | None = None
-        self._old = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in self.SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handle)
-            DeferredSignals._active = self
-        return self
-
-    def _handle(self, signum, frame):
-        self.received = signal.Signals(signum)
-        for sig in self._old:
-            signal.signal(sig, signal.SIG_DFL)
-
-    def __exit__(self, *exc):
-        if self._outer is not None:
-            return
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
-        if DeferredSignals._active is self:
-            DeferredSignals._active = None
-
-
-@contextlib.contextmanager
-def _writing(what: str):
-    """Turn an ``OSError`` while writing ``what`` into a one-line `SaveError`."""
-    try:
-        yield
-    except OSError as e:
-        raise SaveError(f"cannot write {what}: {e.strerror or e} (errno {e.errno})") from None
-
-
 def eval_steps(config) -> list[int]:
     """The env steps at which the trainer evaluates (the ends of the chunks where
     ``t % eval_every == 0`` after warm-up, and the last step): one eval row per seed each."""
@@ -601,8 +244,8 @@ def state_bytes(template) -> int:
     """Bytes of a (possibly abstract) ``TrainState``: what training holds per copy."""
     total = 0
     for x in jax.tree_util.tree_leaves(template):
-        if _is_key(x):
-            x = _key_data_shape(x)
+        if CK.is_key(x):
+            x = CK.key_data_shape(x)
         total += int(np.prod(x.shape, dtype=np.int64)) * np.dtype(x.dtype).itemsize
     return total
 
@@ -752,7 +395,7 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
             print(f"note: {run_dir}: taking over {LOCK_FILE} from pid {lock.stale.get('pid')} "
                   f"on {lock.stale.get('host')}, which ended without releasing it",
                   file=sys.stderr)
-        with DeferredSignals() as signals, _quiet_orbax():
+        with DeferredSignals() as signals, CK.quiet_orbax():
             try:
                 return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
                                    keep_checkpoints, tensorboard, progress, stop_at_step,
@@ -871,13 +514,13 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     start_step, checkpoint, prev_sessions = 0, None, []
     if resume:          # before any restore: a shape change would read as a damaged checkpoint
         for step_ in reversed(checkpoint_steps(run_dir)):
-            meta_ = _read_meta(run_dir, step_)
+            meta_ = CK.read_meta(run_dir, step_)
             if meta_ is not None:
                 check_checkpoint_config(run_dir, meta_, stored_cfg, stored_run, step_)
                 break
     template = abstract_state(trainer, seeds)
     check_memory(template, len(seeds))
-    restored = (_restore_newest_intact(run_dir, template, seeds, quarantine=True)
+    restored = (CK.restore_newest_intact(run_dir, template, seeds, quarantine=True)
                 if resume else None)
     recorded = stored_run.get("checkpoint")
     if restored is None:
@@ -905,7 +548,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         notice = R.unchecked_notice(run_dir)
         if notice:
             print(notice, file=sys.stderr)
-        with _writing(f"the metrics files of {run_dir}"):
+        with writing(f"the metrics files of {run_dir}"):
             for f in R.METRIC_FILES:
                 cut = R.truncate_jsonl(run_dir / f, start_step)
                 if cut.torn_tail:
@@ -945,7 +588,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
         start_step if resume else None), mesh=mesh_info, **({"config_changes": new_changes}
                                                             if resume and new_changes else {}))
-    with _writing(f"the run files of {run_dir}"):
+    with writing(f"the run files of {run_dir}"):
         if not resume:
             for f in R.METRIC_FILES:
                 (run_dir / f).parent.mkdir(parents=True, exist_ok=True)
@@ -956,7 +599,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
 
     writers = {f: R.JsonlWriter(run_dir / f) for f in R.METRIC_FILES}
     tb = R.TensorBoardLogger(run_dir / TB_DIR) if tensorboard else None
-    mgr = _manager(run_dir, keep=keep_checkpoints)
+    mgr = CK.manager(run_dir, keep=keep_checkpoints)
     step, pending = start_step, None
     seen_finite: set = set()            # (seed, learner metric) pairs seen finite
     last_eval: list[dict] = []
@@ -972,12 +615,12 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             mgr.wait_until_finished()
         except Exception as e:
             raise SaveError(f"checkpoint save at step {saving} in {run_dir} failed "
-                            f"({_cause(e)}); the last good checkpoint is "
+                            f"({CK.cause(e)}); the last good checkpoint is "
                             f"{'none' if checkpoint is None else f'step {checkpoint}'}") from None
         checkpoint = saving
         run_info.update(step=step, checkpoint=saving,
                         session_wall_time_s=time.monotonic() - t_start)
-        with _writing(run_dir / RUN_FILE):
+        with writing(run_dir / RUN_FILE):
             R.write_json(run_dir / RUN_FILE, run_info)
 
     try:
@@ -1007,7 +650,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
             eps = R.episode_rows(metrics, seeds)
             trs = R.train_rows(metrics, seeds)
             for f, rows in ((R.EVAL_FILE, evs), (R.EPISODES_FILE, eps), (R.TRAIN_FILE, trs)):
-                with _writing(run_dir / f):
+                with writing(run_dir / f):
                     writers[f].write(rows)
             if tb is not None:
                 tb.log(evs, eps, trs)
@@ -1027,11 +670,11 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 pending = None
             if step % checkpoint_every == 0 or step == total or signals.received is not None:
                 try:
-                    _save(mgr, state, {"step": step, "seeds": seeds,
+                    CK.save(mgr, state, {"step": step, "seeds": seeds,
                                        "config": _config_dict(config)})
                 except Exception as e:
                     raise SaveError(f"checkpoint save at step {step} in {run_dir} failed "
-                                    f"({_cause(e)})") from None
+                                    f"({CK.cause(e)})") from None
                 pending = step
             if stop_at_step is not None and step >= stop_at_step:
                 break
@@ -1078,7 +721,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                                 "evaluations included; the first (compiling) chunk excluded",
         "run_dir": str(run_dir),
     }
-    with _writing(f"the results of {run_dir}"):
+    with writing(f"the results of {run_dir}"):
         summary = write_results(run_dir, config, seeds, info)
         from dmps_jax.train.plots import write_run_pictures
         write_run_pictures(run_dir, trainer, state, seeds)   # plots/episode.png
@@ -1143,14 +786,14 @@ def load_state(run_dir: str | os.PathLike, step: int | None = None):
         raise ValueError(f"no checkpoint at step {step} in {run_dir}; have {steps}")
     trainer = make_train(config)
     template = abstract_state(trainer, seeds)
-    with _quiet_orbax():
+    with CK.quiet_orbax():
         if step is None:
-            state, step, _ = _restore_newest_intact(run_dir, template, seeds,
+            state, step, _ = CK.restore_newest_intact(run_dir, template, seeds,
                                                     quarantine=False)
         else:
-            mgr = _manager(run_dir, keep=None, read_only=True)
+            mgr = CK.manager(run_dir, keep=None, read_only=True)
             try:
-                state, _ = _restore(mgr, step, template)
+                state, _ = CK.restore(mgr, step, template)
             finally:
                 mgr.close()
     return trainer, state, config, seeds, step
