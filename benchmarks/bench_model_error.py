@@ -5,6 +5,7 @@ shield with a box calibrated from data, on mismatched true systems (`dmps_jax.en
     python benchmarks/bench_model_error.py --policy single-gate-point/slight=runs/<run> ...
     python benchmarks/bench_model_error.py --reacher             # the MJX reacher (slow compile)
     python benchmarks/bench_model_error.py --drift               # the monitor under a drift
+    python benchmarks/bench_model_error.py --cost                # what the monitor costs
 
 Per preset: calibration data are ``batch x steps`` transitions of the true system under random
 proposals through the nominal shield (key 1); `calibrate(method="max", factor=1.5)` gives ``W``
@@ -133,6 +134,45 @@ def run_drift():
                   f"{np.asarray(og['triggered']).mean():.3f} |", flush=True)
 
 
+def run_cost(batch=256, repeats=20):
+    """One robust MPS step plus the true step over a vmapped batch, with and without the
+    monitor's `observe` (and `act`), on the slight point; medians over ``repeats`` calls,
+    measured alternately in one process."""
+    from bench_recoverable import median_time
+    from dmps_jax.envs.mismatch import make_true
+    from dmps_jax.shield import mps_shield
+    from dmps_jax.shield.monitor import Monitor
+
+    true, env, params = make_true("single-gate-point/slight")
+    monitor = Monitor(env)
+    W = jnp.asarray([0.0, 0.0, 0.0094, 0.0101], jnp.float32)
+
+    def step(state, proposal, mon, watched):
+        action, _ = mps_shield(env, params, state, proposal, disturbance=mon.W)
+        if watched:
+            action = monitor.act(params, state, action, mon)
+        nxt, _ = true.dynamics(state, action, params, true.init_memory())
+        if watched:
+            mon = monitor.observe(params, state, action, nxt, mon)[0]
+        return nxt, mon
+
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    states = jax.vmap(lambda k: env.initial_state(k, params))(keys)
+    props = jax.random.uniform(jax.random.PRNGKey(1), (batch, 2), minval=-1.0, maxval=1.0)
+    mons = jax.vmap(lambda _: monitor.init(W))(jnp.arange(batch))
+    fns = {w: jax.jit(jax.vmap(lambda s, a, m, w=w: step(s, a, m, w))) for w in (False, True)}
+    for f in fns.values():
+        jax.block_until_ready(f(states, props, mons))
+    times = {False: [], True: []}
+    for _ in range(5):
+        for w, f in fns.items():
+            times[w].append(median_time(lambda f=f: f(states, props, mons), repeats // 5 or 1))
+    plain, watched = (float(np.median(times[w])) for w in (False, True))
+    print(f"\n### the monitor's cost (robust MPS + true step, vmapped over {batch} states)\n")
+    print(f"without the monitor {plain * 1e6 / batch:.2f} us per state, with it "
+          f"{watched * 1e6 / batch:.2f} us ({watched / plain:.2f}x)")
+
+
 def run_reacher(steps, batch, preset):
     """The nominal MPS shield on the true MJX reacher; residuals of (q0, q1, qd0, qd1)."""
     from dmps_jax.envs import mjx_reacher as mr
@@ -194,10 +234,13 @@ def main():
                     help="preset=run-folder: also evaluate that run's seed-0 actor")
     ap.add_argument("--reacher", action="store_true", help="only the MJX reacher")
     ap.add_argument("--drift", action="store_true", help="only the monitor under a drift")
+    ap.add_argument("--cost", action="store_true", help="only the monitor's cost")
     args = ap.parse_args()
     print(f"# bench_model_error ({platform.machine()}, {os.cpu_count()} CPUs, jax "
           f"{jax.__version__} {jax.default_backend()}, load {os.getloadavg()[0]:.1f})")
-    if args.drift:
+    if args.cost:
+        run_cost()
+    elif args.drift:
         run_drift()
     elif args.reacher:
         for preset in ("mjx-reacher/weak", "mjx-reacher/light"):
