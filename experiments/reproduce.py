@@ -63,8 +63,9 @@ class Cell:
     overrides: dict = dataclasses.field(default_factory=dict)   # TrainConfig fields given
     status: str = "new"      # new | partial | completed
     step: int = 0
-    estimate_s: float | None = None
+    estimate_s: float | None = None   # the whole cell's wall time, compilation included
     estimate_source: str = "unknown"
+    compile_s: float | None = None    # of it, what a session pays before its first step counts
 
     @property
     def name(self) -> str:
@@ -228,8 +229,13 @@ def load_state(cell: Cell, live_ok: bool = False) -> Cell:
 # time estimates from measured wall times
 # ------------------------------------------------------------------------------------------
 def measured_rates(out: Path, profile: str) -> dict:
-    """``{(env, method): seconds per env step per seed}`` from completed cells of the grid in
-    ``out`` and the committed ``experiments/results/<profile>/cells.csv`` (the grid's own win)."""
+    """``{(env, method): (seconds per env step per seed, source, compile seconds or None)}`` from
+    completed cells of the grid in ``out`` and the committed
+    ``experiments/results/<profile>/cells.csv`` (the grid's own win). A cell of this grid splits
+    its wall time into the first chunk's excess over the steady rate (compilation: what every
+    session of a cell pays again) and the steady rate of the other chunks; a committed cell's
+    rate is its wall time over its steps (compilation spread over them: right for a cell of the
+    same length, an underestimate for a much shorter one)."""
     from dmps_jax.train import results as R
 
     rates: dict = {}
@@ -242,28 +248,52 @@ def measured_rates(out: Path, profile: str) -> dict:
                     per_cell[(row["benchmark"], row["method"])] = (
                         float(row["wall_time_s"]), int(row["steps"]), int(row["seeds"]))
         for key, (wall, steps, n) in per_cell.items():
-            rates[key] = (wall / (steps * n), "committed")
+            rates[key] = (wall / (steps * n), "committed", None)
     for summary in sorted(out.glob("*/summary.json")):
         s = R.read_json(summary)
-        if s.get("completed") and s.get("profile") == profile and s.get("wall_time_s"):
-            rates[(s["env"], s["method"])] = (
-                s["wall_time_s"] / (s["total_steps"] * len(s["seeds"])), "this grid")
+        if not (s.get("completed") and s.get("profile") == profile and s.get("wall_time_s")):
+            continue
+        wall, total, n = s["wall_time_s"], s["total_steps"], len(s["seeds"])
+        first, chunk = s.get("first_chunk_s"), _chunk_steps(summary.parent)
+        if first is not None and chunk and total > chunk and wall > first:
+            steady = (wall - first) / ((total - chunk) * n)
+            rates[(s["env"], s["method"])] = (steady, "this grid",
+                                              max(0.0, first - steady * chunk * n))
+        else:
+            rates[(s["env"], s["method"])] = (wall / (total * n), "this grid", None)
     return rates
 
 
+def _chunk_steps(run_dir: Path) -> int | None:
+    from dmps_jax.train import results as R
+    try:
+        return int(R.read_json(run_dir / "config.json")["chunk_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def estimate(cells: list[Cell], rates: dict) -> None:
+    """Each cell's ``estimate_s`` (and ``compile_s`` where measured) from `measured_rates`: its
+    own benchmark and method, else the slowest benchmark of its method; a method's compile time
+    measured on any benchmark of this grid stands in for benchmarks without one."""
     by_method: dict = {}
-    for (env, method), (r, _) in rates.items():
+    compile_by_method: dict = {}
+    for (env, method), (r, _, comp) in rates.items():
         by_method.setdefault(method, []).append(r)
+        if comp is not None:
+            compile_by_method.setdefault(method, []).append(comp)
     for c in cells:
         if (c.env, c.method) in rates:
-            r, src = rates[(c.env, c.method)]
+            r, src, comp = rates[(c.env, c.method)]
         elif by_method.get(c.method):
-            r, src = max(by_method[c.method]), "same method, slowest benchmark"
+            r, src, comp = max(by_method[c.method]), "same method, slowest benchmark", None
         else:
             continue
-        c.estimate_s = r * c.total * len(c.seeds)
-        c.estimate_source = src
+        if comp is None and compile_by_method.get(c.method):
+            comp = max(compile_by_method[c.method])
+        c.compile_s = comp
+        c.estimate_s = r * c.total * len(c.seeds) + (comp or 0.0)
+        c.estimate_source = src + ("" if comp is None else f", compile {comp:.0f} s")
 
 
 def _hms(seconds: float | None) -> str:
@@ -276,11 +306,15 @@ def _hms(seconds: float | None) -> str:
 
 
 def _remaining_s(c: Cell, step: int) -> float | None:
+    """The cell's remaining wall time at ``step``: the steps left at its rate, plus its
+    compilation while this session of it has not finished a chunk (a resumed cell compiles
+    again)."""
     if c.status == "completed":
         return 0.0
     if c.estimate_s is None:
         return None
-    return c.estimate_s * (1.0 - step / c.total)
+    comp = c.compile_s or 0.0
+    return (c.estimate_s - comp) * (1.0 - step / c.total) + (comp if step <= c.step else 0.0)
 
 
 def print_plan(cells: list[Cell], jobs: int, profile: str) -> None:

@@ -2,6 +2,7 @@
 runs, completed cells skipped, missing cells marked, and a grid killed mid-cell (SIGKILL of the
 whole process group) and restarted gives the same tables as an uninterrupted one."""
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -126,10 +127,22 @@ def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
                            {"total_steps": 4000, "warmup_steps": 500, "chunk_steps": 500,
                             "eval_every": 1000, "hidden": (16, 16), "buffer_size": 5000,
                             "eval_episodes": 2, "batch_size": 32})
-    reproduce.estimate(cells, reproduce.measured_rates(out, "quick"))
-    assert cells[0].status == "completed" and cells[0].estimate_source == "this grid"
+    rates = reproduce.measured_rates(out, "quick")
+    reproduce.estimate(cells, rates)
+    assert cells[0].status == "completed" and cells[0].estimate_source.startswith("this grid")
     assert cells[1].status == "new"
     assert cells[1].estimate_source in ("unknown", "committed", "same method, slowest benchmark")
+    # the grid's own cell splits its wall time into compilation and a steady rate: the
+    # estimate of the whole cell adds up to its measured wall time
+    rate, src, comp = rates[("single-gate-point", "mps")]
+    s = json.loads((out / "single-gate-point_mps" / "summary.json").read_text())
+    assert src == "this grid" and comp is not None and 0 <= comp <= s["first_chunk_s"]
+    assert rate * s["total_steps"] * len(s["seeds"]) + comp == pytest.approx(s["wall_time_s"])
+    # a session that has not finished a chunk still has its compilation ahead of it
+    c = dataclasses.replace(cells[0], status="partial", step=1000, compile_s=comp,
+                            estimate_s=rate * 4000 * 2 + comp)
+    assert reproduce._remaining_s(c, 1000) == pytest.approx(rate * 3000 * 2 + comp)
+    assert reproduce._remaining_s(c, 1500) == pytest.approx(rate * 2500 * 2)
 
 
 def test_report_refuses_mixed_profiles(grid, tmp_path):
