@@ -34,3 +34,25 @@ def test_exceedances_prefer_q_max():
 
 def test_td3_logs_q_max():
     assert "q_max" in TD3Learner.metric_names
+
+
+def test_the_summary_says_when_the_critic_exceeds_the_bound():
+    """A TD3-family run's summary carries the check; a chunk above the bound is one bold line
+    in summary.md; an on-policy run (whose losses are not Q values) gets no check."""
+    from dmps_jax.train import results as R
+    from dmps_jax.train.config import make_config
+    from dmps_jax.train.health import critic_health
+
+    rows = [{"step": 5000 * (i + 1), "seed": 0, "learner": {"q_max": q}}
+            for i, q in enumerate([10.0, 70.0, 500.0])]
+    h = critic_health(make_config("obstacle2", "mps", "quick"), rows)
+    assert h["bound"] == pytest.approx(62.7, abs=0.1)
+    assert (h["chunks"], h["chunks_over"]) == (3, 2)
+    assert h["first"]["step"] == 10000 and h["largest"]["value"] == 500.0
+    assert critic_health(make_config("obstacle2", "ppo-lag", "quick"), rows) is None
+    assert critic_health(make_config("road", "mps", "quick"), rows) is None    # no bound
+    summary = {"seeds": [0], "eval_episodes": 10, "per_seed": [], "mean": {}, "std": {},
+               "critic_health": h}
+    md = R.summary_markdown(summary)
+    assert ("**critic above the task's return bound 62.7 in 2 of 3 chunk rows, from step "
+            "10000 (seed 0, q_max 70; largest 500)") in md

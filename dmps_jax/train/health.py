@@ -69,3 +69,28 @@ def exceedances(rows: Iterable[dict], bound: float | None) -> list[dict]:
         if value is not None and value > bound:
             out.append(dict(step=row.get("step"), seed=row.get("seed"), value=value, name=name))
     return out
+
+
+def critic_health(config, rows: Iterable[dict], env: Any = None, params: Any = None
+                  ) -> dict | None:
+    """The check for a run's summary: ``{"bound", "chunks", "chunks_over", "first",
+    "largest"}`` for a TD3-family run (``config.learner == "td3"``: the rows' values are Q
+    values) on a task with a bound; None otherwise. ``env`` / ``params``: the run's (default:
+    the registry's benchmark ``config.env``; None for an env outside the registry)."""
+    if config.learner != "td3":
+        return None
+    if env is None:
+        from dmps_jax.envs.registry import make
+        try:
+            env, params = make(config.env)
+        except ValueError:
+            return None
+    bound = return_bound(env, params)
+    if bound is None:
+        return None
+    rows = list(rows)
+    over = exceedances(rows, bound)
+    return dict(bound=bound, chunks=len(rows), chunks_over=len(over),
+                first=over[0] if over else None,
+                largest=max(over, key=lambda r: r["value"]) if over else None)
+

@@ -586,6 +586,16 @@ def _fmt(fmt: str, v) -> str:
     return "-" if v is None else fmt.format(v)
 
 
+def critic_health_text(health: Mapping[str, Any]) -> str:
+    """One line for a `dmps_jax.train.health.critic_health` record that found chunks above the
+    bound."""
+    f, m = health["first"], health["largest"]
+    return (f"critic above the task's return bound {health['bound']:.1f} in "
+            f"{health['chunks_over']} of {health['chunks']} chunk rows, from step {f['step']} "
+            f"(seed {f['seed']}, {f['name']} {f['value']:.4g}; largest {m['value']:.4g}): its "
+            "values cannot be true returns (docs/fidelity.md)")
+
+
 def summary_markdown(summary: Mapping[str, Any]) -> str:
     """The summary as a Markdown table: one row per seed, then (several seeds) mean +- std
     over seeds."""
@@ -618,6 +628,10 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
         lines.append(f"**invalid proposals**: the learner proposed non-finite actions "
                      f"({invalid:.0f} per seed on average in training), each replaced and "
                      "counted as a trigger")
+        lines.append("")
+    health = summary.get("critic_health")
+    if health and health.get("chunks_over"):
+        lines.append(f"**{critic_health_text(health)}**")
         lines.append("")
     if summary.get("history_problems"):
         n = len(summary["history_problems"])

@@ -100,6 +100,7 @@ from dmps_jax.train import registry
 from dmps_jax.train import results as R
 from dmps_jax.train.checkpoints import (abstract_state, checkpoint_steps, state_from_host,
                                         state_to_host)
+from dmps_jax.train.health import critic_health
 from dmps_jax.train.loop import seed_keys
 from dmps_jax.train.run_folder import (
     CHECKPOINT_DIR, CONFIG_FILE, DEFAULT_OUT, LOCK_FILE, PLOTS_DIR, PROVENANCE_FILE, RUN_FILE,
@@ -722,7 +723,7 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         "run_dir": str(run_dir),
     }
     with writing(f"the results of {run_dir}"):
-        summary = write_results(run_dir, config, seeds, info)
+        summary = write_results(run_dir, config, seeds, info, trainer.env, trainer.env_params)
         from dmps_jax.train.plots import write_run_pictures
         write_run_pictures(run_dir, trainer, state, seeds)   # plots/episode.png
         run_info.update(status=status, step=step)
@@ -738,10 +739,14 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
 
 
 def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
-                  info: dict | None = None) -> dict:
+                  info: dict | None = None, env=None, env_params=None) -> dict:
     """(Re)write summary.json, summary.md and the plots from the metrics files. The history is
     checked up to ``info["final_step"]`` (default ``config.total_steps``): damaged lines are left
-    out, and any problem is recorded in the summary and printed as one warning line."""
+    out, and any problem is recorded in the summary and printed as one warning line. A TD3-family
+    run's critic values are checked against the task's return bound
+    (`dmps_jax.train.health.critic_health`, ``env`` / ``env_params``: the run's, default the
+    registry's): ``summary["critic_health"]``, one warning line and a line in summary.md when a
+    chunk exceeds it."""
     run_dir = Path(run_dir)
     notice = R.unchecked_notice(run_dir)
     if notice and (info or {}).get("resumed_from_step") is None:   # a resume said it already
@@ -754,6 +759,11 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
     evals = R.scan_jsonl(run_dir / R.EVAL_FILE).rows
     trains = R.scan_jsonl(run_dir / R.TRAIN_FILE).rows
     summary = R.summarize(evals, trains, seeds, config.eval_episodes, info, problems)
+    health = critic_health(config, trains, env, env_params)
+    if health is not None:
+        summary["critic_health"] = health
+        if health["chunks_over"]:
+            print(f"warning: {run_dir}: {R.critic_health_text(health)}", file=sys.stderr)
     R.write_json(run_dir / SUMMARY_JSON, summary)
     (run_dir / SUMMARY_MD).write_text(R.summary_markdown(summary))
     R.plot_learning_curves(evals, run_dir / PLOTS_DIR,
