@@ -254,19 +254,16 @@ class TrainConfig:
 
 
 # ------------------------------------------------------------------------------ validation
-_INT_FIELDS = ("num_envs", "planner_slots", "total_steps", "warmup_steps", "update_every",
-               "batch_size", "policy_delay",
-               "buffer_size", "eval_every", "eval_episodes", "planner_horizon",
-               "planner_candidates", "planner_iters", "chunk_steps")
-_FLOAT_FIELDS = ("actor_lr", "critic_lr", "gamma", "tau", "target_noise", "target_noise_clip",
-                 "exploration_sigma", "ou_theta", "ou_dt", "td3_unsafe_penalty",
-                 "trigger_penalty", "disturbance")
-_STR_FIELDS = ("env", "learner", "shield", "profile", "exploration", "planner", "seed_mode",
-               "trigger_penalty_on")
+def _fields_typed(annotation: str) -> tuple[str, ...]:
+    """The `TrainConfig` fields annotated ``annotation`` (the dataclass is where a field's type
+    is declared; these lists are derived from it)."""
+    return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.type == annotation)
 
 
-_OPTIONAL_INT = ("ppo_update_epochs", "ppo_minibatch_size", "cpo_cg_iters",
-                 "cpo_line_search_steps")
+_INT_FIELDS = _fields_typed("int")
+_FLOAT_FIELDS = _fields_typed("float")
+_STR_FIELDS = _fields_typed("str")
+_OPTIONAL_INT = _fields_typed("int | None")
 
 
 def _coerce_int(name: str, value: Any) -> int:
