@@ -168,6 +168,18 @@ def last_evaluations(per_seed: list[dict], evals: Sequence[dict], last: int,
     return rows
 
 
+#: how many of a seed's last training episodes the paper's return averages
+PAPER_EPISODES = 10
+
+
+def last_training_return(episodes: Sequence[dict], seed: int) -> float | None:
+    """The paper's return of a seed: the mean return of its last `PAPER_EPISODES` training
+    episodes (``metrics/episodes.jsonl``, in the order they ended; None without any; an
+    on-policy seed's episodes of all its envs count, in the order the rows list them)."""
+    rets = [e["return"] for e in episodes if e["seed"] == seed]
+    return float(np.mean(rets[-PAPER_EPISODES:])) if rets else None
+
+
 def history_check(run_dir: Path, config, seeds, info: dict) -> str | None:
     """Why a run folder that says ``completed`` cannot be reported as complete (one line), or
     None: its metrics history must hold every train and eval row of its schedule up to its
@@ -222,6 +234,9 @@ def load_cell(run_dir: Path, last: int = 1) -> dict:
     per_seed = summary["per_seed"]
     if last > 1 and info.get("status") == "completed" and not problem:
         per_seed = last_evaluations(per_seed, evals, last, run_dir)
+    episodes = R.scan_jsonl(run_dir / R.EPISODES_FILE).rows
+    per_seed = [{**r, "train_return_last10": last_training_return(episodes, r["seed"])}
+                for r in per_seed]
     return {
         "run_dir": run_dir, "config": config, "env": config.env, "method": config.method,
         "profile": config.profile, "seeds": seeds, "status": info.get("status", "missing"),
@@ -283,6 +298,7 @@ def previous_cells(csv_path: str | Path) -> dict:
                 "previous": str(path), "curve_step_scale": 1}
         seed_row = {k: float(r[k]) for k in _PER_SEED_FLOATS}
         seed_row.update({k: int(float(r[k])) for k in _PER_SEED_INTS})
+        seed_row["train_return_last10"] = num("train_return_last10")   # None: not recorded
         cells[key]["per_seed"].append(seed_row)
         cells[key]["seeds"].append(seed_row["seed"])
     curves = path.parent / "curves.csv"
@@ -330,7 +346,7 @@ def load_cells(paths: Sequence[str | Path], previous: Sequence[str | Path] = (),
 # ------------------------------------------------------------------------------------------
 # tables
 # ------------------------------------------------------------------------------------------
-def _stat(cell: dict | None, key: str) -> dict:
+def _stat(cell: dict | None, key: str, absent: str = "no evaluation") -> dict:
     if cell is None:
         return {"status": "missing"}
     if cell.get("problem"):
@@ -340,7 +356,7 @@ def _stat(cell: dict | None, key: str) -> dict:
         return {"status": f"incomplete (env step {cell['step'] * n:,} of {env_steps(cell):,})"}
     vals = [r[key] for r in cell["per_seed"] if r.get(key) is not None]
     if not vals:
-        return {"status": "no evaluation"}
+        return {"status": absent}
     return {"status": "ok", "mean": float(np.mean(vals)), "std": float(np.std(vals)),
             "seeds": len(vals)}
 
@@ -368,6 +384,8 @@ def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
                        **_stat(c, "return_mean")})
             t2.append({"benchmark": env, "method": m, "metric": "cost_per_episode",
                        **_stat(c, "unsafe_per_episode")})
+            t2.append({"benchmark": env, "method": m, "metric": "train_return_last10",
+                       **_stat(c, "train_return_last10", "not recorded")})
     return t1, t2
 
 
@@ -453,6 +471,14 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     for env in benchmarks_of(cells):
         lines.append("| " + " | ".join(
             [env] + [_entry(idx2[(env, m, "return_mean")]) for m in methods]) + " |")
+    lines += ["", f"## Return, the paper's way: each seed's mean over its last {PAPER_EPISODES} "
+              "training episodes (exploration and the shield's training behaviour included; "
+              "`not recorded`: a cell from a cells.csv written before this column)", "", prov,
+              "", "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
+              "|" + "---|" * (1 + len(methods))]
+    for env in benchmarks_of(cells):
+        lines.append("| " + " | ".join(
+            [env] + [_entry(idx2[(env, m, "train_return_last10")]) for m in methods]) + " |")
     lines += ["", "## Safety cost per episode (evaluation; a step costs 1 when the state it "
               "enters is unsafe)", "", prov, "",
               "| benchmark | " + " | ".join(_label(m) for m in methods) + " |",
@@ -479,9 +505,9 @@ CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "eval
                "return_mean",
                "return_std", "triggers_per_episode", "unsafe_per_episode", "train_triggers_total",
                "train_unsafe_total", "eval_unsafe_total", "wall_time_s", "env_steps_per_s",
-               "commit", "machine", "run", "num_envs", "env_steps")
+               "commit", "machine", "run", "num_envs", "env_steps", "train_return_last10")
 #: columns an older ``cells.csv`` may lack
-OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps")
+OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps", "train_return_last10")
 
 
 def completed_cells(cells: dict):

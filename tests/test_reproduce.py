@@ -67,7 +67,7 @@ def test_grid_tables_and_missing_cells(grid):
     md = (out / "report" / "tables.md").read_text()
     # only what ran is listed: the one benchmark's row, the one method's columns (2 seeds: +-)
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
-    assert len(rows) == 3 and all(ln.startswith("| single-gate-point |") for ln in rows)
+    assert len(rows) == 4 and all(ln.startswith("| single-gate-point |") for ln in rows)
     cols = [c.strip() for c in rows[0].strip("|").split("|")]
     assert len(cols) == 3 and "+-" in cols[1] and cols[2] == "0"
     assert "| benchmark | MPS triggers / ep | MPS unsafe steps (train + eval) |" in md
@@ -101,14 +101,14 @@ def test_report_lists_only_what_ran_and_one_seed_has_no_spread(grid):
     assert report.benchmarks_of(two) == ("road", "single-gate-point")
     md = report.tables_markdown(two, "quick")
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
-    assert [ln.split("|")[1].strip() for ln in rows] == ["road", "single-gate-point"] * 3
+    assert [ln.split("|")[1].strip() for ln in rows] == ["road", "single-gate-point"] * 4
     road = [c.strip() for c in rows[0].strip("|").split("|")]
     assert road[2] == road[4] == "missing" and "+-" not in road[1]
     assert float(road[1]) == pytest.approx(c["per_seed"][0]["unsafe_per_episode"], abs=0.01)
     assert "+-" in rows[1] and not any("+-" in ln for ln in rows if ln.startswith("| road |"))
     t1, t2 = report.table_rows(two)
     assert {r["benchmark"] for r in t1 + t2} == {"road", "single-gate-point"}
-    assert len(t2) == 2 * 2 * 2
+    assert len(t2) == 2 * 2 * 3   # return, cost, the paper's return
 
 
 def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):

@@ -435,3 +435,34 @@ def test_a_read_only_grid_folder_is_one_line(tmp_path):
             reproduce.GridLock(mnt)
     finally:
         subprocess.run(["umount", "-l", str(mnt)], check=True)
+
+
+def test_report_gives_the_papers_return_beside_the_evaluation(full, tmp_path):
+    """The paper's per-seed return (the mean of the last 10 training episodes) is a cells.csv
+    column and a table; a cells.csv from before it says 'not recorded'."""
+    import csv
+
+    from experiments import report
+
+    grid = tmp_path / "grid"
+    shutil.copytree(full.run_dir, grid / "cell")
+    out = tmp_path / "out"
+    report.write_report([grid], out, tables_only=True)
+    rets = [e["return"] for e in R.read_jsonl(full.run_dir / R.EPISODES_FILE) if e["seed"] == 0]
+    assert len(rets) >= 1
+    row = next(csv.DictReader(open(out / "cells.csv")))
+    assert float(row["train_return_last10"]) == pytest.approx(np.mean(rets[-10:]), rel=1e-5)
+    tables = (out / "tables.md").read_text()
+    assert "## Return, the paper's way: each seed's mean over its last 10 training" in tables
+    # an older cells.csv without the column
+    old = tmp_path / "old" / "cells.csv"
+    old.parent.mkdir()
+    rows = list(csv.DictReader(open(out / "cells.csv")))
+    fields = [f for f in rows[0] if f != "train_return_last10"]
+    with open(old, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows([{**r, "benchmark": "road"} for r in rows])
+    res = report.write_report([grid], tmp_path / "out2", previous=[old], tables_only=True)
+    t2 = {(r["benchmark"], r["method"], r["metric"]): r for r in report.table_rows(res["cells"])[1]}
+    assert t2[("road", "td3", "train_return_last10")]["status"] == "not recorded"
