@@ -324,7 +324,7 @@ def ppo_lag_one_update():
         ro = bandit_rollout(learner.algo, state, key, 0.5, 0.0)
         new, store, metrics = learner.update(learner.storage(), ro, state, key, 0)
         obs = jnp.zeros((1,))
-        move = learner.act_deterministic(new, obs) - learner.act_deterministic(state, obs)
+        move = learner.actor_fn(new)(obs) - learner.actor_fn(state)(obs)
         return new, store, metrics, move[0]
 
     return learner, one
@@ -347,9 +347,9 @@ def test_ppo_short_ten_updates_approach_the_optimum():
         return jax.lax.scan(body, learner.init(key), jax.random.split(key, 10))
 
     key = jax.random.PRNGKey(9)
-    start = float(learner.act_deterministic(learner.init(key), jnp.zeros((1,)))[0])
+    start = float(learner.actor_fn(learner.init(key))(jnp.zeros((1,)))[0])
     state, (reward, kl) = run(key)
-    mean = float(learner.act_deterministic(state, jnp.zeros((1,)))[0])
+    mean = float(learner.actor_fn(state)(jnp.zeros((1,)))[0])
     assert start < 0.3 and mean > start + 0.2
     assert np.mean(reward[-3:]) > np.mean(reward[:3])
     assert np.all(np.asarray(kl) < 0.1)
@@ -361,7 +361,7 @@ def test_ppo_lag_short_one_update_moves_against_cost_when_lambda_is_large(ppo_la
     large lambda it moves down (away from the cost); lambda rises (cost 0.5 > limit 0.2)."""
     learner, one = ppo_lag_one_update
     state = learner.init(jax.random.PRNGKey(7))
-    assert float(learner.act_deterministic(state, jnp.zeros((1,)))[0]) < 0.5   # below the peak
+    assert float(learner.actor_fn(state)(jnp.zeros((1,)))[0]) < 0.5   # below the peak
     key = jax.random.PRNGKey(8)
     new, store, metrics, up = one(state, key)
     assert float(up) > 0
@@ -389,7 +389,7 @@ def _value(metrics, name):
 def test_ppo_learns_bandit_optimum_vmapped_over_seeds(ppo_train):
     learner, train = ppo_train
     states, (metrics, ret, _) = train(SEEDS, 0.5, jnp.inf)
-    mean = jax.vmap(lambda s: learner.act_deterministic(s, jnp.zeros((1,))))(states)
+    mean = jax.vmap(lambda s: learner.actor_fn(s)(jnp.zeros((1,))))(states)
     np.testing.assert_allclose(np.asarray(mean)[:, 0], 0.5, atol=0.1)   # the optimum
     ret = np.asarray(ret)
     assert np.all(ret[:, -10:].mean(1) > ret[:, :5].mean(1))
