@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from experiments.reproduce import (INTERRUPTED_CODES, LOG_FILE, REPO, Cell, GridError,
-                                   GridLock, _current_step, _hms, _remaining_s, worker_command)
+from experiments.reproduce import (LOG_FILE, REPO, Cell, GridError, GridLock, _current_step,
+                                   progress_line, record_exit, worker_command)
 
 TASK_FILE = "ray_task.json"
 CONNECT_TIMEOUT_S = 5.0
@@ -190,17 +190,9 @@ def run_grid_ray(cells: list[Cell], out: Path, address: str | None = None, cpus:
     def line() -> str:
         live = list(refs.values())
         steps = {id(c): _current_step(c) for c in live}
-        rem = [_remaining_s(c, steps.get(id(c), c.step)) for c in cells]
-        known = [r for r in rem if r is not None]
-        eta = _hms(sum(known) / max(1, min(workers, len(live)))) \
-            if len(known) == len(rem) else "?"
-        now = ", ".join(f"{c.name} {steps[id(c)]:,}/{c.total:,}" for c in live
-                        if steps[id(c)] > 0 or (c.run_dir / TASK_FILE).exists())
-        done = sum(c.status == "completed" for c in cells)
-        return (f"grid {done}/{len(cells)} cells done ({done - done_before} this call"
-                f"{f', {len(failed)} failed' if failed else ''}), elapsed "
-                f"{_hms(time.monotonic() - t0)}, ETA {eta} on Ray ({workers} cell slot(s)) "
-                f"| {now}")
+        shown = [c for c in live if steps[id(c)] > 0 or (c.run_dir / TASK_FILE).exists()]
+        return progress_line(cells, shown, steps, min(workers, len(live)), done_before, failed,
+                             t0, f" on Ray ({workers} cell slot(s))")
 
     def stop(*_):
         raise KeyboardInterrupt
@@ -218,24 +210,12 @@ def run_grid_ray(cells: list[Cell], out: Path, address: str | None = None, cpus:
             done, _ = ray.wait(list(refs), num_returns=1, timeout=0.2)
             for ref in done:
                 c = refs.pop(ref)
+                why = ""
                 try:
                     rc = ray.get(ref)["rc"]
                 except ray.exceptions.RayError as e:   # retries used up, node lost, ...
                     rc, why = None, str(e).strip().splitlines()[0][:200]
-                if rc == 0:
-                    c.status, c.step = "completed", c.total
-                elif rc in INTERRUPTED_CODES:
-                    c.status = "partial"
-                    print(f"\ncell {c.name} was interrupted (exit {rc}; its checkpoint "
-                          "resumes it)", file=sys.stderr)
-                    raise KeyboardInterrupt
-                else:
-                    failed.append(c)
-                    if rc is not None:
-                        tail = (c.run_dir / LOG_FILE).read_text(errors="ignore").strip()
-                        why = f"exit {rc}: {tail.splitlines()[-1] if tail else ''}"
-                    print(f"\ncell {c.name} failed ({why})  [log: {c.run_dir / LOG_FILE}]",
-                          file=sys.stderr)
+                record_exit(c, rc, failed, why)
             if time.monotonic() - last_print >= (progress_every if tty else 30.0):
                 last_print = time.monotonic()
                 text = line()

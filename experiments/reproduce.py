@@ -386,8 +386,45 @@ def _current_step(c: Cell) -> int:
     return c.step
 
 
+def progress_line(cells: list[Cell], shown: list[Cell], steps: dict, parallel: int,
+                  done_before: int, failed: list, t0: float, where: str = "") -> str:
+    """The grid's progress line: cells done (this call, failed), elapsed time, the ETA (the
+    cells' remaining times, `_remaining_s`, spread over ``parallel`` workers; ``?`` while a cell
+    has no estimate) and the step of each cell of ``shown`` (``steps``: ``{id(cell): step}``);
+    ``where`` follows the ETA (e.g. " on Ray (4 cell slots)")."""
+    rem = [_remaining_s(c, steps.get(id(c), c.step)) for c in cells]
+    known = [r for r in rem if r is not None]
+    eta = _hms(sum(known) / max(1, parallel)) if len(known) == len(rem) else "?"
+    now = ", ".join(f"{c.name} {steps[id(c)]:,}/{c.total:,}" for c in shown)
+    done = sum(c.status == "completed" for c in cells)
+    return (f"grid {done}/{len(cells)} cells done ({done - done_before} this call"
+            f"{f', {len(failed)} failed' if failed else ''}), elapsed "
+            f"{_hms(time.monotonic() - t0)}, ETA {eta}{where} | {now}")
+
+
 #: worker exit codes of a clean stop on a signal (SIGINT, SIGTERM: a checkpoint was saved)
 INTERRUPTED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
+
+
+def record_exit(c: Cell, rc: int | None, failed: list, why: str = "") -> None:
+    """A worker of cell ``c`` ended with exit code ``rc`` (None: it was lost; ``why`` says
+    how): the cell is completed; or it was interrupted cleanly (`INTERRUPTED_CODES`:
+    ``KeyboardInterrupt``, the grid stops as after its own Ctrl-C); or it failed (appended to
+    ``failed``, one line with the last line of its log)."""
+    if rc == 0:
+        c.status, c.step = "completed", c.total
+    elif rc in INTERRUPTED_CODES:
+        c.status = "partial"
+        print(f"\ncell {c.name} was interrupted (exit {rc}; its checkpoint resumes it)",
+              file=sys.stderr)
+        raise KeyboardInterrupt
+    else:
+        failed.append(c)
+        if rc is not None:
+            tail = (c.run_dir / LOG_FILE).read_text(errors="ignore").strip()
+            why = f"exit {rc}: {tail.splitlines()[-1] if tail else ''}"
+        print(f"\ncell {c.name} failed ({why})  [log: {c.run_dir / LOG_FILE}]",
+              file=sys.stderr)
 
 
 def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.0,
@@ -411,16 +448,9 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
     done_before = sum(c.status == "completed" for c in cells)
 
     def line() -> str:
-        steps = {id(c): _current_step(c) for c in running.values()}
-        rem = [_remaining_s(c, steps.get(id(c), c.step)) for c in cells]
-        known = [r for r in rem if r is not None]
-        eta = _hms(sum(known) / max(1, min(jobs, len(pending) + len(running)))) \
-            if len(known) == len(rem) else "?"
-        now = ", ".join(f"{c.name} {steps[id(c)]:,}/{c.total:,}" for c in running.values())
-        done = sum(c.status == "completed" for c in cells)
-        return (f"grid {done}/{len(cells)} cells done ({done - done_before} this call"
-                f"{f', {len(failed)} failed' if failed else ''}), elapsed "
-                f"{_hms(time.monotonic() - t0)}, ETA {eta} | {now}")
+        live = list(running.values())
+        return progress_line(cells, live, {id(c): _current_step(c) for c in live},
+                             min(jobs, len(pending) + len(running)), done_before, failed, t0)
 
     def stop(*_):
         raise KeyboardInterrupt
@@ -445,19 +475,7 @@ def run_grid(cells: list[Cell], jobs: int, out: Path, progress_every: float = 1.
                     continue
                 c = running.pop(proc)
                 (c.run_dir / WORKER_PID_FILE).unlink(missing_ok=True)
-                if rc == 0:
-                    c.status, c.step = "completed", c.total
-                elif rc in INTERRUPTED_CODES:
-                    c.status = "partial"
-                    print(f"\ncell {c.name} was interrupted (exit {rc}; its checkpoint "
-                          "resumes it)", file=sys.stderr)
-                    raise KeyboardInterrupt
-                else:
-                    failed.append(c)
-                    tail = (c.run_dir / LOG_FILE).read_text(errors="ignore").strip()
-                    tail = tail.splitlines()[-1] if tail else ""
-                    print(f"\ncell {c.name} failed (exit {rc}): {tail}  [log: "
-                          f"{c.run_dir / LOG_FILE}]", file=sys.stderr)
+                record_exit(c, rc, failed)
             if time.monotonic() - last_print >= (progress_every if tty else 30.0):
                 last_print = time.monotonic()
                 text = line()

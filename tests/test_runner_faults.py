@@ -384,31 +384,17 @@ def test_failed_checkpoint_save_stops_at_once(full, tmp_path, capsys):
     _check_failed_save(full, run_dir, "File too large", capsys)
 
 
-@pytest.fixture
-def tiny_tmpfs(tmp_path):
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
-    if p.returncode:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip()})")
-    try:
-        yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=True)
-
-
 @pytest.mark.parametrize("free_kb", [24, pytest.param(0, marks=pytest.mark.slow)])
-def test_full_disk_stops_at_once(full, tiny_tmpfs, capsys, free_kb):
+def test_full_disk_stops_at_once(full, tmpfs, capsys, free_kb):
     """A disk that fills up before the last chunk (24 KiB left: the checkpoint cannot be
     written; nothing left: neither can rows nor run.json) stops the run with one line."""
-    run_dir = tiny_tmpfs / "run"
-    filler = tiny_tmpfs / "filler"
+    run_dir = tmpfs / "run"
+    filler = tmpfs / "filler"
 
     def fill(i):
         if i == 4:
             assert R.read_json(run_dir / "run.json")["checkpoint"] == 500
-            st = os.statvfs(tiny_tmpfs)
+            st = os.statvfs(tmpfs)
             fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
             try:
                 os.write(fd, b"\0" * max(st.f_bavail * st.f_frsize - free_kb * 1024, 0))

@@ -417,24 +417,15 @@ def test_grid_refuses_a_torn_cell_file_in_one_line(full, tmp_path, name, text):
         reproduce.load_state(cell)
 
 
-def test_a_read_only_grid_folder_is_one_line(tmp_path):
+def test_a_read_only_grid_folder_is_one_line(tmpfs):
     import subprocess
 
     from experiments import reproduce
 
-    mnt = tmp_path / "ro"
-    mnt.mkdir()
-    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                       capture_output=True, text=True)
-    if p.returncode:
-        pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip()})")
-    try:
-        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
-        with pytest.raises(reproduce.GridError, match="cannot take the grid lock "
-                                                      r"\(Read-only file system\)"):
-            reproduce.GridLock(mnt)
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=True)
+    subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)
+    with pytest.raises(reproduce.GridError,
+                       match=r"cannot take the grid lock \(Read-only file system\)"):
+        reproduce.GridLock(tmpfs)
 
 
 def test_report_gives_the_papers_return_beside_the_evaluation(full, tmp_path):
