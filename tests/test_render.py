@@ -8,8 +8,8 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from dmps_jax.envs import make
-from dmps_jax.envs.render import (TIMELAPSE_FRAMES, render_episode, ring_crossings,
-                                  save_episode_gif)
+from dmps_jax.envs.render import (TIMELAPSE_FRAMES, render_episode, render_state,
+                                  ring_crossings, save_episode_gif)
 from dmps_jax.train.plots import episode_states
 
 
@@ -90,3 +90,14 @@ def test_episode_picture_marks_the_shield_and_unsafe_steps_and_fits_the_path():
         (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
         assert x0 <= path[:, 0].min() and path[:, 0].max() <= x1
         assert y0 <= path[:, 1].min() and path[:, 1].max() <= y1
+
+
+def test_render_state_has_a_legend_in_words():
+    for name, words in (("double-gates-point", ("gate wall", "agent", "goal")),
+                        ("dynamic-obstacles-car", ("obstacle", "car", "goal"))):
+        env, params = make(name)
+        _, state = env.reset(jax.random.PRNGKey(0), params)
+        fig = Figure()
+        render_state(env, state, params, ax=fig.add_subplot())
+        texts = " | ".join(t.get_text() for t in fig.axes[0].get_legend().get_texts())
+        assert all(w in texts for w in words), texts

@@ -530,11 +530,13 @@ class DynamicEnv(SafeEnv):
             tip = (x + size * np.cos(th), y + size * np.sin(th))
             left = (x + 0.6 * size * np.cos(th + 2.5), y + 0.6 * size * np.sin(th + 2.5))
             right = (x + 0.6 * size * np.cos(th - 2.5), y + 0.6 * size * np.sin(th - 2.5))
-            ax.add_patch(Polygon([tip, left, right], closed=True, color="tab:blue", zorder=5))
+            ax.add_patch(Polygon([tip, left, right], closed=True, color="tab:blue", zorder=5,
+                                 label="car (pointing along its heading)"))
         else:
             x, y = (float(v) for v in np.asarray(state.pos))
             vx, vy = (float(v) for v in np.asarray(state.vel))
-            ax.plot([x], [y], "o", color="tab:blue", markersize=6, zorder=5)
+            ax.plot([x], [y], "o", color="tab:blue", markersize=6, zorder=5,
+                    label="agent (arrow: its velocity)")
             if vx * vx + vy * vy > 0.0:
                 ax.arrow(x, y, 0.3 * vx, 0.3 * vy, width=0.01, color="tab:blue", zorder=5)
         lim = float(params.init_dist) + 0.5

@@ -39,10 +39,13 @@ def _at(states, t):
 
 
 def render_state(env, state, params, ax=None, title: str | None = None):
-    """Draw one (unbatched) state of ``env``; returns the figure."""
+    """Draw one (unbatched) state of ``env`` with a legend in words of what the env drew
+    (agent, hazards, goal); returns the figure."""
     fig, ax = _axes(ax)
     env.draw(ax, _host(state), _host(params))
     ax.set_title(title or f"{env.name}  step {int(np.asarray(state.steps))}")
+    if ax.get_legend() is None and ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=7)
     return fig
 
 
