@@ -96,7 +96,6 @@ def _builtin_shield(name: str) -> Callable:
     def build(config, planner, slots):
         return protocol.make_shield(name, planner, slots, config.continuous,
                                     config.disturbance or None)
-    build.__qualname__ = f"builtin_shield_{name}"
     return build
 
 
