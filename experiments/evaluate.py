@@ -96,7 +96,8 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
         t0 = time.monotonic()
         pi_fn, q_fn = trainer.agent_fns(state, stored.index(seed))
         res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(key),
-                       shield=shield, episodes=episodes, planner=planner)
+                       shield=shield, episodes=episodes, planner=planner,
+                       true_system=trainer.true_system)
         rows.append({"seed": seed, "step": step, **{k: res[k] for k, _ in METRICS}})
         if progress:
             print(f"seed {seed} ({i + 1}/{len(seeds)}): return {res['return_mean']:.2f}, "
@@ -106,7 +107,8 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     mean = {k: float(np.mean([r[k] for r in rows])) for k, _ in METRICS}
     std = {k: float(np.std([r[k] for r in rows])) for k, _ in METRICS}
     return {"rows": rows, "mean": mean, "std": std, "config": config,
-            "shield": describe(shield), "planner": planner, "episodes": episodes}
+            "shield": describe(shield), "planner": planner, "episodes": episodes,
+            "system": None if trainer.true_system is None else trainer.true_system.name}
 
 
 def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
@@ -115,7 +117,8 @@ def evaluation_markdown(run_dir, res: dict, prov: dict | None = None) -> str:
     c = res["config"]
     lines = [f"### {c.env} / {c.method} / {c.profile}: {Path(run_dir).name}", "",
              f"shield {res['shield']}, "
-             f"{res['episodes']} deterministic episodes per seed, checkpoint step "
+             + (f"on the true system {res['system']}, " if res.get("system") else "")
+             + f"{res['episodes']} deterministic episodes per seed, checkpoint step "
              f"{res['rows'][0]['step']:,}", "",
              "| seed | " + " | ".join(h for _, h in METRICS) + " |",
              "|---|" + "---|" * len(METRICS)]

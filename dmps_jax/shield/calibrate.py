@@ -157,3 +157,34 @@ def calibrate(res, method: str = "max", factor: float = 1.5,
     W = np.where(W.astype(np.float64) < want, np.nextafter(W, np.float32(np.inf)), W)
     return Calibration(W=W.astype(np.float32), bound=bound, worst=worst, method=method,
                        factor=float(factor), n=n, alpha=alpha, k=int(k))
+
+
+def collect_transitions(true, params: EnvParams, key, batch: int = 8, steps: int = 200):
+    """Calibration data from a true system (`dmps_jax.envs.mismatch.TrueSystem`): ``batch``
+    runs of ``steps`` steps of uniform random proposals in [-1, 1]^d through the nominal MPS
+    shield (``true.env``'s model), each run from a reset and reset as `SafeEnv.commit` does.
+    Returns ``(states, actions, next_states)`` with one leading axis of ``batch * steps``
+    (`residuals`' arguments; ``next_states`` before any reset)."""
+    from dmps_jax.shield.certificate import certificate_of
+    from dmps_jax.shield.mps import mps_shield
+    env = true.env
+
+    def run(k):
+        k0, k = jax.random.split(k)
+        _, state = env.reset(k0, params)
+
+        def step(carry, _):
+            state, memory, cert, k = carry
+            k, k_prop, k_env = jax.random.split(k, 3)
+            proposal = jax.random.uniform(k_prop, (env.action_dim,), jnp.float32, -1.0, 1.0)
+            action, info = mps_shield(env, params, state, proposal, certificate=cert)
+            entered, memory2 = true.dynamics(state, action, params, memory)
+            _, nxt, _, term, trunc, _ = env.commit(k_env, state, action, entered, params)
+            memory2 = jnp.where(term | trunc, true.init_memory(), memory2)
+            return (nxt, memory2, info.certificate, k), (state, action, entered)
+
+        carry = (state, true.init_memory(), certificate_of(env, params, state)[1], k)
+        return jax.lax.scan(step, carry, None, length=steps)[1]
+
+    out = jax.jit(jax.vmap(run))(jax.random.split(jnp.asarray(key), batch))
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), out)

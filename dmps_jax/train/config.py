@@ -122,7 +122,17 @@ _HELP = {
     "continuous": "mps/dmps: certify the motion between samples too (docs/continuous_time.md)",
     "disturbance": "half width of an additive disturbance on the agent's state, every step: "
                    "the env draws it uniformly, the shield certifies against all of it "
-                   "(docs/robust.md); 0 = the deterministic model",
+                   "(docs/robust.md); 0 = the deterministic model; with true_system: only the "
+                   "box the shield certifies against (the true system makes the error)",
+    "true_system": "train and evaluate on a mismatched true system (a preset of "
+                   "dmps_jax.envs.mismatch.PRESETS for this env, e.g. single-gate-point/slight): "
+                   "it executes, the shield keeps the env's model (docs/model_error.md); '' = "
+                   "the model itself",
+    "calibrate": "with true_system: before training, measure the true system's one-step "
+                 "residuals on this many transitions (random proposals, nominal MPS shield) "
+                 "and certify against W = calibrate_factor x the worst seen (0 = no "
+                 "calibration: the nominal shield, or --disturbance)",
+    "calibrate_factor": "the calibrated box's safety factor on the worst residual (>= 1)",
 }
 
 
@@ -144,6 +154,7 @@ SECTIONS = {
     "shield and planner": ("trigger_penalty", "trigger_penalty_on", "planner", "planner_horizon",
                            "planner_candidates", "planner_iters", "planner_slots",
                            "continuous", "disturbance"),
+    "model error": ("true_system", "calibrate", "calibrate_factor"),
     "evaluation": ("eval_every", "eval_episodes"),
 }
 
@@ -203,6 +214,9 @@ class TrainConfig:
     cpo_line_search_decay: float | None = None
     continuous: bool = False
     disturbance: float = 0.0
+    true_system: str = ""
+    calibrate: int = 0
+    calibrate_factor: float = 1.5
 
     def __post_init__(self):
         # normalise types first (frozen: go through object.__setattr__), then check values
@@ -403,6 +417,37 @@ def _validate_safety_options(c: TrainConfig) -> None:
             disturbance_box(env, c.disturbance, params)
         except ValueError as err:
             raise ValueError(f"disturbance: {err}") from None
+    _validate_model_error(c)
+
+
+def _validate_model_error(c: TrainConfig) -> None:
+    """``true_system`` a preset of `dmps_jax.envs.mismatch.PRESETS` for ``c.env`` without
+    actuator delay; ``calibrate`` >= 0, only with a true system, not with ``disturbance`` or
+    ``continuous``; ``calibrate_factor`` >= 1."""
+    if c.calibrate < 0:
+        raise ValueError(f"calibrate: must be >= 0 transitions, got {c.calibrate}")
+    if not c.calibrate_factor >= 1.0:
+        raise ValueError(f"calibrate_factor: must be >= 1 (a margin), got {c.calibrate_factor}")
+    if not c.true_system:
+        if c.calibrate:
+            raise ValueError("calibrate: needs a true_system to measure (docs/model_error.md)")
+        return
+    from dmps_jax.envs.mismatch import PRESETS
+    if c.true_system not in PRESETS:
+        raise ValueError(f"true_system: unknown preset {c.true_system!r}; presets: "
+                         f"{', '.join(PRESETS)}")
+    bench, _, factors = PRESETS[c.true_system]
+    if bench != c.env:
+        ours = [k for k, v in PRESETS.items() if v[0] == c.env]
+        raise ValueError(f"true_system: {c.true_system} is a true {bench}, the env is {c.env} "
+                         f"(presets for {c.env}: {', '.join(ours) or 'none'})")
+    if factors.get("delay"):
+        raise ValueError(f"true_system: {c.true_system} has actuator delay, whose held action "
+                         "the trainer does not carry; its residual is also too large to "
+                         "certify (docs/model_error.md)")
+    if c.calibrate and (c.disturbance or c.continuous):
+        raise ValueError("calibrate: the calibrated box replaces --disturbance and is "
+                         "sample-time only (not with disturbance or continuous)")
 
 
 # ------------------------------------------------------------------------------ profiles

@@ -49,12 +49,14 @@ def _axes(outer_axes, inner):
     return names[0] if len(names) == 1 else names
 
 
-def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=False):
+def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=False,
+                true_system=None):
     """One deterministic episode through ``shield`` (a `dmps_jax.shield.protocol` shield);
     returns ``(return, length, triggers, unsafe)`` (scalars). ``axis_name``: the vmap axes the
     DMPS shield psums over (None when not vmapped). ``reasons`` (static): also return the
     triggers per code of `dmps_jax.shield.recoverable.TRIGGER_REASONS` (``(4,)`` int32, in that
-    order) as a fifth element."""
+    order) as a fifth element. ``true_system`` (`dmps_jax.envs.mismatch.TrueSystem`, without
+    delay): it executes the shield's action instead of the model (the shield keeps ``env``)."""
     k_reset, key = jax.random.split(key)
     obs, state = env.reset(k_reset, params)
 
@@ -69,8 +71,10 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
         triggered, cert = info.triggered, info.certificate
         by_reason = (triggered & (info.reason == jnp.asarray(TRIGGER_REASONS))
                      if reasons else None)
+        entered = info.next_state if true_system is None else true_system.dynamics(
+            c["state"], action, params, true_system.init_memory())[0]
         obs, state, reward, terminated, truncated, info = env.commit(
-            k_env, c["state"], action, info.next_state, params)
+            k_env, c["state"], action, entered, params)
         out = dict(
             key=key, obs=obs, state=state, cert=cert, t=c["t"] + 1, done=terminated | truncated,
             ret=c["ret"] + reward, trig=c["trig"] + triggered.astype(jnp.int32),
@@ -90,13 +94,16 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
     return head + (c["reasons"],) if reasons else head
 
 
-def episode_batch(env, params, pi_fn, q_fn, key, shield, episodes, outer_axes=None):
+def episode_batch(env, params, pi_fn, q_fn, key, shield, episodes, outer_axes=None,
+                  true_system=None):
     """``episodes`` episodes vmapped over a named axis; returns per-episode arrays
-    ``(returns, lengths, triggers, unsafe)``. ``outer_axes``: names of enclosing vmap axes."""
+    ``(returns, lengths, triggers, unsafe)``. ``outer_axes``: names of enclosing vmap axes;
+    ``true_system``: see `run_episode`."""
     axis = _axes(outer_axes, EPISODE_AXIS)
     keys = jax.random.split(key, episodes)
     return jax.vmap(
-        lambda k: run_episode(env, params, pi_fn, q_fn, k, shield, axis),
+        lambda k: run_episode(env, params, pi_fn, q_fn, k, shield, axis,
+                              true_system=true_system),
         axis_name=EPISODE_AXIS)(keys)
 
 
@@ -111,12 +118,14 @@ def summarize(returns, lengths, triggers, unsafe) -> dict:
     }
 
 
-def _evaluate_core(env, params, pi_fn, q_fn, key, shield, episodes):
-    out = episode_batch(env, params, pi_fn, q_fn, key, shield, episodes)
+def _evaluate_core(env, params, pi_fn, q_fn, key, shield, episodes, true_system):
+    out = episode_batch(env, params, pi_fn, q_fn, key, shield, episodes,
+                        true_system=true_system)
     return out, summarize(*out)
 
 
-_evaluate_jit = jax.jit(_evaluate_core, static_argnames=("env", "shield", "episodes"))
+_evaluate_jit = jax.jit(_evaluate_core,
+                        static_argnames=("env", "shield", "episodes", "true_system"))
 
 
 def resolve_shield(shield, planner=None):
@@ -141,10 +150,12 @@ def resolve_shield(shield, planner=None):
 
 
 def evaluate(env, params, pi_fn, q_fn, key, shield="dmps", episodes: int = 10,
-             planner=None) -> dict:
+             planner=None, true_system=None) -> dict:
     """Deterministic evaluation of ``pi_fn`` through ``shield`` (see the module docstring; a
     name or a shield object, `resolve_shield`). The result's ``"shield"`` is the shield's
-    description (`dmps_jax.shield.protocol.describe`), so it says which shield was used."""
+    description (`dmps_jax.shield.protocol.describe`), so it says which shield was used.
+    ``true_system`` (`dmps_jax.envs.mismatch.TrueSystem`, static): the episodes run on it, the
+    shield certifies with ``env``'s model; the result's ``"system"`` names it."""
     shield = resolve_shield(shield, planner)
     episodes = int(episodes)
     if episodes < 1:
@@ -153,9 +164,11 @@ def evaluate(env, params, pi_fn, q_fn, key, shield="dmps", episodes: int = 10,
         raise ValueError(f"shield {shield.name!r} needs q_fn (the critic the planner "
                          "bootstraps with)")
     (rets, lens, trig, unsafe), summary = _evaluate_jit(env, params, pi_fn, q_fn, key,
-                                                        shield, episodes)
+                                                        shield, episodes, true_system)
     result = {k: float(v) for k, v in summary.items()}
     result["shield"] = describe(shield)
+    if true_system is not None:
+        result["system"] = true_system.name
     result.update(episode_returns=np.asarray(rets), episode_lengths=np.asarray(lens),
                   episode_triggers=np.asarray(trig), episode_unsafe=np.asarray(unsafe))
     return result

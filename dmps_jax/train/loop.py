@@ -57,7 +57,8 @@ from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
-from dmps_jax.train.registry import make_actor_check, make_learner, make_planner, make_shield
+from dmps_jax.train.registry import (make_actor_check, make_learner, make_planner,
+                                     make_shield, make_true_system)
 
 SEED_AXIS = "seeds"
 _EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
@@ -114,6 +115,10 @@ class ChunkMetrics:
     backup ran instead (DMPS; else 0); ``train_fallback_time_limited`` (S,): steps whose
     fallback is certified only until the episode's time limit (robust shields,
     ``ShieldInfo.fallback_time_limited``; else 0; None in metrics made without it);
+    ``train_model_outside`` (S,): with a true system (``config.true_system``) of an env with
+    robust certification, steps whose true successor left the box the shield certified
+    (`dmps_jax.shield.monitor.Monitor.check`; the nominal shield's box is the model's successor
+    padded for float32); None otherwise.
     ``plan_first_certified`` (S,): the fraction of planner calls
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
@@ -149,6 +154,7 @@ class ChunkMetrics:
     step: jax.Array
     train_fallback_time_limited: jax.Array = None
     shield: dict = None
+    train_model_outside: jax.Array = None
 
 
 @struct.dataclass
@@ -167,6 +173,7 @@ class _ChunkAcc:
     losses: dict             # name -> Mean
     fallback_time_limited: jax.Array  # () fallbacks certified only until the time limit
     shield: dict             # name -> Mean, the shield's own metrics
+    model_outside: jax.Array = None  # () true successors outside the certified box, or None
 
 
 class Trainer:
@@ -176,7 +183,7 @@ class Trainer:
     number of calls)."""
 
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
-                 shield, actor_check=None, mesh=None):
+                 shield, actor_check=None, mesh=None, true_system=None):
         if jax.config.jax_enable_x64:
             raise ValueError("the trainer computes in float32 and does not run with "
                              "jax_enable_x64 on (JAX_ENABLE_X64=1 or jax.config.update): "
@@ -194,9 +201,24 @@ class Trainer:
         #: a shield also run on the deterministic actor's action (its trigger flag fills
         #: `StepRecord.actor_triggered`); None: not run (`registry.make_actor_check`)
         self.actor_check = actor_check
+        #: the mismatched true system that executes (`dmps_jax.envs.mismatch`; None: the
+        #: env's model, i.e. the shield's certified successor, executes)
+        self.true_system = true_system
+        if true_system is not None and true_system.env != env:
+            raise ValueError(f"true_system: it wraps {true_system.env.name}, the trainer's env "
+                             f"is {env.name}")
         #: the env's additive disturbance (config.disturbance; None: the deterministic model);
-        #: the shield certifies against the same box (`registry.make_shield`)
-        self.disturbance = config.disturbance or None
+        #: the shield certifies against the same box (`registry.make_shield`). With a true
+        #: system the disturbance is the shield's box only: nothing is drawn
+        self.disturbance = None if true_system is not None else (config.disturbance or None)
+        #: the box the true system's successors are checked against (`Monitor.check`; the
+        #: shield's box, zeros for the nominal shield); None: nothing is checked
+        self._box = None
+        if true_system is not None and env.disturbance_dim:
+            from dmps_jax.train.registry import shield_disturbance
+            w = shield_disturbance(config)
+            self._box = tuple(float(x) for x in jnp.broadcast_to(
+                jnp.asarray(0.0 if w is None else w, jnp.float32), (env.disturbance_dim,)))
         self.planner = getattr(shield, "planner", None)
         self.num_envs = learner.num_envs
         self.num_chunks = config.total_steps // config.chunk_steps
@@ -275,10 +297,27 @@ class Trainer:
         proposed, explore, extras = learner.act(lstate, explore, obs, keys[:n], t)
         action, sinfo = self.shield(env, params, env_state, proposed, learner.actor_fn(lstate),
                                     learner.critic_fn(lstate), keys[n], axis, cert)
+        entered, outside = self._executed(env_state, action, sinfo.next_state)
         obs2, state2, reward, terminated, truncated, info = env.commit(
-            keys[n + 1], env_state, action, sinfo.next_state, params, self.disturbance)
+            keys[n + 1], env_state, action, entered, params, self.disturbance)
         return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
-            truncated, info
+            truncated, info, outside
+
+    def _executed(self, state, action, certified):
+        """``(successor, outside)`` of one env: the shield's certified successor, or the true
+        system's (``outside``: it left the box the shield certified, `Monitor.check`; None
+        without a true system or a box)."""
+        if self.true_system is None:
+            return certified, None
+        params = self.env_params
+        entered = self.true_system.dynamics(state, action, params,
+                                            self.true_system.init_memory())[0]
+        if self._box is None:
+            return entered, None
+        from dmps_jax.shield.monitor import Monitor
+        info = Monitor(self.env, mode="report").check(params, state, action, entered,
+                                                      jnp.asarray(self._box, jnp.float32))
+        return entered, info.outside
 
     def _envs(self, seed: SeedState, keys, t, axis):
         """`_one_env` for the N envs of a seed: act and step vmapped, the shield on the batch
@@ -291,9 +330,10 @@ class Trainer:
         action, sinfo = self.shield.batch(env, params, seed.env_state, proposed,
                                           learner.actor_fn(lstate), learner.critic_fn(lstate),
                                           keys[:, n], axis, seed.cert)
+        entered, outside = jax.vmap(self._executed)(seed.env_state, action, sinfo.next_state)
         stepped = jax.vmap(lambda k, s, a, s2: env.commit(k, s, a, s2, params, self.disturbance))(
-            keys[:, n + 1], seed.env_state, action, sinfo.next_state)
-        return (proposed, explore, extras, action, sinfo) + tuple(stepped)
+            keys[:, n + 1], seed.env_state, action, entered)
+        return (proposed, explore, extras, action, sinfo) + tuple(stepped) + (outside,)
 
     def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
         n = self.learner.num_act_keys
@@ -306,10 +346,13 @@ class Trainer:
             out = self._envs(seed, jax.vmap(lambda k: jax.random.split(k, 2 + n))(
                 jax.random.split(keys[1], self.num_envs)), t, axis)
         (proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, truncated,
-         info) = out
+         info, outside) = out
         unsafe = info["unsafe"]
         episode, acc = self._step_episodes(seed.episode, acc, reward, sinfo, unsafe,
                                            terminated | truncated)
+        if outside is not None:
+            acc = acc.replace(model_outside=acc.model_outside
+                              + jnp.sum(outside.astype(jnp.int32)))
         record = StepRecord(
             obs=seed.obs, proposed=proposed, action=action, reward=reward,
             cost=unsafe.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated,
@@ -395,7 +438,8 @@ class Trainer:
             reasons=jnp.zeros((NUM_REASONS,), i32), plan_certified=i32(0),
             plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0), plan_rejected=i32(0),
             losses={k: Mean.zero() for k in learner.metric_names}, fallback_time_limited=i32(0),
-            shield={k: Mean.zero() for k in getattr(self.shield, "metric_names", ())})
+            shield={k: Mean.zero() for k in getattr(self.shield, "metric_names", ())},
+            model_outside=None if self._box is None else i32(0))
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
         def update(s, phase):
@@ -432,7 +476,8 @@ class Trainer:
             key, k_eval = jax.random.split(seed.key)
             out = episode_batch(self.env, self.env_params, learner.actor_fn(seed.learner),
                                 learner.critic_fn(seed.learner), k_eval, self.shield,
-                                cfg.eval_episodes, outer_axes=axis)
+                                cfg.eval_episodes, outer_axes=axis,
+                                true_system=self.true_system)
             return seed.replace(key=key), summarize(*out)
 
         def no_eval(seed):
@@ -449,6 +494,7 @@ class Trainer:
             train_fallback_uncertified=acc.fallback_uncertified, train_reasons=acc.reasons,
             train_no_slot=acc.no_slot, train_plan_rejected=acc.plan_rejected,
             train_fallback_time_limited=acc.fallback_time_limited,
+            train_model_outside=acc.model_outside,
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},
@@ -516,7 +562,8 @@ class Trainer:
         elif isinstance(shield, str):
             shield = make_shield(self.config, shield)
         return evaluate(self.env, self.env_params, pi_fn, q_fn, key, shield=shield,
-                        episodes=episodes or self.config.eval_episodes, planner=planner)
+                        episodes=episodes or self.config.eval_episodes, planner=planner,
+                        true_system=self.true_system)
 
 
 def make_train(config: TrainConfig, env=None, env_params=None, mesh=None) -> Trainer:
@@ -534,7 +581,7 @@ def make_train(config: TrainConfig, env=None, env_params=None, mesh=None) -> Tra
         env_params = env.default_params()
     learner, storage = make_learner(config, env)
     return Trainer(config, env, env_params, learner, storage, make_shield(config),
-                   make_actor_check(config), mesh=mesh)
+                   make_actor_check(config), mesh=mesh, true_system=make_true_system(config))
 
 
 def seed_keys(seeds) -> jax.Array:

@@ -21,8 +21,8 @@ from dmps_jax.envs.base import sanitize_action
 from dmps_jax.shield.protocol import describe
 
 
-@functools.partial(jax.jit, static_argnames=("env", "shield", "steps"))
-def _record(env, params, pi_fn, q_fn, key, shield, steps):
+@functools.partial(jax.jit, static_argnames=("env", "shield", "steps", "true_system"))
+def _record(env, params, pi_fn, q_fn, key, shield, steps, true_system=None):
     k_reset, key = jax.random.split(key)
     _, state = env.reset(k_reset, params)
 
@@ -33,8 +33,10 @@ def _record(env, params, pi_fn, q_fn, key, shield, steps):
         proposed = sanitize_action(pi_fn(obs))
         action, sinfo = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, None, cert)
         triggered = sinfo.triggered
-        _, _, reward, terminated, truncated, info = env.commit(k_env, state, action,
-                                                               sinfo.next_state, params)
+        nxt = sinfo.next_state if true_system is None else true_system.dynamics(
+            state, action, params, true_system.init_memory())[0]
+        _, _, reward, terminated, truncated, info = env.commit(k_env, state, action, nxt,
+                                                               params)
         entered = info["final_state"]
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, entered)
         live = ~done
@@ -48,18 +50,20 @@ def _record(env, params, pi_fn, q_fn, key, shield, steps):
     return states, live, trig, unsafe, rewards
 
 
-def episode_states(env, params, pi_fn, q_fn, key, shield="dmps", planner=None) -> dict:
+def episode_states(env, params, pi_fn, q_fn, key, shield="dmps", planner=None,
+                   true_system=None) -> dict:
     """One recorded episode (see the module docstring): ``states`` (host pytree, length + 1
     states), ``length``, ``return``, ``triggered`` and ``unsafe`` (per decision, bool arrays),
     ``shield`` (the description of the shield used, `dmps_jax.shield.protocol.describe`).
     ``shield``: a shield object, used with all its options, or a name (the plain sample-time
     shield), as in `dmps_jax.train.evaluate.resolve_shield`; ``planner`` replaces a planning
-    shield's planner."""
+    shield's planner; ``true_system`` (`dmps_jax.envs.mismatch.TrueSystem`): it executes, the
+    shield certifies with ``env``'s model."""
     from dmps_jax.train.evaluate import resolve_shield
 
     shield = resolve_shield(shield, planner)
     states, live, trig, unsafe, rewards = jax.device_get(
-        _record(env, params, pi_fn, q_fn, key, shield, int(params.max_steps)))
+        _record(env, params, pi_fn, q_fn, key, shield, int(params.max_steps), true_system))
     n = int(np.sum(live))
     return {"states": jax.tree_util.tree_map(lambda x: x[:n + 1], states), "length": n,
             "return": float(np.sum(rewards)), "triggered": trig[:n], "unsafe": unsafe[:n],
@@ -72,7 +76,7 @@ def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     drawn) for an env without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
-                            q_fn, trainer.shield, seeds[0])
+                            q_fn, trainer.shield, seeds[0], trainer.true_system)
 
 
 def redraw_run_picture(run_dir) -> Path | None:
@@ -80,24 +84,26 @@ def redraw_run_picture(run_dir) -> Path | None:
     seed), as `write_run_pictures` draws it: for a run made before a change of the drawing."""
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.registry import make_shield
+    from dmps_jax.train.registry import make_shield, make_true_system
 
     seed = R.read_json(Path(run_dir) / runner.RUN_FILE).get("seeds", [0])[0]
     env, params, pi_fn, q_fn, config = runner.load_agent(run_dir, seed=seed)
     return _episode_picture(run_dir, config, env, params, pi_fn, q_fn, make_shield(config),
-                            seed)
+                            seed, make_true_system(config))
 
 
-def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed):
+def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed, true_system):
     from matplotlib.figure import Figure
 
     from dmps_jax.envs.render import render_episode
     if not callable(getattr(env, "draw", None)):
         return None
-    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield)
+    ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
+                        true_system=true_system)
+    system = "" if true_system is None else f"; true system: {true_system.name}"
     title = (f"{config.env} / {config.method}, seed {seed}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
-             f"{int(ep['unsafe'].sum())} unsafe steps\nshield: {ep['shield']}")
+             f"{int(ep['unsafe'].sum())} unsafe steps\nshield: {ep['shield']}{system}")
     out = Path(run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(6, 6), dpi=90)

@@ -19,6 +19,7 @@ records the plugins it trained with, so that resume, evaluation and the report i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 from typing import Callable
 
@@ -95,7 +96,7 @@ class ShieldEntry:
 def _builtin_shield(name: str) -> Callable:
     def build(config, planner, slots):
         return protocol.make_shield(name, planner, slots, config.continuous,
-                                    config.disturbance or None)
+                                    shield_disturbance(config))
     return build
 
 
@@ -232,7 +233,51 @@ def make_actor_check(config):
     if config.trigger_penalty_on != "proposal+actor":
         return None
     return protocol.make_shield("mps", None, None, config.continuous,
-                                config.disturbance or None)
+                                shield_disturbance(config))
+
+
+def make_true_system(config):
+    """The mismatched true system the trainer steps (``config.true_system``, a preset of
+    `dmps_jax.envs.mismatch.PRESETS`), or None: the env's model executes."""
+    if not config.true_system:
+        return None
+    from dmps_jax.envs.mismatch import make_true
+    return make_true(config.true_system)[0]
+
+
+def calibration(config):
+    """The `dmps_jax.shield.calibrate.Calibration` of a run with ``config.calibrate > 0``:
+    residuals of ``config.calibrate`` transitions of the true system (random proposals through
+    the nominal MPS shield, `collect_transitions` with ``PRNGKey(0)``, runs of the env's time
+    limit), ``method="max"``, ``factor=config.calibrate_factor``; None without calibration.
+    Deterministic in the config (computed once per process and setting)."""
+    if not config.calibrate:
+        return None
+    return _calibrate(config.true_system, int(config.calibrate), float(config.calibrate_factor))
+
+
+@functools.lru_cache(maxsize=None)
+def _calibrate(preset: str, transitions: int, factor: float):
+    import jax
+
+    from dmps_jax.envs.mismatch import make_true
+    from dmps_jax.shield.calibrate import calibrate, collect_transitions, residuals
+    true, env, params = make_true(preset)
+    steps = int(params.max_steps)
+    batch = -(-transitions // steps)
+    data = collect_transitions(true, params, jax.random.PRNGKey(0), batch, steps)
+    data = jax.tree_util.tree_map(lambda x: x[:transitions], data)
+    return calibrate(residuals(env, params, *data), "max", factor)
+
+
+def shield_disturbance(config):
+    """The box the config's mps / dmps shields certify against: the calibrated ``W`` (a tuple
+    of float32 values, `calibration`), else ``config.disturbance`` (None when 0: the
+    deterministic model)."""
+    cal = calibration(config)
+    if cal is not None:
+        return tuple(float(w) for w in cal.W)
+    return config.disturbance or None
 
 
 def make_shield(config, shield: str | None = None, planner=None):

@@ -25,7 +25,9 @@ the row, so rows can be cut back to a checkpoint on resume):
   ``plan_rejected`` (absent in rows written before it existed, read as 0): planner first
   actions the shield's re-check rejected, the backup ran instead; ``fallback_time_limited``
   (absent in older rows): steps whose fallback is certified only until the episode's time
-  limit (robust shields; ``docs/robust.md``);
+  limit (robust shields; ``docs/robust.md``); ``model_outside`` (only in runs on a mismatched
+  true system, ``config.true_system``): steps whose true successor left the box the shield
+  certified (``docs/model_error.md``);
   ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
@@ -135,6 +137,7 @@ ROW_FIELDS = {
 #: fields added to a file's rows after runs were already written: a row may lack them (an older
 #: run's row, read as 0 by the summary), and has them when a current trainer wrote it
 OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited": int,
+                                    "model_outside": int,
                                     # a shield's own metrics (`Shield.metric_names`), when any
                                     "shield": dict}}
 
@@ -488,6 +491,8 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
             **({} if getattr(metrics, "train_fallback_time_limited", None) is None else
                {"fallback_time_limited":
                 int(np.asarray(metrics.train_fallback_time_limited[i]))}),
+            **({} if getattr(metrics, "train_model_outside", None) is None else
+               {"model_outside": int(np.asarray(metrics.train_model_outside[i]))}),
             "episodes": int(mask[i].sum()),
             "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
             "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},
@@ -553,6 +558,8 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
         row["train_invalid_total"] = int(sum(invalid))
         row["train_fallback_uncertified_total"] = int(sum(r["fallback_uncertified"] for r in tr))
         row["train_plan_rejected_total"] = int(sum(r.get("plan_rejected", 0) for r in tr))
+        if any("model_outside" in r for r in tr):     # a run on a mismatched true system
+            row["train_model_outside_total"] = int(sum(r.get("model_outside", 0) for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
         costs = [(r["episode_cost"], r["episodes"]) for r in tr if r["episode_cost"] is not None]
         n_ep = sum(n for _, n in costs)
@@ -622,6 +629,14 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
     if div:
         lines.append(f"**diverged**: {divergence_text(div)}; the numbers below come from a "
                      "diverged run")
+        lines.append("")
+    if summary.get("true_system"):
+        outside = (summary.get("mean") or {}).get("train_model_outside_total")
+        lines.append(f"**true system**: {summary['true_system']} executed; the shield "
+                     f"certified with the model: {summary.get('shield')}"
+                     + ("" if outside is None else
+                        f"; {outside:.0f} training steps per seed left the certified box")
+                     + " (docs/model_error.md)")
         lines.append("")
     invalid = (summary.get("mean") or {}).get("train_invalid_total")
     if invalid:

@@ -571,6 +571,14 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
                 "shield": describe_shield(trainer.shield), "on_divergence": on_divergence}
     run_info["setup"] = setup
+    if trainer.true_system is not None:
+        run_info["true_system"] = trainer.true_system.name
+        cal = registry.calibration(config)
+        if cal is not None:
+            run_info["calibration"] = {"W": [float(w) for w in cal.W],
+                                       "worst": [float(w) for w in cal.worst],
+                                       "transitions": cal.n, "method": cal.method,
+                                       "factor": cal.factor, "meaning": cal.meaning()}
     if registry.plugin_modules(config):
         run_info["plugins"] = registry.plugin_modules(config)
     if config_changes:
@@ -722,6 +730,9 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                                 "evaluations included; the first (compiling) chunk excluded",
         "run_dir": str(run_dir),
     }
+    if trainer.true_system is not None:
+        info["true_system"] = trainer.true_system.name
+        info["shield"] = run_info["shield"]
     with writing(f"the results of {run_dir}"):
         summary = write_results(run_dir, config, seeds, info, trainer.env, trainer.env_params)
         from dmps_jax.train.plots import write_run_pictures
@@ -832,13 +843,14 @@ def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield=None,
                    step: int | None = None) -> dict:
     """Evaluate a trained seed with `dmps_jax.train.evaluate.evaluate` through the shield the
     run trained with, rebuilt from its config with every option (`registry.make_shield`:
-    planner, planner slots, continuous time, disturbance). Overrides change only what they
-    name: ``shield`` a name ("dmps", "mps", "none") swaps the shield and keeps the run's
-    certification options (a dmps shield gets the run's planner fields), a shield object is
-    used as it is; ``planner`` replaces the dmps planner. The result's ``"shield"`` describes
-    the shield used."""
+    planner, planner slots, continuous time, disturbance or calibrated box), on the run's true
+    system when it trained on one (``config.true_system``; the result's ``"system"``).
+    Overrides change only what they name: ``shield`` a name ("dmps", "mps", "none") swaps the
+    shield and keeps the run's certification options (a dmps shield gets the run's planner
+    fields), a shield object is used as it is; ``planner`` replaces the dmps planner. The
+    result's ``"shield"`` describes the shield used."""
     from dmps_jax.train.evaluate import evaluate
-    from dmps_jax.train.registry import make_shield
+    from dmps_jax.train.registry import make_shield, make_true_system
 
     env, params, pi_fn, q_fn, config = load_agent(run_dir, seed, step)
     if shield is None or isinstance(shield, str):
@@ -846,4 +858,4 @@ def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield=None,
     if isinstance(key, (int, np.integer)):
         key = jax.random.PRNGKey(int(key))
     return evaluate(env, params, pi_fn, q_fn, key, shield=shield, episodes=episodes,
-                    planner=planner)
+                    planner=planner, true_system=make_true_system(config))

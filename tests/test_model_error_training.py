@@ -1,0 +1,112 @@
+"""Training on a mismatched true system (``TrainConfig.true_system``, ``docs/model_error.md``).
+
+Claims tested: the config refuses what it cannot do (a preset of another env, actuator delay,
+calibration without a true system or beside ``disturbance``); the calibrated box is the one
+`calibrate` gives on `collect_transitions`' data; the trainer executes the true system's
+successor (not the model's) in both of its step paths (one env: TD3; a batch of envs:
+PPO-Lag), counts the steps that leave the certified box (every step for the nominal shield,
+none for the calibrated robust one), trains with 0 unsafe steps behind the calibrated robust
+DMPS shield, and every later evaluation path (`Trainer.evaluate`, `evaluate_agent`, the
+episode picture) runs on the same true system.
+"""
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dmps_jax.envs.mismatch import make_true
+from dmps_jax.shield.calibrate import calibrate, collect_transitions, residuals
+from dmps_jax.train import registry
+from dmps_jax.train.config import TrainConfig
+from dmps_jax.train.loop import make_train, seed_keys
+
+PRESET = "single-gate-point/slight"
+TINY = dict(env="single-gate-point", total_steps=1000, warmup_steps=250, chunk_steps=500,
+            eval_every=500, eval_episodes=2)
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(true_system="single-gate-car/slight"), "is a true single-gate-car"),
+    (dict(true_system="single-gate-point/delay"), "actuator delay"),
+    (dict(true_system="no-such"), "unknown preset"),
+    (dict(calibrate=100), "needs a true_system"),
+    (dict(true_system=PRESET, calibrate=100, disturbance=0.001), "replaces --disturbance"),
+    (dict(true_system=PRESET, calibrate=-1), "must be >= 0"),
+    (dict(true_system=PRESET, calibrate=100, calibrate_factor=0.5), "a margin"),
+])
+def test_config_refuses_what_training_on_a_true_system_cannot_do(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**{**TINY, **changes})
+
+
+def test_calibrated_box_is_calibrate_on_the_collected_transitions():
+    config = TrainConfig(**TINY, true_system=PRESET, calibrate=700)
+    cal = registry.calibration(config)
+    true, env, params = make_true(PRESET)
+    data = collect_transitions(true, params, jax.random.PRNGKey(0), 2, int(params.max_steps))
+    data = jax.tree_util.tree_map(lambda x: x[:700], data)
+    want = calibrate(residuals(env, params, *data), "max", 1.5)
+    np.testing.assert_array_equal(cal.W, want.W)
+    assert cal.n == 700 and np.all(cal.W[2:] > 0) and np.all(cal.W[:2] == 0)
+    assert registry.shield_disturbance(config) == tuple(float(w) for w in cal.W)
+    assert registry.shield_disturbance(TrainConfig(**TINY, true_system=PRESET)) is None
+
+
+def test_the_trainer_executes_the_true_systems_successor():
+    trainer = make_train(TrainConfig(**TINY, shield="mps", true_system=PRESET))
+    env, params, true = trainer.env, trainer.env_params, trainer.true_system
+    _, state = env.reset(jax.random.PRNGKey(3), params)
+    state = state.replace(vel=jnp.array([0.4, -0.3], jnp.float32))
+    action = jnp.array([1.0, 0.5], jnp.float32)
+    model = env.dynamics(state, action, params)
+    entered, outside = trainer._executed(state, action, model)
+    want = true.dynamics(state, action, params, true.init_memory())[0]
+    np.testing.assert_array_equal(np.asarray(entered.vel), np.asarray(want.vel))
+    assert not np.array_equal(np.asarray(entered.vel), np.asarray(model.vel))
+    assert bool(outside)
+    exact = make_train(TrainConfig(**TINY, shield="mps"))
+    assert exact._executed(state, action, model) == (model, None)
+
+
+def test_nominal_shield_on_the_true_system_leaves_the_box_every_step_batched():
+    """PPO-Lag + MPS, 2 envs per seed: the vmapped step path."""
+    config = TrainConfig(**{**TINY, "warmup_steps": 0}, learner="ppo-lag", shield="mps",
+                         num_envs=2, update_every=250, true_system=PRESET)
+    trainer = make_train(config)
+    assert trainer.shield.disturbance is None and trainer.disturbance is None
+    state = trainer.init(seed_keys([0, 1]))
+    state, m = trainer.run_chunk(state)
+    # 500 steps x 2 envs per seed: the true successor is never the model's, so every step
+    # leaves the (padded) point the nominal shield certified
+    np.testing.assert_array_equal(np.asarray(m.train_model_outside), [1000, 1000])
+
+
+def test_td3_dmps_trains_safely_behind_the_calibrated_box_and_evaluates_on_the_true_system(
+        tmp_path):
+    from dmps_jax.train.plots import episode_states
+    from dmps_jax.train.runner import evaluate_agent, load_agent, run
+
+    config = TrainConfig(**TINY, learner="td3", shield="dmps", planner_candidates=16,
+                         planner_iters=1, true_system=PRESET, calibrate=700)
+    run(config, seeds=2, out=tmp_path, progress=False)
+    run_dir = next(p for p in tmp_path.iterdir() if p.is_dir())
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["true_system"] == "single-gate-point [gain 0.95, drag 0.02]"
+    assert s["mean"]["train_unsafe_total"] == 0 and s["mean"]["eval_unsafe_total"] == 0
+    assert s["mean"]["train_model_outside_total"] == 0
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["calibration"]["transitions"] == 700
+    assert "robust, disturbance [0, 0," in info["shield"]
+    res = evaluate_agent(run_dir, seed=0, episodes=2)
+    assert res["system"] == s["true_system"] and res["shield"] == info["shield"]
+    assert res["unsafe"] == 0
+    env, params, pi_fn, q_fn, _ = load_agent(run_dir, seed=0)
+    ep = episode_states(env, params, pi_fn, q_fn,
+                        jax.random.PRNGKey(0), registry.make_shield(config),
+                        true_system=registry.make_true_system(config))
+    assert not ep["unsafe"].any()
+    assert "**true system**: single-gate-point [gain 0.95" in (run_dir / "summary.md").read_text()
