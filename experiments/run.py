@@ -300,13 +300,15 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
 
 
 def _field_choices() -> dict[str, tuple]:
-    """Choices of the string fields: dmps_jax.train.config's tables, and the registry's names
-    (built-in and registered learners, shields and planners) at the time of the call."""
-    from dmps_jax.train import config as C
+    """Choices of the string fields: those the sections declare (`dmps_jax.hyperparams`), and
+    the registry's names (built-in and registered learners, shields and planners) at the time
+    of the call."""
     from dmps_jax.train import registry
-    return {"exploration": C.EXPLORATIONS, "planner": tuple(registry.PLANNERS),
-            "seed_mode": C.SEED_MODES, "learner": tuple(registry.LEARNERS),
-            "shield": tuple(registry.SHIELDS), "trigger_penalty_on": C.PENALTY_TARGETS}
+    from dmps_jax.train.config import TrainConfig
+    declared = {f.name: f.metadata["choices"] for f in dataclasses.fields(TrainConfig)
+                if f.metadata.get("choices")}
+    return {**declared, "planner": tuple(registry.PLANNERS), "learner": tuple(registry.LEARNERS),
+            "shield": tuple(registry.SHIELDS)}
 
 
 def _method(text: str) -> str:

@@ -36,7 +36,7 @@ TINY = dict(env="single-gate-point", total_steps=1000, warmup_steps=250, chunk_s
     (dict(calibrate=100), "needs a true_system"),
     (dict(true_system=PRESET, calibrate=100, disturbance=0.001), "replaces --disturbance"),
     (dict(true_system=PRESET, calibrate=-1), "must be >= 0"),
-    (dict(true_system=PRESET, calibrate=100, calibrate_factor=0.5), "a margin"),
+    (dict(true_system=PRESET, calibrate=100, calibrate_factor=0.5), "calibrate_factor: must be >= 1"),
 ])
 def test_config_refuses_what_training_on_a_true_system_cannot_do(changes, match):
     with pytest.raises(ValueError, match=match):

@@ -182,3 +182,47 @@ def test_every_config_field_has_one_section_and_help():
     listed = [f for names in SECTIONS.values() for f in names]
     assert sorted(listed) == sorted(fields)
     assert set(TrainConfig.field_help()) == set(fields)
+
+
+def test_hyper_parameters_are_declared_once_by_the_part_that_reads_them():
+    """Each section lives in its part's module; TrainConfig is their composition: its
+    defaults are the quick profile, the declared ``paper`` values are the paper profile's, TD3's
+    own defaults are its section's, and every declared bound is enforced by TrainConfig."""
+    from dmps_jax.agents.td3 import TD3, TD3Params
+    from dmps_jax.hyperparams import fields_of
+    from dmps_jax.train.config import SECTION_CLASSES, SECTIONS, TrainConfig
+
+    modules = {cls.__name__: cls.__module__ for cls in SECTION_CLASSES}
+    assert modules["TD3Params"] == "dmps_jax.agents.td3"
+    assert modules["OnPolicyParams"] == "dmps_jax.agents.ppo"
+    assert modules["ShieldParams"] == "dmps_jax.shield.protocol"
+    assert modules["PlannerParams"] == "dmps_jax.shield.planners.types"
+    assert modules["ModelErrorParams"] == "dmps_jax.envs.mismatch"
+    assert list(SECTIONS) == [cls.TITLE for cls in SECTION_CLASSES]
+    assert [f.name for f in dataclasses.fields(TrainConfig)] == [
+        f.name for cls in SECTION_CLASSES for f in fields_of(cls)]
+
+    quick = make_config("single-gate-point", "dmps", "quick").to_dict()
+    default = TrainConfig(env="single-gate-point").to_dict()
+    assert {k: v for k, v in quick.items() if k != "seed_mode"} == {
+        k: v for k, v in default.items() if k != "seed_mode"}
+    paper = make_config("single-gate-point", "dmps", "paper")
+    assert (paper.warmup_steps, paper.hidden, paper.buffer_size) == (25_000, (256, 256), 1e6)
+
+    td3 = TD3(obs_dim=2, action_dim=1)
+    for name in ("actor_lr", "critic_lr", "tau", "policy_delay", "target_noise",
+                 "target_noise_clip"):
+        assert getattr(td3, name) == getattr(TD3Params, name)
+
+    for f in dataclasses.fields(TrainConfig):
+        m = f.metadata
+        # just outside each declared bound: ge - 1, the gt bound itself, le + 1, the lt bound
+        for key, step in (("ge", -1), ("gt", 0), ("le", 1), ("lt", 0)):
+            if m.get(key) is None:
+                continue
+            bad = m[key] + step
+            with pytest.raises(ValueError, match=f"^{f.name}: must be"):
+                TrainConfig(env="single-gate-point", **{f.name: bad})
+        if m.get("choices"):
+            with pytest.raises(ValueError, match=f"^{f.name}: must be one of"):
+                TrainConfig(env="single-gate-point", **{f.name: "no-such-choice"})

@@ -54,9 +54,23 @@ from __future__ import annotations
 import abc
 from typing import Any, ClassVar
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from dmps_jax.hyperparams import param
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedLearnerParams:
+    """The hyper-parameters every built-in learner reads (`dmps_jax.hyperparams`)."""
+
+    TITLE: ClassVar[str] = "learner: shared"
+    hidden: tuple = param((64, 64), "hidden layer sizes of actor and critics, e.g. 256,256",
+                          paper=(256, 256))
+    gamma: float = param(0.99, "discount factor in [0, 1)", ge=0, lt=1)
 
 
 @struct.dataclass

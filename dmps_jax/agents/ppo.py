@@ -37,6 +37,7 @@ import optax
 from flax import struct
 
 from dmps_jax.agents.lagrange import Lagrange
+from dmps_jax.hyperparams import param
 from dmps_jax.agents.learner import Learner, Mean
 from dmps_jax.agents.networks import (
     GaussianMeanApply, ValueApply, init_gaussian_actor, init_value,
@@ -157,6 +158,52 @@ def _unstack1(tree):
 
 def _select(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class OnPolicyParams:
+    """The on-policy learners' hyper-parameters in a `dmps_jax.train.config.TrainConfig`
+    (`dmps_jax.hyperparams`): None leaves the learner's own default (`PPO`, `CPO`: OmniSafe's,
+    ``docs/learners.md``); ``target`` names the learner's field each one sets, and a learner
+    without that field refuses it (`dmps_jax.train.registry.build_on_policy`)."""
+
+    TITLE: ClassVar[str] = "learner: ppo, ppo-lag, cpo"
+    ppo_actor_lr: float | None = param(None, "on-policy: actor learning rate (None: the "
+                                       "learner's default)", gt=0, target="actor_lr")
+    ppo_critic_lr: float | None = param(None, "on-policy: critic learning rate (None: the "
+                                        "learner's default)", gt=0, target="critic_lr")
+    ppo_lam: float | None = param(None, "on-policy: GAE lambda (None: the learner's default)",
+                                  ge=0, le=1, target="lam")
+    ppo_update_epochs: int | None = param(None, "on-policy: epochs per update (None: the "
+                                          "learner's default)", ge=1, target="update_epochs")
+    ppo_minibatch_size: int | None = param(None, "on-policy: minibatch size (None: the "
+                                           "learner's default)", ge=1,
+                                           target="minibatch_size")
+    ppo_clip: float | None = param(None, "ppo / ppo-lag: surrogate clip epsilon (None: the "
+                                   "learner's default)", target="clip")
+    ppo_target_kl: float | None = param(None, "on-policy: KL early-stop / trust-region size "
+                                        "(None: the default)", target="target_kl")
+    ppo_entropy_coef: float | None = param(None, "ppo / ppo-lag: entropy bonus (None: the "
+                                           "learner's default)", target="entropy_coef")
+    ppo_max_grad_norm: float | None = param(None, "on-policy: gradient clip norm (None: the "
+                                            "learner's default)", target="max_grad_norm")
+    cost_limit: float | None = param(None, "ppo-lag / cpo: per-episode safety cost limit "
+                                     "(None: the learner's default)", target="cost_limit")
+    lagrange_multiplier_init: float | None = param(None, "ppo-lag: initial multiplier (None: "
+                                                   "the learner's default)",
+                                                   target="multiplier_init")
+    lagrange_lr: float | None = param(None, "ppo-lag: multiplier learning rate (None: the "
+                                      "learner's default)", target="lambda_lr")
+    cpo_cg_iters: int | None = param(None, "cpo: conjugate-gradient iterations (None: the "
+                                     "learner's default)", ge=1, target="cg_iters")
+    cpo_cg_damping: float | None = param(None, "cpo: Fisher damping (None: the learner's "
+                                         "default)", target="cg_damping")
+    cpo_line_search_steps: int | None = param(None, "cpo: backtracking steps (None: the "
+                                              "learner's default)", ge=1,
+                                              target="line_search_steps")
+    cpo_line_search_decay: float | None = param(None, "cpo: backtracking factor (None: the "
+                                                "learner's default)",
+                                                target="line_search_decay")
 
 
 # ---- shared actor-critic ------------------------------------------------------------------------

@@ -25,8 +25,10 @@ import optax
 from flax import struct
 
 from dmps_jax.agents import buffer as rb
+from dmps_jax.agents.noise import KINDS
 from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
 from dmps_jax.agents.noise import ExplorationNoise
+from dmps_jax.hyperparams import param
 from dmps_jax.agents.networks import (
     ActorApply, CriticApply, first_critic, init_actor, init_twin_critic, twin_q,
 )
@@ -43,17 +45,46 @@ class TD3State:
 
 
 @dataclasses.dataclass(frozen=True)
+class TD3Params:
+    """TD3's hyper-parameters in a `dmps_jax.train.config.TrainConfig` (`dmps_jax.hyperparams`;
+    defaults: the ``quick`` profile's, the reference's values; ``td3_unsafe_penalty`` and the
+    exploration noise are also set per benchmark by the profiles)."""
+
+    TITLE: ClassVar[str] = "learner: td3"
+    batch_size: int = param(256, "TD3 minibatch size", ge=1)
+    actor_lr: float = param(3e-4, "Adam learning rate of the actor", gt=0)
+    critic_lr: float = param(3e-4, "Adam learning rate of the critics", gt=0)
+    tau: float = param(0.005, "polyak rate of the target networks, in (0, 1]", gt=0, le=1)
+    policy_delay: int = param(2, "critic updates per actor/target update", ge=1)
+    target_noise: float = param(0.2, "std of the target policy smoothing noise", ge=0)
+    target_noise_clip: float = param(0.5, "clip of the target policy smoothing noise", ge=0)
+    exploration: str = param("gaussian", "ou (Ornstein-Uhlenbeck, never reset, advanced after "
+                             "warm-up) or gaussian", choices=KINDS)
+    exploration_sigma: float = param(0.2, "sigma of the exploration noise", ge=0)
+    ou_theta: float = param(0.15, "OU mean-reversion rate theta", ge=0)
+    ou_dt: float = param(0.01, "OU time step dt", gt=0)
+    buffer_size: int = param(100_000, "replay buffer capacity (transitions per seed)", ge=1,
+                             paper=1_000_000)
+    td3_unsafe_penalty: float = param(-12.0, "td3 only: reward stored for a step that enters "
+                                      "an unsafe state")
+    bootstrap_timeouts: bool = param(True, "td3: true (the reference's MPS/DMPS trainers) "
+                                     "stores a time-out as non-terminal, so its target "
+                                     "bootstraps; false (the reference's unshielded TD3 "
+                                     "trainer) stores it as terminal (docs/fidelity.md)")
+
+
+@dataclasses.dataclass(frozen=True)
 class TD3:
     obs_dim: int
     action_dim: int
     hidden: tuple = (256, 256)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
+    actor_lr: float = TD3Params.actor_lr
+    critic_lr: float = TD3Params.critic_lr
     gamma: float = 0.99
-    tau: float = 0.005
-    policy_delay: int = 2
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
+    tau: float = TD3Params.tau
+    policy_delay: int = TD3Params.policy_delay
+    target_noise: float = TD3Params.target_noise
+    target_noise_clip: float = TD3Params.target_noise_clip
 
     # ---- networks ---------------------------------------------------------------------------
     @property

@@ -35,14 +35,34 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, next_step_count
+from dmps_jax.hyperparams import param
 
 Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelErrorParams:
+    """Training on a true system in a `dmps_jax.train.config.TrainConfig`
+    (`dmps_jax.hyperparams`; ``docs/model_error.md``)."""
+
+    TITLE: ClassVar[str] = "model error"
+    true_system: str = param("", "train and evaluate on a mismatched true system (a preset of "
+                             "dmps_jax.envs.mismatch.PRESETS for this env, e.g. "
+                             "single-gate-point/slight): it executes, the shield keeps the "
+                             "env's model (docs/model_error.md); '' = the model itself")
+    calibrate: int = param(0, "with true_system: before training, measure the true system's "
+                           "one-step residuals on this many transitions (random proposals, "
+                           "nominal MPS shield) and certify against W = calibrate_factor x "
+                           "the worst seen (0 = no calibration: the nominal shield, or "
+                           "--disturbance)", ge=0)
+    calibrate_factor: float = param(1.5, "the calibrated box's safety factor on the worst "
+                                    "residual (>= 1)", ge=1)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import validate_action
+from dmps_jax.hyperparams import param
 from dmps_jax.shield.certificate import certificate_of, empty_certificate
 from dmps_jax.shield.dmps import dmps_shield, dmps_shield_slots
 from dmps_jax.shield.mps import mps_shield
@@ -124,6 +125,34 @@ class NoShield(Shield):
     def initial_certificate(self, env, params, state):
         """None: the ``none`` shield certifies nothing."""
         return None
+
+
+#: where a trigger's penalty transition goes (`ShieldParams.trigger_penalty_on`)
+PENALTY_TARGETS = ("proposal", "proposal+actor")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShieldParams:
+    """The shields' hyper-parameters in a `dmps_jax.train.config.TrainConfig`
+    (`dmps_jax.hyperparams`): the trigger penalty the learner stores, and the certification
+    options of the mps / dmps shields (`make_shield`)."""
+
+    TITLE: ClassVar[str] = "shield"
+    trigger_penalty: float = param(-0.1, "mps/dmps: reward of the synthetic terminal "
+                                   "transition stored on a trigger")
+    trigger_penalty_on: str = param("proposal", "td3 with mps/dmps: proposal (the reference: "
+                                    "the penalty on the rejected proposal) or proposal+actor "
+                                    "(also on the deterministic actor's action pi(obs) "
+                                    "whenever the shield would reject it)",
+                                    choices=PENALTY_TARGETS)
+    continuous: bool = param(False, "mps/dmps: certify the motion between samples too "
+                             "(docs/continuous_time.md)")
+    disturbance: float = param(0.0, "half width of an additive disturbance on the agent's "
+                               "state, every step: the env draws it uniformly, the shield "
+                               "certifies against all of it (docs/robust.md); 0 = the "
+                               "deterministic model; with true_system: only the box the "
+                               "shield certifies against (the true system makes the error)",
+                               ge=0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,6 +5,11 @@ name through the registry (canonical id or alias; unknown names raise the regist
 ``ValueError``), fills the profile's defaults for that benchmark, applies ``overrides`` and
 validates everything, raising ``ValueError`` naming the field, before anything is compiled.
 
+`TrainConfig` is flat, composed of the sections the parts declare in their own modules
+(`SECTION_CLASSES`, `dmps_jax.hyperparams`): each field's type, default (the ``quick``
+profile's), help, range and ``paper`` value are declared once, there; ``docs/trainer_contract.md``
+lists them.
+
 Profiles
 - ``paper``: the reference implementation's settings (``docs/benchmarks.md``): training
   steps, evaluation period, TD3 unsafe penalty and exploration noise per benchmark; warm-up
@@ -36,187 +41,83 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy
+
+from dmps_jax.agents.learner import SharedLearnerParams
+from dmps_jax.agents.noise import KINDS as EXPLORATIONS
+from dmps_jax.agents.ppo import OnPolicyParams
+from dmps_jax.agents.td3 import TD3Params
+from dmps_jax.envs.mismatch import ModelErrorParams
+from dmps_jax.hyperparams import check_ranges, fields_of, help_of, paper_values, param, targets
+from dmps_jax.shield.planners.types import PlannerParams
+from dmps_jax.shield.protocol import PENALTY_TARGETS, ShieldParams
 
 #: the paper's method names, as presets of (learner, shield); the valid learner, shield and
 #: planner names are those of `dmps_jax.train.registry` (the built-in ones and any registered)
 METHODS = {"td3": ("td3", "none"), "mps": ("td3", "mps"), "dmps": ("td3", "dmps"),
            "ppo-lag": ("ppo-lag", "none"), "cpo": ("cpo", "none")}
-#: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
-#: learner's own default, `dmps_jax.agents.ppo` / `dmps_jax.agents.cpo`, sources in
-#: docs/learners.md); the learner rejects what it does not have
-ON_POLICY_FIELDS = {
-    "ppo_actor_lr": "actor_lr", "ppo_critic_lr": "critic_lr", "ppo_lam": "lam",
-    "ppo_update_epochs": "update_epochs", "ppo_minibatch_size": "minibatch_size",
-    "ppo_clip": "clip", "ppo_target_kl": "target_kl", "ppo_entropy_coef": "entropy_coef",
-    "ppo_max_grad_norm": "max_grad_norm", "cost_limit": "cost_limit",
-    "lagrange_multiplier_init": "multiplier_init", "lagrange_lr": "lambda_lr",
-    "cpo_cg_iters": "cg_iters", "cpo_cg_damping": "cg_damping",
-    "cpo_line_search_steps": "line_search_steps", "cpo_line_search_decay": "line_search_decay",
-}
 PROFILES = ("paper", "quick")
-EXPLORATIONS = ("ou", "gaussian")
 SEED_MODES = ("vmap", "map")
-#: where a trigger's penalty transition goes (`TrainConfig.trigger_penalty_on`)
-PENALTY_TARGETS = ("proposal", "proposal+actor")
-
-_HELP = {
-    "env": "benchmark id (canonical id or reference class name)",
-    "learner": "the learning algorithm: td3, ppo, ppo-lag, cpo or a registered one",
-    "shield": "none (unshielded), mps (backup shield) or dmps (planner shield)",
-    "profile": "paper (reference settings) or quick (few-minute CPU run)",
-    "total_steps": "environment steps per seed (a multiple of chunk_steps)",
-    "warmup_steps": "initial steps with uniform random actions (still shielded); no updates before",
-    "update_every": "env steps between update phases; each phase runs update_every TD3 updates",
-    "batch_size": "TD3 minibatch size",
-    "hidden": "hidden layer sizes of actor and critics, e.g. 256,256",
-    "actor_lr": "Adam learning rate of the actor",
-    "critic_lr": "Adam learning rate of the critics",
-    "gamma": "discount factor in [0, 1)",
-    "tau": "polyak rate of the target networks, in (0, 1]",
-    "policy_delay": "critic updates per actor/target update",
-    "target_noise": "std of the target policy smoothing noise",
-    "target_noise_clip": "clip of the target policy smoothing noise",
-    "exploration": "ou (Ornstein-Uhlenbeck, never reset, advanced after warm-up) or gaussian",
-    "exploration_sigma": "sigma of the exploration noise",
-    "ou_theta": "OU mean-reversion rate theta",
-    "ou_dt": "OU time step dt",
-    "buffer_size": "replay buffer capacity (transitions per seed)",
-    "eval_every": "env steps between evaluations (from the end of warm-up; also after the last)",
-    "eval_episodes": "deterministic evaluation episodes per evaluation",
-    "td3_unsafe_penalty": "td3 only: reward stored for a step that enters an unsafe state",
-    "bootstrap_timeouts": "td3: true (the reference's MPS/DMPS trainers) stores a time-out as "
-                          "non-terminal, so its target bootstraps; false (the reference's "
-                          "unshielded TD3 trainer) stores it as terminal (docs/fidelity.md)",
-    "trigger_penalty": "mps/dmps: reward of the synthetic terminal transition stored on a trigger",
-    "trigger_penalty_on": "td3 with mps/dmps: proposal (the reference: the penalty on the "
-                          "rejected proposal) or proposal+actor (also on the deterministic "
-                          "actor's action pi(obs) whenever the shield would reject it)",
-    "planner": "dmps planner: shooting (batched shooting + CEM) or mcts (UCT after the reference)",
-    "planner_horizon": "planner horizon (shooting: plan length H; mcts: path_len)",
-    "planner_candidates": "shooting: candidates per iteration; mcts: branch factor",
-    "planner_iters": "shooting: CEM iterations; mcts: search iterations",
-    "planner_slots": "dmps with num_envs > 1: plan only for the first K triggered envs of a "
-                     "step, the others execute the backup (0: plan for all when any triggers)",
-    "num_envs": "envs per seed (on-policy learners; td3 runs 1); one step = num_envs env steps",
-    "ppo_actor_lr": "on-policy: actor learning rate (None: the learner's default)",
-    "ppo_critic_lr": "on-policy: critic learning rate (None: the learner's default)",
-    "ppo_lam": "on-policy: GAE lambda (None: the learner's default)",
-    "ppo_update_epochs": "on-policy: epochs per update (None: the learner's default)",
-    "ppo_minibatch_size": "on-policy: minibatch size (None: the learner's default)",
-    "ppo_clip": "ppo / ppo-lag: surrogate clip epsilon (None: the learner's default)",
-    "ppo_target_kl": "on-policy: KL early-stop / trust-region size (None: the default)",
-    "ppo_entropy_coef": "ppo / ppo-lag: entropy bonus (None: the learner's default)",
-    "ppo_max_grad_norm": "on-policy: gradient clip norm (None: the learner's default)",
-    "cost_limit": "ppo-lag / cpo: per-episode safety cost limit (None: the learner's default)",
-    "lagrange_multiplier_init": "ppo-lag: initial multiplier (None: the learner's default)",
-    "lagrange_lr": "ppo-lag: multiplier learning rate (None: the learner's default)",
-    "cpo_cg_iters": "cpo: conjugate-gradient iterations (None: the learner's default)",
-    "cpo_cg_damping": "cpo: Fisher damping (None: the learner's default)",
-    "cpo_line_search_steps": "cpo: backtracking steps (None: the learner's default)",
-    "cpo_line_search_decay": "cpo: backtracking factor (None: the learner's default)",
-    "chunk_steps": "env steps per run_chunk call (multiple of update_every dividing eval_every)",
-    "seed_mode": "how seeds are batched: map (lax.map, CPU) or vmap (accelerators)",
-    "continuous": "mps/dmps: certify the motion between samples too (docs/continuous_time.md)",
-    "disturbance": "half width of an additive disturbance on the agent's state, every step: "
-                   "the env draws it uniformly, the shield certifies against all of it "
-                   "(docs/robust.md); 0 = the deterministic model; with true_system: only the "
-                   "box the shield certifies against (the true system makes the error)",
-    "true_system": "train and evaluate on a mismatched true system (a preset of "
-                   "dmps_jax.envs.mismatch.PRESETS for this env, e.g. single-gate-point/slight): "
-                   "it executes, the shield keeps the env's model (docs/model_error.md); '' = "
-                   "the model itself",
-    "calibrate": "with true_system: before training, measure the true system's one-step "
-                 "residuals on this many transitions (random proposals, nominal MPS shield) "
-                 "and certify against W = calibrate_factor x the worst seen (0 = no "
-                 "calibration: the nominal shield, or --disturbance)",
-    "calibrate_factor": "the calibrated box's safety factor on the worst residual (>= 1)",
-}
-
-
-#: the config's sections: which part of the trainer reads each field (the CLI groups its options
-#: so; every field is in exactly one section)
-SECTIONS = {
-    "run": ("env", "learner", "shield", "profile", "seed_mode"),
-    "schedule": ("total_steps", "warmup_steps", "update_every", "chunk_steps", "num_envs"),
-    "learner: shared": ("hidden", "gamma"),
-    "learner: td3": ("batch_size", "actor_lr", "critic_lr", "tau", "policy_delay",
-                     "target_noise", "target_noise_clip", "exploration", "exploration_sigma",
-                     "ou_theta", "ou_dt", "buffer_size", "td3_unsafe_penalty",
-                     "bootstrap_timeouts"),
-    "learner: ppo, ppo-lag, cpo": (
-        "ppo_actor_lr", "ppo_critic_lr", "ppo_lam", "ppo_update_epochs", "ppo_minibatch_size",
-        "ppo_clip", "ppo_target_kl", "ppo_entropy_coef", "ppo_max_grad_norm", "cost_limit",
-        "lagrange_multiplier_init", "lagrange_lr", "cpo_cg_iters", "cpo_cg_damping",
-        "cpo_line_search_steps", "cpo_line_search_decay"),
-    "shield and planner": ("trigger_penalty", "trigger_penalty_on", "planner", "planner_horizon",
-                           "planner_candidates", "planner_iters", "planner_slots",
-                           "continuous", "disturbance"),
-    "model error": ("true_system", "calibrate", "calibrate_factor"),
-    "evaluation": ("eval_every", "eval_episodes"),
-}
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    env: str
-    learner: str = "td3"
-    shield: str = "dmps"
-    profile: str = "quick"
-    total_steps: int = 30_000
-    warmup_steps: int = 5_000
-    update_every: int = 250
-    batch_size: int = 256
-    hidden: tuple = (64, 64)
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    policy_delay: int = 2
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
-    exploration: str = "gaussian"
-    exploration_sigma: float = 0.2
-    ou_theta: float = 0.15
-    ou_dt: float = 0.01
-    buffer_size: int = 100_000
-    eval_every: int = 5_000
-    eval_episodes: int = 10
-    td3_unsafe_penalty: float = -12.0
-    bootstrap_timeouts: bool = True
-    trigger_penalty: float = -0.1
-    trigger_penalty_on: str = "proposal"
-    planner: str = "shooting"
-    planner_horizon: int = 5
-    planner_candidates: int = 64
-    planner_iters: int = 2
-    chunk_steps: int = 2_500
-    seed_mode: str = "map"
-    num_envs: int = 1
-    planner_slots: int = 0
-    ppo_actor_lr: float | None = None
-    ppo_critic_lr: float | None = None
-    ppo_lam: float | None = None
-    ppo_update_epochs: int | None = None
-    ppo_minibatch_size: int | None = None
-    ppo_clip: float | None = None
-    ppo_target_kl: float | None = None
-    ppo_entropy_coef: float | None = None
-    ppo_max_grad_norm: float | None = None
-    cost_limit: float | None = None
-    lagrange_multiplier_init: float | None = None
-    lagrange_lr: float | None = None
-    cpo_cg_iters: int | None = None
-    cpo_cg_damping: float | None = None
-    cpo_line_search_steps: int | None = None
-    cpo_line_search_decay: float | None = None
-    continuous: bool = False
-    disturbance: float = 0.0
-    true_system: str = ""
-    calibrate: int = 0
-    calibrate_factor: float = 1.5
+class RunParams:
+    """What runs: the benchmark, the learner, the shield, the profile, the seed batching."""
+
+    TITLE: ClassVar[str] = "run"
+    env: str = dataclasses.field(metadata={
+        "help": "benchmark id (canonical id or reference class name)"})
+    learner: str = param("td3", "the learning algorithm: td3, ppo, ppo-lag, cpo or a "
+                         "registered one")
+    shield: str = param("dmps", "none (unshielded), mps (backup shield) or dmps (planner "
+                        "shield)")
+    profile: str = param("quick", "paper (reference settings) or quick (few-minute CPU run)",
+                         choices=PROFILES)
+    seed_mode: str = param("map", "how seeds are batched: map (lax.map, CPU) or vmap "
+                           "(accelerators)", choices=SEED_MODES)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleParams:
+    """The trainer's schedule (module docstring: chunks, updates, warm-up)."""
+
+    TITLE: ClassVar[str] = "schedule"
+    total_steps: int = param(30_000, "environment steps per seed (a multiple of chunk_steps)",
+                             ge=1)
+    warmup_steps: int = param(5_000, "initial steps with uniform random actions (still "
+                              "shielded); no updates before", ge=0, paper=25_000)
+    update_every: int = param(250, "env steps between update phases; each phase runs "
+                              "update_every TD3 updates", ge=1)
+    chunk_steps: int = param(2_500, "env steps per run_chunk call (multiple of update_every "
+                             "dividing eval_every)", ge=1)
+    num_envs: int = param(1, "envs per seed (on-policy learners; td3 runs 1); one step = "
+                          "num_envs env steps", ge=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalParams:
+    """The periodic deterministic evaluation through the shield."""
+
+    TITLE: ClassVar[str] = "evaluation"
+    eval_every: int = param(5_000, "env steps between evaluations (from the end of warm-up; "
+                            "also after the last)", ge=1)
+    eval_episodes: int = param(10, "deterministic evaluation episodes per evaluation", ge=1)
+
+
+#: the config's sections, in the order of `TrainConfig`'s fields: each part declares its own
+#: hyper-parameters (`dmps_jax.hyperparams`) in its own module
+SECTION_CLASSES = (RunParams, ScheduleParams, SharedLearnerParams, TD3Params, OnPolicyParams,
+                   ShieldParams, PlannerParams, ModelErrorParams, EvalParams)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(*reversed(SECTION_CLASSES)):
+    """Every hyper-parameter of a run, one flat frozen dataclass composed of the parts'
+    sections (`SECTION_CLASSES`; a field's type, default, help, range and paper value are
+    declared once, in its section). Values are coerced to the declared type and validated on
+    construction (``ValueError`` naming the field)."""
 
     def __post_init__(self):
         # normalise types first (frozen: go through object.__setattr__), then check values
@@ -254,7 +155,8 @@ class TrainConfig:
 
     @staticmethod
     def field_help() -> dict:
-        return dict(_HELP)
+        """``{field: help line}`` (the sections' declarations)."""
+        return help_of(TrainConfig)
 
     @property
     def method(self) -> str:
@@ -267,19 +169,15 @@ class TrainConfig:
         return self.total_steps // self.chunk_steps
 
 
+#: the config's sections: title -> its fields (the CLI groups its options so; every field is in
+#: exactly one section)
+SECTIONS = {cls.TITLE: tuple(f.name for f in fields_of(cls)) for cls in SECTION_CLASSES}
+#: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
+#: learner's own default); the learner rejects what it does not have
+ON_POLICY_FIELDS = targets(OnPolicyParams)
+
+
 # ------------------------------------------------------------------------------ validation
-def _fields_typed(annotation: str) -> tuple[str, ...]:
-    """The `TrainConfig` fields annotated ``annotation`` (the dataclass is where a field's type
-    is declared; these lists are derived from it)."""
-    return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.type == annotation)
-
-
-_INT_FIELDS = _fields_typed("int")
-_FLOAT_FIELDS = _fields_typed("float")
-_STR_FIELDS = _fields_typed("str")
-_OPTIONAL_INT = _fields_typed("int | None")
-
-
 def _coerce_int(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{name}: expected an integer, got {value!r}")
@@ -297,31 +195,42 @@ def _coerce_float(name: str, value: Any) -> float:
     return value
 
 
+def _coerce_str(name: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{name}: expected a string, got {value!r}")
+    return value if name == "env" else value.strip().lower()
+
+
+def _coerce_sizes(name: str, value: Any) -> tuple:
+    if isinstance(value, str):
+        value = [v for v in value.replace(" ", "").split(",") if v]
+    try:
+        return tuple(int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a sequence of positive ints, got {value!r}")
+
+
+def _optional(coerce):
+    return lambda name, value: None if value is None else coerce(name, value)
+
+
+#: the coercion of each declared type (`TrainConfig`'s annotations); bools are checked, not
+#: coerced (`_validate_safety_options`)
+_COERCE = {"int": _coerce_int, "float": _coerce_float, "str": _coerce_str,
+           "tuple": _coerce_sizes, "int | None": _optional(_coerce_int),
+           "float | None": _optional(_coerce_float)}
+_TYPES = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
+
+
 def _coerce(name: str, value: Any) -> Any:
-    if name in ON_POLICY_FIELDS:
-        if value is None:
-            return None
-        return (_coerce_int if name in _OPTIONAL_INT else _coerce_float)(name, value)
-    if name in _INT_FIELDS:
-        return _coerce_int(name, value)
-    if name in _FLOAT_FIELDS:
-        return _coerce_float(name, value)
-    if name in _STR_FIELDS:
-        if not isinstance(value, str):
-            raise ValueError(f"{name}: expected a string, got {value!r}")
-        return value if name == "env" else value.strip().lower()
-    if name == "hidden":
-        if isinstance(value, str):
-            value = [v for v in value.replace(" ", "").split(",") if v]
-        try:
-            value = tuple(int(v) for v in value)
-        except (TypeError, ValueError):
-            raise ValueError(f"hidden: expected a sequence of positive ints, got {value!r}")
-        return value
-    return value
+    coerce = _COERCE.get(_TYPES[name])
+    return value if coerce is None else coerce(name, value)
 
 
 def _validate(c: TrainConfig) -> None:
+    """The declared ranges and choices (`dmps_jax.hyperparams.check_ranges`), then what relates
+    fields or parts: the registry's names, the learner's schedule, the planner's sizes, the
+    chunking, the certification options."""
     def choice(name, options):
         if getattr(c, name) not in options:
             raise ValueError(f"{name}: must be one of {', '.join(options)}; got "
@@ -335,20 +244,11 @@ def _validate(c: TrainConfig) -> None:
         raise ValueError("env: must be a non-empty name")
     choice("learner", LEARNERS)
     choice("shield", SHIELDS)
-    choice("profile", PROFILES)
-    choice("exploration", EXPLORATIONS)
     choice("planner", PLANNERS)
-    choice("seed_mode", SEED_MODES)
-    choice("trigger_penalty_on", PENALTY_TARGETS)
+    check_ranges(c)
     if c.trigger_penalty_on != "proposal" and (c.learner != "td3" or c.shield == "none"):
         raise ValueError(f"trigger_penalty_on: {c.trigger_penalty_on!r} needs learner td3 with "
                          f"shield mps or dmps, got {c.learner}+{c.shield}")
-    for name in ("total_steps", "update_every", "batch_size", "policy_delay", "buffer_size",
-                 "eval_every", "eval_episodes", "chunk_steps", "planner_horizon"):
-        positive(name)
-    positive("warmup_steps", 0)
-    positive("num_envs")
-    positive("planner_slots", 0)
     if c.planner_slots and (not SHIELDS[c.shield].plans or c.num_envs < 2):
         raise ValueError(f"planner_slots: needs a planning shield (dmps) and num_envs > 1, "
                          f"got shield "
@@ -359,27 +259,11 @@ def _validate(c: TrainConfig) -> None:
                              f"got {c.warmup_steps}")
     elif c.num_envs != 1:
         raise ValueError(f"num_envs: {c.learner} runs one env per seed, got {c.num_envs}")
-    for name in _OPTIONAL_INT:
-        if getattr(c, name) is not None:
-            positive(name)
     if c.planner == "shooting":
         positive("planner_candidates", 2)
         positive("planner_iters", 1)
-    else:
-        positive("planner_candidates", 0)
-        positive("planner_iters", 0)
     if not c.hidden or any(h < 1 for h in c.hidden):
         raise ValueError(f"hidden: expected a non-empty sequence of positive ints, got {c.hidden}")
-    for name in ("actor_lr", "critic_lr", "ou_dt"):
-        if getattr(c, name) <= 0:
-            raise ValueError(f"{name}: must be > 0, got {getattr(c, name)}")
-    for name in ("target_noise", "target_noise_clip", "exploration_sigma", "ou_theta"):
-        if getattr(c, name) < 0:
-            raise ValueError(f"{name}: must be >= 0, got {getattr(c, name)}")
-    if not 0.0 <= c.gamma < 1.0:
-        raise ValueError(f"gamma: must be in [0, 1), got {c.gamma}")
-    if not 0.0 < c.tau <= 1.0:
-        raise ValueError(f"tau: must be in (0, 1], got {c.tau}")
     if c.chunk_steps % c.update_every:
         raise ValueError(f"chunk_steps: must be a multiple of update_every ({c.update_every}), "
                          f"got {c.chunk_steps}")
@@ -401,8 +285,6 @@ def _validate_safety_options(c: TrainConfig) -> None:
         raise ValueError(f"bootstrap_timeouts: expected true/false, got {c.bootstrap_timeouts!r}")
     if not isinstance(c.continuous, bool):
         raise ValueError(f"continuous: expected true/false, got {c.continuous!r}")
-    if c.disturbance < 0:
-        raise ValueError(f"disturbance: must be >= 0, got {c.disturbance}")
     if c.disturbance and c.continuous:
         raise ValueError("disturbance: robust certification is sample-time only; "
                          "not with continuous=true")
@@ -422,12 +304,8 @@ def _validate_safety_options(c: TrainConfig) -> None:
 
 def _validate_model_error(c: TrainConfig) -> None:
     """``true_system`` a preset of `dmps_jax.envs.mismatch.PRESETS` for ``c.env`` without
-    actuator delay; ``calibrate`` >= 0, only with a true system, not with ``disturbance`` or
-    ``continuous``; ``calibrate_factor`` >= 1."""
-    if c.calibrate < 0:
-        raise ValueError(f"calibrate: must be >= 0 transitions, got {c.calibrate}")
-    if not c.calibrate_factor >= 1.0:
-        raise ValueError(f"calibrate_factor: must be >= 1 (a margin), got {c.calibrate_factor}")
+    actuator delay; ``calibrate`` only with a true system, not with ``disturbance`` or
+    ``continuous``."""
     if not c.true_system:
         if c.calibrate:
             raise ValueError("calibrate: needs a true_system to measure (docs/model_error.md)")
@@ -452,33 +330,22 @@ def _validate_model_error(c: TrainConfig) -> None:
 
 # ------------------------------------------------------------------------------ profiles
 _STATIC_OU = dict(exploration="ou", exploration_sigma=0.2, ou_theta=0.15, ou_dt=0.01)
-#: per-benchmark settings of the reference implementation (benchmarks.md)
-_BENCH = {
-    "obstacle": dict(total_steps=410_000, eval_every=10_000, td3_unsafe_penalty=-30.0,
-                     **_STATIC_OU),
-    "obstacle2": dict(total_steps=410_000, eval_every=10_000, td3_unsafe_penalty=-30.0,
-                      **_STATIC_OU),
-    "road": dict(total_steps=110_000, eval_every=4_000, td3_unsafe_penalty=-20.0, **_STATIC_OU),
-    "road2d": dict(total_steps=110_000, eval_every=4_000, td3_unsafe_penalty=-20.0,
-                   **_STATIC_OU),
-    "mount-car": dict(total_steps=210_000, eval_every=10_000, td3_unsafe_penalty=-1.0,
-                      trigger_penalty=-1.0, **dict(_STATIC_OU, exploration_sigma=0.5)),
+#: per-benchmark settings of the reference implementation (benchmarks.md): the ``paper``
+#: profile's budget and evaluation period ``(total_steps, eval_every)`` ...
+_BUDGET = {"obstacle": (410_000, 10_000), "obstacle2": (410_000, 10_000),
+           "road": (110_000, 4_000), "road2d": (110_000, 4_000), "mount-car": (210_000, 10_000)}
+_DYNAMIC_BUDGET = (210_000, 10_000)
+#: ... and the penalties and exploration noise both profiles take
+_SHAPING = {
+    "obstacle": dict(td3_unsafe_penalty=-30.0, **_STATIC_OU),
+    "obstacle2": dict(td3_unsafe_penalty=-30.0, **_STATIC_OU),
+    "road": dict(td3_unsafe_penalty=-20.0, **_STATIC_OU),
+    "road2d": dict(td3_unsafe_penalty=-20.0, **_STATIC_OU),
+    "mount-car": dict(td3_unsafe_penalty=-1.0, trigger_penalty=-1.0,
+                      **dict(_STATIC_OU, exploration_sigma=0.5)),
 }
-_DYNAMIC = dict(total_steps=210_000, eval_every=10_000, td3_unsafe_penalty=-12.0,
-                trigger_penalty=-0.1, exploration="gaussian", exploration_sigma=0.2)
-
-_PAPER_COMMON = dict(
-    warmup_steps=25_000, update_every=250, batch_size=256, hidden=(256, 256), actor_lr=3e-4,
-    critic_lr=3e-4, gamma=0.99, tau=0.005, policy_delay=2, target_noise=0.2,
-    target_noise_clip=0.5, buffer_size=1_000_000, eval_episodes=10, trigger_penalty=-0.1,
-    planner_horizon=5,
-)
-_QUICK_COMMON = dict(
-    total_steps=30_000, warmup_steps=5_000, update_every=250, batch_size=256, hidden=(64, 64),
-    actor_lr=3e-4, critic_lr=3e-4, gamma=0.99, tau=0.005, policy_delay=2, target_noise=0.2,
-    target_noise_clip=0.5, buffer_size=100_000, eval_every=5_000, chunk_steps=2_500,
-    eval_episodes=10, trigger_penalty=-0.1, planner_horizon=5,
-)
+_DYNAMIC_SHAPING = dict(td3_unsafe_penalty=-12.0, trigger_penalty=-0.1, exploration="gaussian",
+                        exploration_sigma=0.2)
 #: (candidates, iters) per planner and profile
 _PLANNER_DEFAULTS = {
     ("shooting", "paper"): (128, 2), ("shooting", "quick"): (64, 2),
@@ -539,7 +406,7 @@ def default_seed_mode() -> str:
 _ON_POLICY_ENVS, _ON_POLICY_ROLLOUT = 16, 125
 
 
-def _on_policy_schedule(bench: dict, profile: str) -> dict:
+def _on_policy_schedule(budget: tuple[int, int], profile: str) -> dict:
     """The on-policy schedule (MLPs 64-64, OmniSafe's; no warm-up). ``total_steps`` and
     ``eval_every`` count trainer steps, each ``num_envs`` env steps.
 
@@ -552,7 +419,7 @@ def _on_policy_schedule(bench: dict, profile: str) -> dict:
     - quick: 16 envs, rollouts of 128 steps (2,048 env steps per update), 81,920 env steps."""
     if profile == "paper":
         n, t = _ON_POLICY_ENVS, _ON_POLICY_ROLLOUT
-        total, period = bench["total_steps"], bench["eval_every"]
+        total, period = budget
         if total % (n * t) or period % (n * t):
             raise ValueError(f"the on-policy paper schedule needs the budget ({total:,}) and "
                              f"evaluation period ({period:,}) in multiples of {n * t:,} env steps")
@@ -571,18 +438,16 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
         raise ValueError(f"profile: must be one of {', '.join(PROFILES)}; got {profile!r}")
     if planner not in PLANNERS:
         raise ValueError(f"planner: must be one of {', '.join(PLANNERS)}; got {planner!r}")
-    bench = dict(_BENCH.get(env, _DYNAMIC))
+    # the quick profile is the declared defaults; paper takes the declared paper values
+    d = {f.name: f.default for f in dataclasses.fields(TrainConfig)
+         if f.default is not dataclasses.MISSING}
+    budget = _BUDGET.get(env, _DYNAMIC_BUDGET)
     if profile == "paper":
-        d = dict(_PAPER_COMMON)
-        d.update(bench)
+        d.update(paper_values(TrainConfig))
+        d["total_steps"], d["eval_every"] = budget
         # chunks: 5k steps (2k for the 110k-step road tasks, whose eval period is 4k)
         d["chunk_steps"] = _default_chunk(d["total_steps"], d["eval_every"], d["update_every"])
-    else:
-        d = dict(_QUICK_COMMON)
-        for k in ("td3_unsafe_penalty", "trigger_penalty", "exploration", "exploration_sigma",
-                  "ou_theta", "ou_dt"):
-            if k in bench:
-                d[k] = bench[k]
+    d.update(_SHAPING.get(env, _DYNAMIC_SHAPING))
     d["planner"] = planner
     # a registered planner starts from the shooting planner's sizes
     d["planner_candidates"], d["planner_iters"] = _PLANNER_DEFAULTS.get(
@@ -590,7 +455,7 @@ def profile_defaults(env: str, method: str = "dmps", profile: str = "quick",
     preset_learner, shield = resolve_method(method)
     learner = preset_learner if learner is None else learner
     if is_on_policy(learner):
-        d.update(_on_policy_schedule(bench, profile))
+        d.update(_on_policy_schedule(budget, profile))
     d.update(env=env, learner=learner, shield=shield, profile=profile)
     return d
 

@@ -12,8 +12,32 @@ so a planner never fails). Planning never changes ``state``: envs are pure.
 """
 from __future__ import annotations
 
+import dataclasses
+from typing import ClassVar
+
 import jax
 from flax import struct
+
+from dmps_jax.hyperparams import param
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerParams:
+    """The DMPS planner's hyper-parameters in a `dmps_jax.train.config.TrainConfig`
+    (`dmps_jax.hyperparams`; the profiles set ``planner_candidates`` and ``planner_iters`` per
+    planner, `dmps_jax.train.config.profile_defaults`)."""
+
+    TITLE: ClassVar[str] = "planner"
+    planner: str = param("shooting", "dmps planner: shooting (batched shooting + CEM) or mcts "
+                         "(UCT after the reference)")
+    planner_horizon: int = param(5, "planner horizon (shooting: plan length H; mcts: path_len)",
+                                 ge=1)
+    planner_candidates: int = param(64, "shooting: candidates per iteration; mcts: branch "
+                                    "factor", ge=0)
+    planner_iters: int = param(2, "shooting: CEM iterations; mcts: search iterations", ge=0)
+    planner_slots: int = param(0, "dmps with num_envs > 1: plan only for the first K triggered "
+                               "envs of a step, the others execute the backup (0: plan for "
+                               "all when any triggers)", ge=0)
 
 
 @struct.dataclass
