@@ -92,6 +92,23 @@ def test_episode_picture_marks_the_shield_and_unsafe_steps_and_fits_the_path():
         assert y0 <= path[:, 1].min() and path[:, 1].max() <= y1
 
 
+def test_the_envs_legend_stays_beside_the_shield_marks():
+    """A static benchmark draws no time-lapse after the marks: its own legend must survive the
+    marks' legend (an obstacle2 picture once showed only the shield's)."""
+    env, params = make("obstacle2")
+    pi = jax.tree_util.Partial(lambda o: jnp.zeros((2,), jnp.float32))
+    ep = episode_states(env, params, pi, None, jax.random.PRNGKey(0), "mps")
+    fig = Figure()
+    render_episode(env, ep["states"], params, ax=fig.add_subplot(),
+                   triggered=np.ones(ep["length"], bool))
+    ax = fig.axes[0]
+    own = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "unsafe" in own and "agent" in own
+    texts = [t.get_text() for leg in ax.findobj(matplotlib.legend.Legend)
+             for t in leg.get_texts()]
+    assert f"the shield replaced the proposal ({ep['length']} steps)" in texts
+
+
 def test_render_state_has_a_legend_in_words():
     for name, words in (("double-gates-point", ("gate wall", "agent", "goal")),
                         ("dynamic-obstacles-car", ("obstacle", "car", "goal"))):

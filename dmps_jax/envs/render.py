@@ -161,7 +161,9 @@ def mark_shield_steps(ax, path, triggered=None, unsafe=None) -> None:
                            ls="none", label="_unsafe")
         labels.append(f"entered an unsafe state ({len(t)} steps)")
     if handles:
-        ax.add_artist(ax.legend(handles, labels, loc="upper right", fontsize=7))
+        # a second legend beside the env's own (``ax.legend`` would replace that one)
+        from matplotlib.legend import Legend
+        ax.add_artist(Legend(ax, handles, labels, loc="upper right", fontsize=7))
 
 
 def render_episode(env, states, params, ax=None, title: str | None = None, triggered=None,
