@@ -1,6 +1,6 @@
 """Train one benchmark / method over a few seeds and write a results folder.
 
-    python -m experiments.run                                   # DMPS, single-gate-point, quick
+    python -m experiments.run                                   # DMPS, obstacle2, quick
     python -m experiments.run --env double-gates+-point --method mps --seeds 5 --profile paper
     python -m experiments.run --learner ppo --shield dmps --env obstacle
     python -m experiments.run --steps 20000 --hidden 64,64 --batch-size 128
@@ -38,7 +38,9 @@ from typing import Any, Sequence
 
 from dmps_jax.train.config import METHODS, PROFILES
 
-DEFAULT_ENV = "single-gate-point"
+#: the default job's benchmark: where DMPS visibly beats MPS and TD3 at the quick profile
+#: (experiments/results/quick; README, "Quick start")
+DEFAULT_ENV = "obstacle2"
 DEFAULT_METHOD = "dmps"
 DEFAULT_PROFILE = "quick"
 #: TrainConfig fields that have their own option (or are not settable here)
@@ -497,9 +499,53 @@ def _run(runner, config, seeds, kwargs) -> int:
         return 3
     print()
     print(result.summary_markdown)
+    line = comparison_line(result.summary, result.config)
+    if line:
+        print(line)
     state = "completed" if result.completed else f"stopped at step {result.summary['final_step']}"
     print(f"results ({state}): {result.run_dir}")
     return 0
+
+
+#: the committed grids a finished run is compared with (`comparison_line`)
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def comparison_line(summary: dict, config, results=RESULTS) -> str | None:
+    """One line: this run's mean final return beside the committed grid's cells of the same
+    benchmark, profile and step budget (``results/<profile>/cells.csv``: every method there,
+    best first, mean +- std over its seeds, and the commit each came from), so a user sees at
+    once where their run stands; None when the grid has no such cell."""
+    import csv
+    import statistics
+
+    path = Path(results) / config.profile / "cells.csv"
+    if not path.exists() or (summary.get("mean") or {}).get("return_mean") is None:
+        return None
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["benchmark"] == config.env
+                and r["profile"] == config.profile and int(r["steps"]) == config.total_steps]
+    if not rows:
+        return None
+    by_method: dict[str, list] = {}
+    for r in rows:
+        by_method.setdefault(r["method"], []).append(r)
+    parts, commits, seeds = [], set(), set()
+    for method, cells in sorted(by_method.items(), key=lambda kv: -statistics.fmean(
+            float(r["return_mean"]) for r in kv[1])):
+        returns = [float(r["return_mean"]) for r in cells]
+        spread = f" +- {statistics.pstdev(returns):.2f}" if len(returns) > 1 else ""
+        parts.append(f"{method} {statistics.fmean(returns):.2f}{spread}")
+        commits |= {r["commit"] for r in cells}
+        seeds.add(len(cells))
+    n = len(summary["seeds"])
+    mine = f"{summary['mean']['return_mean']:.2f}"
+    if n > 1:
+        mine += f" +- {summary['std']['return_mean']:.2f} over {n} seeds"
+    return (f"compare: this run ({config.method}) {mine}; the committed {config.profile} grid "
+            f"on {config.env} at {config.total_steps:,} steps "
+            f"({'/'.join(map(str, sorted(seeds)))} seeds, commit {', '.join(sorted(commits))}): "
+            + ", ".join(parts) + f" (experiments/results/{config.profile}/tables.md)")
 
 
 if __name__ == "__main__":
