@@ -51,3 +51,27 @@ def test_a_message_with_newlines_stays_one_line(capsys):
         p.error("two\nlines")
     assert capsys.readouterr().err == ("python -m experiments.x: error: two lines "
                                        "(python -m experiments.x --help lists the options)\n")
+
+
+def test_a_finished_run_is_compared_with_the_committed_grid(tmp_path):
+    """`experiments.run.comparison_line`: the committed grid's cells of the same benchmark,
+    profile and budget, best method first, with the commit; nothing for another budget; the
+    default job's benchmark has its cells in the committed quick grid."""
+    from experiments.run import DEFAULT_ENV, RESULTS, comparison_line
+
+    from dmps_jax.train.config import make_config
+    (tmp_path / "quick").mkdir()
+    head = "benchmark,method,seed,profile,steps,return_mean,commit\n"
+    rows = ["obstacle2,td3,0,quick,30000,-9.0,abc", "obstacle2,td3,1,quick,30000,-7.0,abc",
+            "obstacle2,dmps,0,quick,30000,20.0,abc", "obstacle2,mps,0,quick,20000,5.0,old"]
+    (tmp_path / "quick" / "cells.csv").write_text(head + "\n".join(rows) + "\n")
+    summary = {"seeds": [0, 1], "mean": {"return_mean": 12.5}, "std": {"return_mean": 0.5}}
+    line = comparison_line(summary, make_config("obstacle2", "dmps", "quick"), tmp_path)
+    assert line.startswith("compare: this run (dmps) 12.50 +- 0.50 over 2 seeds;")
+    assert "(1/2 seeds, commit abc): dmps 20.00, td3 -8.00 +- 1.00 (" in line
+    assert comparison_line(summary, make_config("obstacle2", "dmps", "quick", total_steps=20000,
+                                                 chunk_steps=2500, eval_every=5000),
+                           tmp_path).count("mps 5.00") == 1
+    assert comparison_line(summary, make_config("obstacle", "dmps", "quick"), tmp_path) is None
+    line = comparison_line(summary, make_config(DEFAULT_ENV, "dmps", "quick"), RESULTS)
+    assert all(f" {m} " in line for m in ("dmps", "mps", "td3"))
