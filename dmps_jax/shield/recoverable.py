@@ -38,32 +38,18 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.robust import disturbance_box
+from dmps_jax.shield.robust import check_recoverable_robust
+# the reason codes and the check's result live in `dmps_jax.shield.types` (the robust check
+# returns them too); re-exported here, where the module docstring documents them
+from dmps_jax.shield.types import (  # noqa: F401
+    CERTIFIED, HORIZON_EXHAUSTED, INVALID_ACTION, REASONS, TRIGGER_REASONS, UNSAFE_BACKUP,
+    UNSAFE_NEXT, Recoverability,
+)
 
-CERTIFIED = 0
-UNSAFE_NEXT = 1
-UNSAFE_BACKUP = 2
-HORIZON_EXHAUSTED = 3
-INVALID_ACTION = 4
-REASONS = ("certified", "unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
-#: the codes of a proposal the shield replaced (every code but `CERTIFIED`), in code order
-TRIGGER_REASONS = (UNSAFE_NEXT, UNSAFE_BACKUP, HORIZON_EXHAUSTED, INVALID_ACTION)
 _RUNNING = -1
-
-
-@struct.dataclass
-class Recoverability:
-    """Result of a recoverability check (scalars, or arrays of a vmapped batch)."""
-
-    certified: jax.Array      # bool
-    reason: jax.Array         # int32, one of the codes above
-    backup_steps: jax.Array   # int32, backup steps taken
-    #: robust checks only (`dmps_jax.shield.robust.certify_box`; None otherwise): certified,
-    #: and only until the episode's time limit (the stable box reached is robustly invariant
-    #: only because the episode ends; ``docs/robust.md``)
-    time_limited: Any = None
 
 
 def certify_state(env: SafeEnv, params: EnvParams, state: Any,
@@ -213,8 +199,6 @@ def check_recoverable(env: SafeEnv, params: EnvParams, state: Any, action: jax.A
     (`dmps_jax.shield.robust`, ``docs/robust.md``). Not combined with ``continuous``
     (``ValueError``); ``NotImplementedError`` for an env without robust certification."""
     if disturbance is not None:
-        from dmps_jax.envs.robust import disturbance_box
-        from dmps_jax.shield.robust import check_recoverable_robust
         if continuous:
             raise ValueError("robust (disturbance) certification is sample-time only: "
                              "continuous=True cannot be combined with a disturbance")

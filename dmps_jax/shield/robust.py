@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import MAX_STEPS_COUNT, EnvParams, SafeEnv
-from dmps_jax.shield.recoverable import (
+from dmps_jax.shield.types import (
     CERTIFIED, HORIZON_EXHAUSTED, UNSAFE_BACKUP, UNSAFE_NEXT, Recoverability,
 )
 

@@ -1,8 +1,33 @@
 """Small types every shield shares."""
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 from flax import struct
+
+#: the recoverability check's reason codes (`dmps_jax.shield.recoverable`)
+CERTIFIED = 0
+UNSAFE_NEXT = 1
+UNSAFE_BACKUP = 2
+HORIZON_EXHAUSTED = 3
+INVALID_ACTION = 4
+REASONS = ("certified", "unsafe_next", "unsafe_backup", "horizon_exhausted", "invalid_action")
+#: the codes of a proposal the shield replaced (every code but `CERTIFIED`), in code order
+TRIGGER_REASONS = (UNSAFE_NEXT, UNSAFE_BACKUP, HORIZON_EXHAUSTED, INVALID_ACTION)
+
+
+@struct.dataclass
+class Recoverability:
+    """Result of a recoverability check (scalars, or arrays of a vmapped batch)."""
+
+    certified: jax.Array      # bool
+    reason: jax.Array         # int32, one of the codes above
+    backup_steps: jax.Array   # int32, backup steps taken
+    #: robust checks only (`dmps_jax.shield.robust.certify_box`; None otherwise): certified,
+    #: and only until the episode's time limit (the stable box reached is robustly invariant
+    #: only because the episode ends; ``docs/robust.md``)
+    time_limited: Any = None
 
 
 @struct.dataclass

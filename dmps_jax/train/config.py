@@ -46,13 +46,12 @@ from typing import Any, ClassVar
 from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy
 
 from dmps_jax.agents.learner import SharedLearnerParams
-from dmps_jax.agents.noise import KINDS as EXPLORATIONS
 from dmps_jax.agents.ppo import OnPolicyParams
 from dmps_jax.agents.td3 import TD3Params
 from dmps_jax.envs.mismatch import ModelErrorParams
 from dmps_jax.hyperparams import check_ranges, fields_of, help_of, paper_values, param, targets
 from dmps_jax.shield.planners.types import PlannerParams
-from dmps_jax.shield.protocol import PENALTY_TARGETS, ShieldParams
+from dmps_jax.shield.protocol import ShieldParams
 
 #: the paper's method names, as presets of (learner, shield); the valid learner, shield and
 #: planner names are those of `dmps_jax.train.registry` (the built-in ones and any registered)

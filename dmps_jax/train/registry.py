@@ -54,13 +54,13 @@ def build_on_policy(config, env):
     import dataclasses
 
     from dmps_jax.agents.cpo import CPO
-    from dmps_jax.agents.ppo import PPO, OnPolicyLearner
-    from dmps_jax.train.config import ON_POLICY_FIELDS
+    from dmps_jax.agents.ppo import PPO, OnPolicyLearner, OnPolicyParams
+    from dmps_jax.hyperparams import targets
 
     cls = CPO if config.learner == "cpo" else PPO
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {}
-    for field, name in ON_POLICY_FIELDS.items():
+    for field, name in targets(OnPolicyParams).items():
         value = getattr(config, field)
         if value is None:
             continue
