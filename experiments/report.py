@@ -299,6 +299,10 @@ def previous_cells(csv_path: str | Path) -> dict:
         seed_row = {k: float(r[k]) for k in _PER_SEED_FLOATS}
         seed_row.update({k: int(float(r[k])) for k in _PER_SEED_INTS})
         seed_row["train_return_last10"] = num("train_return_last10")   # None: not recorded
+        # each row's own provenance: a joined cell's seeds may come from several runs
+        seed_row.update(commit=r["commit"], machine=r["machine"], run=r["run"],
+                        wall_time_s=num("wall_time_s"), env_steps_per_s=num("env_steps_per_s"))
+        cells[key]["commits"] = sorted(set(cells[key]["commits"]) | set(r["commit"].split()))
         cells[key]["per_seed"].append(seed_row)
         cells[key]["seeds"].append(seed_row["seed"])
     curves = path.parent / "curves.csv"
@@ -331,16 +335,80 @@ def load_cells(paths: Sequence[str | Path], previous: Sequence[str | Path] = (),
         c = load_cell(run_dir, last)
         key = (c["env"], c["method"])
         if key in cells:
-            raise ReportError(f"two runs of {c['env']} / {c['method']}: {cells[key]['run_dir']} "
-                              f"and {run_dir}; report them separately")
+            a = cells[key]
+            if set(a["seeds"]) & set(c["seeds"]) or a["config"] != c["config"]:
+                raise ReportError(
+                    f"two runs of {c['env']} / {c['method']}: {a['run_dir']} and {run_dir} "
+                    + ("share seeds" if set(a["seeds"]) & set(c["seeds"])
+                       else "differ in config") + "; report them separately")
+            c = merge_cells(a, c)
         cells[key] = c
     for csv_path in previous:
         for key, c in previous_cells(csv_path).items():
-            cells.setdefault(key, c)
+            if key not in cells:
+                cells[key] = c
+            elif not set(c["seeds"]) & set(cells[key]["seeds"]) and _same_budget(c, cells[key]):
+                cells[key] = merge_cells(c, cells[key])    # e.g. seeds 0-2 before, 3-4 now
     profiles = sorted({c["profile"] for c in cells.values()})
     if len(profiles) > 1:
         raise ReportError(f"the runs mix profiles {', '.join(profiles)}; one profile per report")
     return profiles[0], cells
+
+
+#: what each seed's row of ``cells.csv`` says about where it came from (a joined cell's seeds
+#: may come from several runs: `merge_cells`)
+_SOURCE_FIELDS = ("commit", "machine", "run", "wall_time_s", "env_steps_per_s")
+
+
+def _stamp(cell: dict) -> None:
+    """Give each seed row of ``cell`` its run's provenance (`_SOURCE_FIELDS`), kept if set."""
+    for r in cell["per_seed"]:
+        for k, v in (("commit", " ".join(x[:10] for x in cell["commits"])),
+                     ("machine", cell["machine"]), ("run", Path(cell["run_dir"]).name),
+                     ("wall_time_s", cell["wall_time_s"]),
+                     ("env_steps_per_s", cell["env_steps_per_s"])):
+            r.setdefault(k, v)
+
+
+def _same_budget(a: dict, b: dict) -> bool:
+    return all(getattr(a["config"], k) == getattr(b["config"], k)
+               for k in ("total_steps", "num_envs", "eval_episodes")) \
+        and a["profile"] == b["profile"]
+
+
+def _seeds_from(c: dict) -> str:
+    where = c["previous"] if "previous" in c else Path(c["run_dir"]).name
+    return f"seeds {','.join(map(str, sorted(c['seeds'])))} from {where}"
+
+
+def merge_cells(a: dict, b: dict) -> dict:
+    """One cell from two runs of one benchmark, method and budget with disjoint seeds (seeds
+    0-2 trained first, 3-4 later): the seeds, per-seed rows and evaluation histories joined,
+    each seed row keeping its own run's commit, machine, run folder and timing; complete when
+    both are; the wall time is the sum; pictures come from ``a``'s run."""
+    if set(a["seeds"]) & set(b["seeds"]):
+        raise ReportError(f"{a['env']} / {a['method']}: the runs share seeds "
+                          f"{sorted(set(a['seeds']) & set(b['seeds']))}")
+    if not _same_budget(a, b):
+        raise ReportError(f"{a['env']} / {a['method']}: the runs' budgets differ")
+    _stamp(a)
+    _stamp(b)
+    walls = [c["wall_time_s"] for c in (a, b)]
+    machines = sorted({a["machine"], b["machine"]})
+    out = dict(a)
+    out.update(
+        seeds=sorted(a["seeds"] + b["seeds"]),
+        per_seed=sorted(a["per_seed"] + b["per_seed"], key=lambda r: r["seed"]),
+        evals=a["evals"] + b["evals"], completed=a["completed"] and b["completed"],
+        problem=a.get("problem") or b.get("problem"),
+        wall_time_s=None if None in walls else sum(walls),
+        commits=sorted(set(a["commits"]) | set(b["commits"])),
+        dirty=a["dirty"] or b["dirty"], machine="; ".join(machines),
+        step=min(a["step"], b["step"]),
+        joined="; ".join(filter(None, [a.get("joined") or _seeds_from(a),
+                                       b.get("joined") or _seeds_from(b)])),
+        status=a["status"] if a["status"] == b["status"] else "incomplete")
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -439,11 +507,16 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     methods = methods_of(cells)
     prov = provenance_line(cells)
     earlier = sorted((c["previous"], f"{e} / {m}") for (e, m), c in cells.items()
-                     if "previous" in c)
+                     if "previous" in c and not c.get("joined"))
     from_csv = (["Cells from an earlier report's cells.csv (no run folder here): "
                  + "; ".join(f"{src}: " + ", ".join(n for s2, n in earlier if s2 == src)
                              for src in sorted({s2 for s2, _ in earlier})) + ".", ""]
                 if earlier else [])
+    joined = [f"{e} / {m} ({c['joined']})" for (e, m), c in sorted(cells.items())
+              if c.get("joined")]
+    if joined:
+        from_csv += ["Cells joined from runs with disjoint seeds (each seed's commit and "
+                     "machine in cells.csv): " + "; ".join(joined) + ".", ""]
     lines = [f"# Tables 1 and 2, {profile} profile", "",
              "Made by `python -m experiments.report` from the run folders; mean +- std over "
              f"seeds (population std) of {_what(cells, last)} (deterministic episodes; "
@@ -526,13 +599,13 @@ def cell_rows(cells: dict) -> list[dict]:
     rows = []
     for env, m, c in completed_cells(cells):
         for r in c["per_seed"]:
-            rows.append({**r, "benchmark": env, "method": m, "profile": c["profile"],
+            source = {"wall_time_s": c["wall_time_s"], "env_steps_per_s": c["env_steps_per_s"],
+                      "commit": " ".join(x[:10] for x in c["commits"]),
+                      "machine": c["machine"], "run": c["run_dir"].name}
+            source.update({k: r[k] for k in _SOURCE_FIELDS if k in r})   # a joined cell's
+            rows.append({**r, **source, "benchmark": env, "method": m, "profile": c["profile"],
                          "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
                          "eval_episodes": c["config"].eval_episodes,
-                         "wall_time_s": c["wall_time_s"],
-                         "env_steps_per_s": c["env_steps_per_s"],
-                         "commit": " ".join(x[:10] for x in c["commits"]),
-                         "machine": c["machine"], "run": c["run_dir"].name,
                          "num_envs": num_envs(c), "env_steps": env_steps(c)})
     return rows
 

@@ -251,8 +251,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
     parser.add_argument("--profile", default=None, choices=PROFILES,
                         help=f"default {DEFAULT_PROFILE}")
     parser.add_argument("--seeds", type=_seed_count, default=None,
-                        help="number of seeds, run as seeds 0..N-1 in one program (default 1, "
-                             "at most 1024)")
+                        help="N: seeds 0..N-1, or a list 3,4: those seeds, in one program "
+                             "(default 1 seed, 0; at most 1024; the report joins runs of one "
+                             "cell with disjoint seeds)")
     parser.add_argument("--steps", type=_positive_int, default=None,
                         help="total env steps per seed (TrainConfig.total_steps)")
     parser.add_argument("--out", default="runs", type=folder,
@@ -323,8 +324,14 @@ def _method(text: str) -> str:
     return text.strip().lower()
 
 
-def _seed_count(text: str) -> int:
-    from dmps_jax.train.runner import MAX_SEEDS
+def _seed_count(text: str) -> int | list[int]:
+    """``N`` (a count: seeds 0..N-1) or ``a,b,...`` (those seeds, distinct, >= 0)."""
+    from dmps_jax.train.runner import MAX_SEEDS, seed_list
+    if "," in text:
+        try:
+            return seed_list([_parse_int(t) for t in text.split(",") if t.strip()])
+        except (ValueError, argparse.ArgumentTypeError) as e:
+            raise argparse.ArgumentTypeError(f"seeds {text!r}: {e}") from None
     v = _positive_int(text)
     if v > MAX_SEEDS:
         raise argparse.ArgumentTypeError(f"at most {MAX_SEEDS} seeds in one run, got {text!r}")

@@ -188,6 +188,42 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
         report.load_cells([out], [tmp_path / "bad.csv"])
 
 
+def test_report_joins_a_cells_seeds_from_runs_with_disjoint_seeds(grid, tmp_path):
+    """Seeds trained later (``experiments.run --seeds 5,6``) join the cell of the seeds trained
+    first: one cell of all seeds, each seed row keeping its own commit and run; shared seeds
+    are refused."""
+    from experiments import run as run_cli
+
+    out, _ = grid
+    rows = _rows(out / "report" / "cells.csv")
+    later = tmp_path / "later.csv"
+    with open(later, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows([{**r, "seed": str(int(r["seed"]) + 5), "commit": "feedfacecafe",
+                      "run": "later_run", "return_mean": "100.0"} for r in rows])
+    res = report.write_report([out / "single-gate-point_mps"], tmp_path / "rep", [later],
+                              tables_only=True)
+    cell = res["cells"][("single-gate-point", "mps")]
+    assert cell["seeds"] == [0, 1, 5, 6]
+    by_seed = {r["seed"]: r for r in _rows(tmp_path / "rep" / "cells.csv")}
+    assert by_seed["5"]["commit"] == "feedfacecafe" and by_seed["5"]["run"] == "later_run"
+    assert by_seed["0"]["run"] == "single-gate-point_mps" and by_seed["0"]["seeds"] == "4"
+    mine = [float(r["return_mean"]) for r in rows]
+    t2 = {(r["benchmark"], r["method"], r["metric"]): r
+          for r in _rows(tmp_path / "rep" / "table2.csv")}
+    assert float(t2[("single-gate-point", "mps", "return_mean")]["mean"]) == pytest.approx(
+        (sum(mine) + 200.0) / 4)
+    text = (tmp_path / "rep" / "tables.md").read_text()
+    assert "joined from runs with disjoint seeds" in text and "seeds 5,6 from " in text
+    with pytest.raises(report.ReportError, match="share seeds"):
+        report.merge_cells(cell, cell)
+    assert run_cli._seed_count("3,4") == [3, 4] and run_cli._seed_count("2") == 2
+    import argparse
+    with pytest.raises(argparse.ArgumentTypeError, match="distinct"):
+        run_cli._seed_count("3,3")
+
+
 def test_report_last_k_evaluations(grid, tmp_path):
     """--last K: each seed's entry is the mean of its last K evaluation rows (from eval.jsonl,
     computed here by hand), the header says so, the totals do not change; K beyond a seed's
