@@ -207,7 +207,7 @@ def run_ablation(profile: str, seeds: int, out: Path, report_out: Path, jobs: in
     fig = Figure(figsize=(15, 4), dpi=90)
     ax_curve, ax_ret, ax_trig = fig.subplots(1, 3)
     for i, (h, cell) in enumerate(zip(TRAIN_HORIZONS, cells)):
-        steps, vals, _ = R._curves(R.read_jsonl(cell.run_dir / R.EVAL_FILE), "return_mean")
+        steps, vals, _ = R.seed_curves(R.read_jsonl(cell.run_dir / R.EVAL_FILE), "return_mean")
         ax_curve.fill_between(steps, vals.min(0), vals.max(0), color=f"C{i}", alpha=0.18, lw=0)
         ax_curve.plot(steps, vals.mean(0), color=f"C{i}", marker="o", ms=3, label=f"H = {h}")
     ax_curve.set(xlabel="env steps", ylabel="evaluation return", title="training with H")

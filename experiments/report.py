@@ -632,8 +632,8 @@ def plot_benchmark(env: str, cells: dict, path: Path, profile: str) -> Path | No
     history."""
     from matplotlib.figure import Figure
 
-    from dmps_jax.train.results import steps_axis
-    from dmps_jax.train.results import _curves as seed_curves
+    from dmps_jax.train.curves import steps_axis
+    from dmps_jax.train.curves import seed_curves
 
     done = [m for m in methods_of(cells) if (env, m) in cells and cells[(env, m)]["completed"]]
     have = [m for m in done if cells[(env, m)]["evals"]]

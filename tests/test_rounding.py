@@ -85,7 +85,7 @@ def test_opt_out_contracts_and_provenance_records_it():
         import warnings
         import dmps_jax
         from dmps_jax.rounding import fma_contraction
-        from dmps_jax.train.results import device_info
+        from dmps_jax.train.provenance import device_info
         import jax, jax.numpy as jnp
         from dmps_jax.envs import make
         from dmps_jax.shield.mps import mps_shield

@@ -455,7 +455,7 @@ def test_cli_parses_trainconfig_fields():
     assert config.profile == "quick" and seeds == 3
     assert kw["checkpoint_every"] == 5000 and kw["out"] == "/tmp/x" and not kw["progress"]
     _, config, seeds, _ = cli.resolve([])
-    assert (config.env, config.method, config.profile, seeds) == ("single-gate-point", "dmps",
+    assert (config.env, config.method, config.profile, seeds) == ("obstacle2", "dmps",
                                                                   "quick", 1)
     _, paper, _, _ = cli.resolve(["--profile", "paper", "--env", "double-gates+-point"])
     assert paper.hidden == (256, 256) and paper.env == "double-gates+-point"

@@ -44,7 +44,7 @@ def setup() -> dict[str, Any]:
     import jax
 
     from dmps_jax.rounding import fma_contraction
-    from dmps_jax.train.results import git_info
+    from dmps_jax.train.provenance import git_info
 
     def version(name):
         try:
