@@ -19,7 +19,8 @@ from dmps_jax.agents import rollout as R
 from dmps_jax.agents.cpo import CPO, conjugate_gradient, cpo_direction, cpo_line_search
 from dmps_jax.agents.lagrange import Lagrange
 from dmps_jax.agents.learner import StepRecord
-from dmps_jax.agents.ppo import PPO, OnPolicyLearner, gaussian_kl, gaussian_logp
+from dmps_jax.agents.on_policy import OnPolicyLearner, gaussian_kl, gaussian_logp
+from dmps_jax.agents.ppo import PPO
 
 
 # ---- GAE and rollout storage -----------------------------------------------------------------

@@ -194,7 +194,7 @@ def test_hyper_parameters_are_declared_once_by_the_part_that_reads_them():
 
     modules = {cls.__name__: cls.__module__ for cls in SECTION_CLASSES}
     assert modules["TD3Params"] == "dmps_jax.agents.td3"
-    assert modules["OnPolicyParams"] == "dmps_jax.agents.ppo"
+    assert modules["OnPolicyParams"] == "dmps_jax.agents.on_policy"
     assert modules["ShieldParams"] == "dmps_jax.shield.protocol"
     assert modules["PlannerParams"] == "dmps_jax.shield.planners.types"
     assert modules["ModelErrorParams"] == "dmps_jax.envs.mismatch"

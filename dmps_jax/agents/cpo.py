@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from dmps_jax.agents.ppo import OnPolicy, OnPolicyState, UpdateInfo, gaussian_entropy, \
+from dmps_jax.agents.on_policy import OnPolicy, OnPolicyState, UpdateInfo, gaussian_entropy, \
     gaussian_kl, gaussian_logp
 from dmps_jax.agents.rollout import Rollout
 

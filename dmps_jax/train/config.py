@@ -46,7 +46,7 @@ from typing import Any, ClassVar
 from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy
 
 from dmps_jax.agents.learner import SharedLearnerParams
-from dmps_jax.agents.ppo import OnPolicyParams
+from dmps_jax.agents.on_policy import OnPolicyParams
 from dmps_jax.agents.td3 import TD3Params
 from dmps_jax.envs.mismatch import ModelErrorParams
 from dmps_jax.hyperparams import check_ranges, fields_of, help_of, paper_values, param, targets

@@ -54,7 +54,8 @@ def build_on_policy(config, env):
     import dataclasses
 
     from dmps_jax.agents.cpo import CPO
-    from dmps_jax.agents.ppo import PPO, OnPolicyLearner, OnPolicyParams
+    from dmps_jax.agents.on_policy import OnPolicyLearner, OnPolicyParams
+    from dmps_jax.agents.ppo import PPO
     from dmps_jax.hyperparams import targets
 
     cls = CPO if config.learner == "cpo" else PPO
