@@ -398,10 +398,10 @@ def run(config, seeds: int | Sequence[int] | None = None, *, out: str | os.PathL
                   file=sys.stderr)
         with DeferredSignals() as signals, CK.quiet_orbax():
             try:
-                return _run_locked(config, seeds, run_dir, resume, checkpoint_every,
-                                   keep_checkpoints, tensorboard, progress, stop_at_step,
-                                   command, trainer, signals, t_start, allow_config_change,
-                                   on_divergence, allow_setup_change)
+                opts = _Options(resume, checkpoint_every, keep_checkpoints, tensorboard,
+                                progress, stop_at_step, command, allow_config_change,
+                                on_divergence, allow_setup_change)
+                return _run_locked(config, seeds, run_dir, opts, trainer, signals, t_start)
             except RunInterrupted:
                 raise
             except Exception as e:
@@ -475,21 +475,80 @@ def check_resume(run_dir: str | os.PathLike, config=None, seeds=None,
     return config, seeds
 
 
-def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, keep_checkpoints,
-                tensorboard, progress, stop_at_step, command, trainer, signals: DeferredSignals,
-                t_start: float, allow_config_change=(), on_divergence="stop",
-                allow_setup_change=False) -> RunResult:
-    """`run` once the folder's lock is held."""
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    """`run`'s options for one session of a run folder (see `run`)."""
+
+    resume: bool
+    checkpoint_every: int | None
+    keep_checkpoints: int
+    tensorboard: bool
+    progress: bool
+    stop_at_step: int | None
+    command: Sequence[str] | str | None
+    allow_config_change: Sequence[str] = ()
+    on_divergence: str = "stop"
+    allow_setup_change: bool = False
+
+
+@dataclasses.dataclass
+class _Session:
+    """One session of a run folder, from the checks under the lock to the results: what
+    `_begin` and `_restore` establish, and what the chunk loop (`_train`) advances."""
+
+    run_dir: Path
+    opts: _Options
+    config: Any
+    seeds: list
+    trainer: Any
+    checkpoint_every: int
+    setup: dict
+    stored_run: dict
+    stored_cfg: dict | None = None
+    setup_changes: list = dataclasses.field(default_factory=list)
+    new_changes: list = dataclasses.field(default_factory=list)
+    state: Any = None
+    start_step: int = 0
+    step: int = 0
+    checkpoint: int | None = None
+    config_changes: list = dataclasses.field(default_factory=list)
+    prev_sessions: list = dataclasses.field(default_factory=list)
+    divergence: dict | None = None
+    run_info: dict = dataclasses.field(default_factory=dict)
+    prov: dict = dataclasses.field(default_factory=dict)
+    first_chunk_s: float | None = None
+    t_after_first: float | None = None
+    steps_after_first: int = 0
+    t_loop: float = 0.0
+
+
+def _run_locked(config, seeds, run_dir: Path, opts: _Options, trainer,
+                signals: DeferredSignals, t_start: float) -> RunResult:
+    """`run` once the folder's lock is held: the checks, the restore, the run files, the chunk
+    loop, the results."""
+    ses = _begin(config, seeds, run_dir, opts, trainer)
+    _restore(ses)
+    _write_run_files(ses)
+    _train(ses, signals, t_start)
+    return _finish(ses, signals, t_start)
+
+
+def _begin(config, seeds, run_dir: Path, opts: _Options, trainer) -> _Session:
+    """The checks before anything is restored: a resume's config, seeds and setup against the
+    folder's (`check_resume`, `_check_setup`), the checkpoint period, the trainer."""
     from dmps_jax.train.loop import make_train
 
     stored_run: dict = {}
+    stored_cfg = None
     setup = FP.setup()
     setup_changes: list[dict] = []
-    if resume:
+    new_changes: list[dict] = []
+    checkpoint_every = opts.checkpoint_every
+    if opts.resume:
         stored_cfg = _config_dict(config_from_run(run_dir))
-        config, seeds = check_resume(run_dir, config, seeds, allow_config_change)
+        config, seeds = check_resume(run_dir, config, seeds, opts.allow_config_change)
         stored_run = R.read_json(run_dir / RUN_FILE) if (run_dir / RUN_FILE).exists() else {}
-        setup_changes = _check_setup(run_dir, stored_run, setup, allow_setup_change)
+        setup_changes = _check_setup(run_dir, stored_run, setup, opts.allow_setup_change)
         given_cfg = _config_dict(config)
         new_changes = [{"field": k, "from": stored_cfg.get(k), "to": given_cfg.get(k)}
                        for k in sorted(set(stored_cfg) | set(given_cfg))
@@ -503,21 +562,30 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         seeds = 1 if seeds is None else seeds
     seeds = seed_list(seeds)
     checkpoint_every = validate_checkpoint_every(config, checkpoint_every)
-    if stop_at_step is not None and stop_at_step % config.chunk_steps:
+    if opts.stop_at_step is not None and opts.stop_at_step % config.chunk_steps:
         raise ValueError(f"stop_at_step must be a multiple of chunk_steps={config.chunk_steps}")
     if trainer is None:     # seeds sharded over the local devices (`dmps_jax.train.sharding`)
         from dmps_jax.train.sharding import runner_mesh
         trainer = make_train(config, mesh=runner_mesh(len(seeds)))
     elif _config_dict(trainer.config) != _config_dict(config):
         raise ValueError("trainer.config differs from config")
-    total, chunk = int(config.total_steps), int(config.chunk_steps)
+    return _Session(run_dir=run_dir, opts=opts, config=config, seeds=seeds, trainer=trainer,
+                    checkpoint_every=checkpoint_every, setup=setup, stored_run=stored_run,
+                    stored_cfg=stored_cfg, setup_changes=setup_changes,
+                    new_changes=new_changes)
 
-    start_step, checkpoint, prev_sessions = 0, None, []
+
+def _restore(ses: _Session) -> None:
+    """The state to start from: fresh, or a resume's newest intact checkpoint (its config
+    checked), the metrics files cut back to it and their history checked, the earlier
+    sessions' provenance kept."""
+    run_dir, trainer, seeds, stored_run = ses.run_dir, ses.trainer, ses.seeds, ses.stored_run
+    resume = ses.opts.resume
     if resume:          # before any restore: a shape change would read as a damaged checkpoint
         for step_ in reversed(checkpoint_steps(run_dir)):
             meta_ = CK.read_meta(run_dir, step_)
             if meta_ is not None:
-                check_checkpoint_config(run_dir, meta_, stored_cfg, stored_run, step_)
+                check_checkpoint_config(run_dir, meta_, ses.stored_cfg, stored_run, step_)
                 break
     template = abstract_state(trainer, seeds)
     check_memory(template, len(seeds))
@@ -528,49 +596,60 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         if recorded is not None:
             raise CheckpointError(f"{run_dir}: {RUN_FILE} records checkpoint {recorded} but "
                                   f"{CHECKPOINT_DIR}/ holds none")
-        state = trainer.init(seed_keys(seeds))
+        ses.state = trainer.init(seed_keys(seeds))
     else:
-        state, start_step, meta = restored
-        checkpoint = start_step
-        check_checkpoint_config(run_dir, meta, stored_cfg, stored_run, start_step)
-        if recorded is not None and start_step < recorded:
-            print(f"warning: {run_dir}: resuming from checkpoint {start_step}, the newest intact "
-                  f"one ({RUN_FILE} records checkpoint {recorded})", file=sys.stderr)
+        ses.state, ses.start_step, meta = restored
+        ses.checkpoint = ses.start_step
+        check_checkpoint_config(run_dir, meta, ses.stored_cfg, stored_run, ses.start_step)
+        if recorded is not None and ses.start_step < recorded:
+            print(f"warning: {run_dir}: resuming from checkpoint {ses.start_step}, the newest "
+                  f"intact one ({RUN_FILE} records checkpoint {recorded})", file=sys.stderr)
+    ses.step = start_step = ses.start_step
+    if not resume:
+        return
     # recorded changes after this checkpoint's step hold from it now (the check above applied
     # them to the checkpoint's config)
-    config_changes = [c if c.get("step", 0) < start_step else {**c, "step": start_step}
-                      for c in stored_run.get("config_changes", [])] if resume else []
-    if resume:
-        for c in new_changes:
-            c["step"] = start_step
-            print(f"note: {run_dir}: {c['field']} changes from {c['from']!r} to {c['to']!r} at "
-                  f"step {start_step} (recorded in {RUN_FILE})", file=sys.stderr)
-        config_changes += new_changes
-        notice = R.unchecked_notice(run_dir)
-        if notice:
-            print(notice, file=sys.stderr)
-        with writing(f"the metrics files of {run_dir}"):
-            for f in R.METRIC_FILES:
-                cut = R.truncate_jsonl(run_dir / f, start_step)
-                if cut.torn_tail:
-                    print(f"note: {run_dir / f}: cut off a torn last row (a writer killed "
-                          "mid-append)", file=sys.stderr)
-        problems = R.history_problems(run_dir, seeds, chunk, eval_steps(config), start_step)
-        if problems:
-            raise R.MetricsError(f"cannot resume exactly: the metrics history up to step "
-                                 f"{start_step} is incomplete: {R.problems_line(problems)}")
-        if (run_dir / PROVENANCE_FILE).exists():
-            old = R.read_json(run_dir / PROVENANCE_FILE)
-            if "wall_time_s" not in old and "session_wall_time_s" in stored_run:
-                # that session was killed: its time up to the last checkpoint, the work kept
-                old["wall_time_s"] = stored_run["session_wall_time_s"]
-                old["wall_time_to_checkpoint"] = True
-            prev_sessions = old.pop("previous_sessions", []) + [old]
-    run_info = {"seeds": seeds, "checkpoint_every": checkpoint_every,
-                "keep_checkpoints": keep_checkpoints, "status": "running", "step": start_step,
-                "checkpoint": checkpoint, "total_steps": total, "pid": os.getpid(),
-                "shield": describe_shield(trainer.shield), "on_divergence": on_divergence}
-    run_info["setup"] = setup
+    ses.config_changes = [c if c.get("step", 0) < start_step else {**c, "step": start_step}
+                          for c in stored_run.get("config_changes", [])]
+    for c in ses.new_changes:
+        c["step"] = start_step
+        print(f"note: {run_dir}: {c['field']} changes from {c['from']!r} to {c['to']!r} at "
+              f"step {start_step} (recorded in {RUN_FILE})", file=sys.stderr)
+    ses.config_changes += ses.new_changes
+    notice = R.unchecked_notice(run_dir)
+    if notice:
+        print(notice, file=sys.stderr)
+    with writing(f"the metrics files of {run_dir}"):
+        for f in R.METRIC_FILES:
+            cut = R.truncate_jsonl(run_dir / f, start_step)
+            if cut.torn_tail:
+                print(f"note: {run_dir / f}: cut off a torn last row (a writer killed "
+                      "mid-append)", file=sys.stderr)
+    problems = R.history_problems(run_dir, seeds, int(ses.config.chunk_steps),
+                                  eval_steps(ses.config), start_step)
+    if problems:
+        raise R.MetricsError(f"cannot resume exactly: the metrics history up to step "
+                             f"{start_step} is incomplete: {R.problems_line(problems)}")
+    if (run_dir / PROVENANCE_FILE).exists():
+        old = R.read_json(run_dir / PROVENANCE_FILE)
+        if "wall_time_s" not in old and "session_wall_time_s" in stored_run:
+            # that session was killed: its time up to the last checkpoint, the work kept
+            old["wall_time_s"] = stored_run["session_wall_time_s"]
+            old["wall_time_to_checkpoint"] = True
+        ses.prev_sessions = old.pop("previous_sessions", []) + [old]
+
+
+def _write_run_files(ses: _Session) -> None:
+    """``run.json`` (the session's record), ``config.json``, ``provenance.json`` and, for a
+    new run, the empty metrics files."""
+    config, trainer, run_dir, opts = ses.config, ses.trainer, ses.run_dir, ses.opts
+    stored_run, start_step = ses.stored_run, ses.start_step
+    run_info = {"seeds": ses.seeds, "checkpoint_every": ses.checkpoint_every,
+                "keep_checkpoints": opts.keep_checkpoints, "status": "running",
+                "step": start_step, "checkpoint": ses.checkpoint,
+                "total_steps": int(config.total_steps), "pid": os.getpid(),
+                "shield": describe_shield(trainer.shield), "on_divergence": opts.on_divergence}
+    run_info["setup"] = ses.setup
     if trainer.true_system is not None:
         run_info["true_system"] = trainer.true_system.name
         cal = registry.calibration(config)
@@ -581,80 +660,92 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                                        "factor": cal.factor, "meaning": cal.meaning()}
     if registry.plugin_modules(config):
         run_info["plugins"] = registry.plugin_modules(config)
-    if config_changes:
-        run_info["config_changes"] = config_changes
+    if ses.config_changes:
+        run_info["config_changes"] = ses.config_changes
     setup_changes = stored_run.get("setup_changes", []) + [
-        {**c, "step": start_step} for c in setup_changes]
+        {**c, "step": start_step} for c in ses.setup_changes]
     if setup_changes:
         run_info["setup_changes"] = setup_changes
-    divergence = stored_run.get("divergence") if resume else None
+    divergence = stored_run.get("divergence") if opts.resume else None
     if divergence and divergence.get("step", 0) > start_step:
         divergence = None                   # it happened after the checkpoint: found again
     if divergence:
         run_info["divergence"] = divergence
+    ses.divergence, ses.run_info = divergence, run_info
     from dmps_jax.train.sharding import describe as describe_mesh
-    mesh_info = describe_mesh(getattr(trainer, "mesh", None), len(seeds))
-    prov = R.provenance(command=command, run_dir=str(run_dir), resumed_from_step=(
-        start_step if resume else None), mesh=mesh_info, **({"config_changes": new_changes}
-                                                            if resume and new_changes else {}))
+    mesh_info = describe_mesh(getattr(trainer, "mesh", None), len(ses.seeds))
+    ses.prov = R.provenance(
+        command=opts.command, run_dir=str(run_dir),
+        resumed_from_step=start_step if opts.resume else None, mesh=mesh_info,
+        **({"config_changes": ses.new_changes} if opts.resume and ses.new_changes else {}))
     with writing(f"the run files of {run_dir}"):
-        if not resume:
+        if not opts.resume:
             for f in R.METRIC_FILES:
                 (run_dir / f).parent.mkdir(parents=True, exist_ok=True)
                 (run_dir / f).write_text("")
         R.write_json(run_dir / CONFIG_FILE, _config_dict(config))
         R.write_json(run_dir / RUN_FILE, run_info)
-        R.write_json(run_dir / PROVENANCE_FILE, {**prov, "previous_sessions": prev_sessions})
+        R.write_json(run_dir / PROVENANCE_FILE, {**ses.prov,
+                                                 "previous_sessions": ses.prev_sessions})
 
+
+def _train(ses: _Session, signals: DeferredSignals, t_start: float) -> None:
+    """The chunk loop: run a chunk, check it for divergence, append its rows, checkpoint at
+    the period, the end and a deferred signal (each save confirmed in ``run.json`` once on
+    disk, while the next chunk runs), until the end, ``stop_at_step``, a signal or a
+    divergence under ``on_divergence="stop"``."""
+    config, trainer, run_dir, opts, seeds = (ses.config, ses.trainer, ses.run_dir, ses.opts,
+                                             ses.seeds)
+    total, chunk = int(config.total_steps), int(config.chunk_steps)
+    run_info = ses.run_info
     writers = {f: R.JsonlWriter(run_dir / f) for f in R.METRIC_FILES}
-    tb = R.TensorBoardLogger(run_dir / TB_DIR) if tensorboard else None
-    mgr = CK.manager(run_dir, keep=keep_checkpoints)
-    step, pending = start_step, None
+    tb = R.TensorBoardLogger(run_dir / TB_DIR) if opts.tensorboard else None
+    mgr = CK.manager(run_dir, keep=opts.keep_checkpoints)
+    pending = None
     seen_finite: set = set()            # (seed, learner metric) pairs seen finite
     last_eval: list[dict] = []
-    t_loop = time.monotonic()
-    first_chunk_s = t_after_first = None
-    steps_after_first = 0
-    bar = _progress(total, start_step, progress, f"{config.env} {config.method} x{len(seeds)}")
+    ses.t_loop = time.monotonic()
+    bar = _progress(total, ses.start_step, opts.progress,
+                    f"{config.env} {config.method} x{len(seeds)}")
 
     def confirm(saving: int) -> None:
         """Wait for the save of ``saving``; record it in run.json once it is on disk."""
-        nonlocal checkpoint
         try:
             mgr.wait_until_finished()
         except Exception as e:
+            last = "none" if ses.checkpoint is None else f"step {ses.checkpoint}"
             raise SaveError(f"checkpoint save at step {saving} in {run_dir} failed "
-                            f"({CK.cause(e)}); the last good checkpoint is "
-                            f"{'none' if checkpoint is None else f'step {checkpoint}'}") from None
-        checkpoint = saving
-        run_info.update(step=step, checkpoint=saving,
+                            f"({CK.cause(e)}); the last good checkpoint is {last}") from None
+        ses.checkpoint = saving
+        run_info.update(step=ses.step, checkpoint=saving,
                         session_wall_time_s=time.monotonic() - t_start)
         with writing(run_dir / RUN_FILE):
             R.write_json(run_dir / RUN_FILE, run_info)
 
     try:
-        while step < total and signals.received is None:
+        while ses.step < total and signals.received is None:
             t0 = time.monotonic()
-            state, metrics = trainer.run_chunk(state)
+            ses.state, metrics = trainer.run_chunk(ses.state)
             metrics = jax.device_get(metrics)
             new_step = int(np.asarray(metrics.step))
-            if new_step != step + chunk:
-                raise RuntimeError(f"run_chunk advanced {step} -> {new_step}, expected +{chunk}")
-            step = new_step
-            bad = nonfinite_seeds(trainer, state, metrics, seeds, seen_finite)
-            if bad and divergence is None:
-                divergence = {"step": step, "seeds": sorted({s for s, _ in bad}),
-                              "what": sorted({w for _, w in bad})}
-                run_info["divergence"] = divergence
-                print(f"warning: {run_dir}: diverged: {R.divergence_text(divergence)}"
+            if new_step != ses.step + chunk:
+                raise RuntimeError(f"run_chunk advanced {ses.step} -> {new_step}, expected "
+                                   f"+{chunk}")
+            ses.step = step = new_step
+            bad = nonfinite_seeds(trainer, ses.state, metrics, seeds, seen_finite)
+            if bad and ses.divergence is None:
+                ses.divergence = {"step": step, "seeds": sorted({s for s, _ in bad}),
+                                  "what": sorted({w for _, w in bad})}
+                run_info["divergence"] = ses.divergence
+                print(f"warning: {run_dir}: diverged: {R.divergence_text(ses.divergence)}"
                       + ("; stopping (resume would diverge again; on_divergence='continue' "
-                         "trains on)" if on_divergence == "stop" else "; training on"),
+                         "trains on)" if opts.on_divergence == "stop" else "; training on"),
                       file=sys.stderr)
-            if first_chunk_s is None:
-                first_chunk_s = time.monotonic() - t0
-                t_after_first = time.monotonic()
+            if ses.first_chunk_s is None:
+                ses.first_chunk_s = time.monotonic() - t0
+                ses.t_after_first = time.monotonic()
             else:
-                steps_after_first += chunk
+                ses.steps_after_first += chunk
             evs = R.eval_rows(metrics, seeds)
             eps = R.episode_rows(metrics, seeds)
             trs = R.train_rows(metrics, seeds)
@@ -665,29 +756,22 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
                 tb.log(evs, eps, trs)
             if evs:
                 last_eval = evs
-            post = {}
-            if last_eval:
-                post["eval_ret"] = f"{np.mean([r['return_mean'] for r in last_eval]):.2f}"
-                post["eval_trig"] = f"{np.mean([r['triggers_per_episode'] for r in last_eval]):.2f}"
-            if eps:
-                post["ep_ret"] = f"{np.mean([r['return'] for r in eps]):.2f}"
-            post["unsafe"] = sum(r["unsafe"] for r in trs)
-            bar.set_postfix(post, refresh=False)
+            bar.set_postfix(_progress_postfix(last_eval, eps, trs), refresh=False)
             bar.update(chunk)
             if pending is not None:
                 confirm(pending)
                 pending = None
-            if step % checkpoint_every == 0 or step == total or signals.received is not None:
+            if step % ses.checkpoint_every == 0 or step == total or signals.received is not None:
                 try:
-                    CK.save(mgr, state, {"step": step, "seeds": seeds,
-                                       "config": _config_dict(config)})
+                    CK.save(mgr, ses.state, {"step": step, "seeds": seeds,
+                                           "config": _config_dict(config)})
                 except Exception as e:
                     raise SaveError(f"checkpoint save at step {step} in {run_dir} failed "
                                     f"({CK.cause(e)})") from None
                 pending = step
-            if stop_at_step is not None and step >= stop_at_step:
+            if opts.stop_at_step is not None and step >= opts.stop_at_step:
                 break
-            if divergence is not None and on_divergence == "stop":
+            if ses.divergence is not None and opts.on_divergence == "stop":
                 break
         if pending is not None:
             confirm(pending)
@@ -710,22 +794,41 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
         with contextlib.suppress(Exception):    # every save was confirmed or has failed above
             mgr.close()
 
+
+def _progress_postfix(last_eval: list, eps: list, trs: list) -> dict:
+    """The progress bar's figures: the last evaluation's return and triggers, the chunk's
+    episode return and unsafe steps."""
+    post = {}
+    if last_eval:
+        post["eval_ret"] = f"{np.mean([r['return_mean'] for r in last_eval]):.2f}"
+        post["eval_trig"] = f"{np.mean([r['triggers_per_episode'] for r in last_eval]):.2f}"
+    if eps:
+        post["ep_ret"] = f"{np.mean([r['return'] for r in eps]):.2f}"
+    post["unsafe"] = sum(r["unsafe"] for r in trs)
+    return post
+
+
+def _finish(ses: _Session, signals: DeferredSignals, t_start: float) -> RunResult:
+    """The session's results: the summary, the pictures, the final ``run.json`` and
+    ``provenance.json``; `RunInterrupted` after a deferred signal."""
+    config, trainer, run_dir, seeds = ses.config, ses.trainer, ses.run_dir, ses.seeds
+    total, step, run_info = int(config.total_steps), ses.step, ses.run_info
     completed = step >= total
-    status = ("diverged" if divergence is not None
+    status = ("diverged" if ses.divergence is not None
               else "completed" if completed else "interrupted" if signals.received is not None
               else "stopped")
     wall = time.monotonic() - t_start
-    loop_s = time.monotonic() - t_loop
-    rate = (steps_after_first / (time.monotonic() - t_after_first)
-            if steps_after_first and t_after_first else None)
-    sessions_wall = sum(s.get("wall_time_s") or 0.0 for s in prev_sessions) + wall
+    loop_s = time.monotonic() - ses.t_loop
+    rate = (ses.steps_after_first / (time.monotonic() - ses.t_after_first)
+            if ses.steps_after_first and ses.t_after_first else None)
+    sessions_wall = sum(s.get("wall_time_s") or 0.0 for s in ses.prev_sessions) + wall
     info = {
         "env": config.env, "method": config.method, "profile": config.profile,
         "total_steps": total, "final_step": step, "completed": completed, "status": status,
-        "checkpoint": checkpoint, "divergence": divergence,
-        "resumed_from_step": start_step if resume else None,
+        "checkpoint": ses.checkpoint, "divergence": ses.divergence,
+        "resumed_from_step": ses.start_step if ses.opts.resume else None,
         "wall_time_s": sessions_wall, "session_wall_time_s": wall, "loop_time_s": loop_s,
-        "first_chunk_s": first_chunk_s, "env_steps_per_s": rate,
+        "first_chunk_s": ses.first_chunk_s, "env_steps_per_s": rate,
         "env_steps_per_s_note": "all seeds' steps count once (steps of one seed); updates and "
                                 "evaluations included; the first (compiling) chunk excluded",
         "run_dir": str(run_dir),
@@ -736,17 +839,17 @@ def _run_locked(config, seeds, run_dir: Path, resume: bool, checkpoint_every, ke
     with writing(f"the results of {run_dir}"):
         summary = write_results(run_dir, config, seeds, info, trainer.env, trainer.env_params)
         from dmps_jax.train.plots import write_run_pictures
-        write_run_pictures(run_dir, trainer, state, seeds)   # plots/episode.png
+        write_run_pictures(run_dir, trainer, ses.state, seeds)   # plots/episode.png
         run_info.update(status=status, step=step)
         R.write_json(run_dir / RUN_FILE, run_info)
         R.write_json(run_dir / PROVENANCE_FILE, {
-            **prov, "wall_time_s": wall, "final_step": step, "completed": completed,
-            "status": status, "env_steps_per_s": rate, "first_chunk_s": first_chunk_s,
-            "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": prev_sessions})
+            **ses.prov, "wall_time_s": wall, "final_step": step, "completed": completed,
+            "status": status, "env_steps_per_s": rate, "first_chunk_s": ses.first_chunk_s,
+            "peak_rss_mb": R.peak_rss_mb(), "previous_sessions": ses.prev_sessions})
     if signals.received is not None and status == "interrupted":
-        raise RunInterrupted(run_dir, step, checkpoint, signals.received)
-    return RunResult(run_dir=run_dir, state=state, summary=summary, config=config, seeds=seeds,
-                     trainer=trainer, completed=completed, status=status)
+        raise RunInterrupted(run_dir, step, ses.checkpoint, signals.received)
+    return RunResult(run_dir=run_dir, state=ses.state, summary=summary, config=config,
+                     seeds=seeds, trainer=trainer, completed=completed, status=status)
 
 
 def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
