@@ -223,3 +223,30 @@ def test_critic_target_uses_min_noise_clip_and_done():
     y, qmin = f(st)
     np.testing.assert_allclose(y, batch["reward"] + 0.5 * (1 - batch["done"]) * qmin, rtol=1e-5)
     assert first_critic(st.critic)["params"]["MLP_0"]["TorchDense_0"]["kernel"].ndim == 2
+
+
+def test_clipped_targets_never_exceed_the_return_bound():
+    """``td3_clip_targets`` (a stabilised option, not the reference's): the TD targets stop at
+    the task's return bound; unclipped they follow the reward; a task without a bound is
+    refused when the config is made."""
+    import dataclasses
+
+    from dmps_jax.envs import make
+    from dmps_jax.train.config import make_config
+    from dmps_jax.train.health import return_bound
+    from dmps_jax.train.loop import make_train
+
+    config = make_config("obstacle2", "dmps", "quick", td3_clip_targets=True, hidden=(8, 8))
+    td3 = make_train(config).learner.td3
+    env, params = make("obstacle2")
+    assert td3.target_max == pytest.approx(return_bound(env, params))
+    state = td3.init(jax.random.PRNGKey(0))
+    batch = {"next_obs": jnp.zeros((4, env.obs_dim)), "reward": jnp.array([0.0, 10.0, 1e3, 1e6]),
+             "done": jnp.zeros(4)}
+    clipped = td3.critic_target_value(state, batch, jax.random.PRNGKey(1))
+    free = dataclasses.replace(td3, target_max=None).critic_target_value(
+        state, batch, jax.random.PRNGKey(1))
+    assert float(jnp.max(clipped)) == float(np.float32(td3.target_max)) and float(free[-1]) > 1e5
+    np.testing.assert_array_equal(clipped[:2], free[:2])
+    with pytest.raises(ValueError, match="td3_clip_targets: no return bound"):
+        make_config("road", "dmps", "quick", td3_clip_targets=True)

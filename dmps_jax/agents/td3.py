@@ -71,6 +71,10 @@ class TD3Params:
                                      "stores a time-out as non-terminal, so its target "
                                      "bootstraps; false (the reference's unshielded TD3 "
                                      "trainer) stores it as terminal (docs/fidelity.md)")
+    td3_clip_targets: bool = param(False, "td3, not the reference's: clip the critics' TD "
+                                   "targets at the task's return bound "
+                                   "(dmps_jax.train.health.return_bound; docs/fidelity.md), "
+                                   "so the critic cannot learn values the task never pays")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +89,8 @@ class TD3:
     policy_delay: int = TD3Params.policy_delay
     target_noise: float = TD3Params.target_noise
     target_noise_clip: float = TD3Params.target_noise_clip
+    #: the largest TD target (None: unclipped, the reference's); `TD3Params.td3_clip_targets`
+    target_max: float | None = None
 
     # ---- networks ---------------------------------------------------------------------------
     @property
@@ -133,7 +139,10 @@ class TD3:
                          -self.target_noise_clip, self.target_noise_clip)
         a = jnp.clip(a + noise, -1.0, 1.0)
         q = twin_q(self.hidden, state.critic_target, next_obs, a)
-        return batch["reward"] + self.gamma * (1.0 - batch["done"]) * jnp.min(q, axis=0)
+        target = batch["reward"] + self.gamma * (1.0 - batch["done"]) * jnp.min(q, axis=0)
+        if self.target_max is not None:
+            target = jnp.minimum(target, jnp.float32(self.target_max))
+        return target
 
     def critic_loss(self, critic_params, batch, target):
         return self._critic_loss_and_q(critic_params, batch, target)[0]

@@ -278,12 +278,11 @@ def _validate(c: TrainConfig) -> None:
 
 
 def _validate_safety_options(c: TrainConfig) -> None:
-    """``continuous`` a bool; ``disturbance`` >= 0, not with ``continuous``, and supported by
-    the env with its default params (`dmps_jax.envs.robust.disturbance_box`)."""
-    if not isinstance(c.bootstrap_timeouts, bool):
-        raise ValueError(f"bootstrap_timeouts: expected true/false, got {c.bootstrap_timeouts!r}")
-    if not isinstance(c.continuous, bool):
-        raise ValueError(f"continuous: expected true/false, got {c.continuous!r}")
+    """The bool fields bools; ``disturbance`` not with ``continuous``, and supported by the env
+    with its default params (`dmps_jax.envs.robust.disturbance_box`)."""
+    for name, kind in _TYPES.items():
+        if kind == "bool" and not isinstance(getattr(c, name), bool):
+            raise ValueError(f"{name}: expected true/false, got {getattr(c, name)!r}")
     if c.disturbance and c.continuous:
         raise ValueError("disturbance: robust certification is sample-time only; "
                          "not with continuous=true")
@@ -299,6 +298,16 @@ def _validate_safety_options(c: TrainConfig) -> None:
         except ValueError as err:
             raise ValueError(f"disturbance: {err}") from None
     _validate_model_error(c)
+    if c.td3_clip_targets:
+        from dmps_jax.envs import make
+        from dmps_jax.train.health import return_bound
+        try:
+            env, params = make(c.env)
+        except ValueError:
+            return          # an env outside the registry: checked when the learner is built
+        if return_bound(env, params) is None:
+            raise ValueError(f"td3_clip_targets: no return bound is derived for {c.env} "
+                             "(dmps_jax.train.health)")
 
 
 def _validate_model_error(c: TrainConfig) -> None:

@@ -35,7 +35,8 @@ def build_td3(config, env):
     td3 = TD3(obs_dim=env.obs_dim, action_dim=env.action_dim, hidden=tuple(config.hidden),
               actor_lr=config.actor_lr, critic_lr=config.critic_lr, gamma=config.gamma,
               tau=config.tau, policy_delay=config.policy_delay,
-              target_noise=config.target_noise, target_noise_clip=config.target_noise_clip)
+              target_noise=config.target_noise, target_noise_clip=config.target_noise_clip,
+              target_max=_target_max(config, env))
     noise = ExplorationNoise(config.exploration, config.exploration_sigma, config.ou_theta,
                              config.ou_dt)
     learner = TD3Learner(
@@ -44,6 +45,20 @@ def build_td3(config, env):
         unsafe_penalty=config.td3_unsafe_penalty if config.shield == "none" else None,
         bootstrap_timeouts=config.bootstrap_timeouts)
     return learner, ReplayStorage(config.buffer_size)
+
+
+def _target_max(config, env):
+    """The TD-target clip of ``td3_clip_targets``: the task's return bound
+    (`dmps_jax.train.health.return_bound` with the env's default params); ``ValueError`` for a
+    task without one."""
+    if not config.td3_clip_targets:
+        return None
+    from dmps_jax.train.health import return_bound
+    bound = return_bound(env, env.default_params())
+    if bound is None:
+        raise ValueError(f"td3_clip_targets: no return bound is derived for {env.name} "
+                         "(dmps_jax.train.health)")
+    return float(bound)
 
 
 def build_on_policy(config, env):
