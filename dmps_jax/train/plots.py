@@ -100,7 +100,7 @@ def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed, tr
         return None
     ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
                         true_system=true_system)
-    system = "" if true_system is None else f"; true system: {true_system.name}"
+    system = "" if true_system is None else f"\ntrue system: {true_system.name}"
     title = (f"{config.env} / {config.method}, seed {seed}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
              f"{int(ep['unsafe'].sum())} unsafe steps\nshield: {ep['shield']}{system}")
