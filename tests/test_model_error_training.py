@@ -70,6 +70,9 @@ def test_the_trainer_executes_the_true_systems_successor():
     assert bool(outside)
     exact = make_train(TrainConfig(**TINY, shield="mps"))
     assert exact._executed(state, action, model) == (model, None)
+    # the none shield certifies nothing: no box to leave, nothing counted
+    bare = make_train(TrainConfig(**TINY, shield="none", true_system=PRESET))
+    assert bare._executed(state, action, model)[1] is None
 
 
 def test_nominal_shield_on_the_true_system_leaves_the_box_every_step_batched():

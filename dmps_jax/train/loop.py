@@ -211,12 +211,12 @@ class Trainer:
         #: the shield certifies against the same box (`registry.make_shield`). With a true
         #: system the disturbance is the shield's box only: nothing is drawn
         self.disturbance = None if true_system is not None else (config.disturbance or None)
-        #: the box the true system's successors are checked against (`Monitor.check`; the
-        #: shield's box, zeros for the nominal shield); None: nothing is checked
+        #: the box the true system's successors are checked against (`Monitor.check`): the
+        #: shield's own (``shield.disturbance``; zeros for a nominal shield); None: nothing is
+        #: checked (no true system, an env without robust certification, the ``none`` shield)
         self._box = None
-        if true_system is not None and env.disturbance_dim:
-            from dmps_jax.train.registry import shield_disturbance
-            w = shield_disturbance(config)
+        if true_system is not None and env.disturbance_dim and shield.name != "none":
+            w = getattr(shield, "disturbance", None)
             self._box = tuple(float(x) for x in jnp.broadcast_to(
                 jnp.asarray(0.0 if w is None else w, jnp.float32), (env.disturbance_dim,)))
         self.planner = getattr(shield, "planner", None)
