@@ -65,7 +65,6 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     (the first includes compilation)."""
     import jax
 
-    from dmps_jax.shield.dmps import planner_for
     from dmps_jax.shield.protocol import describe
     from dmps_jax.train import results as R
     from dmps_jax.train import runner
@@ -86,7 +85,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     shield = make_shield(config, shield, planner)
     if planner is not None:
         try:
-            planner_for(planner, shield.continuous, shield.disturbance)
+            shield.certification.planner(planner)
         except TypeError as e:
             raise ValueError(f"{e}, and this run certifies with {describe(shield)}") from None
     episodes = int(episodes or config.eval_episodes)

@@ -13,10 +13,11 @@ certified state, ``states[pos + k]`` its k-th backup successor, ``states[end]`` 
 the roll-out reached, every one of them checked safe. When the shield falls back from a state
 its certificate covers, it commits ``states[pos + 1]``, the next state of that roll-out, not a
 backup step recomputed in this compilation, so the backup's later steps are the certified ones
-too (`fallback`). Only at the roll-out's end, a state that passed `SafeEnv.is_stable`, is a
-backup step computed anew; the stable set's design (a resting agent that the brake leaves where
-it is, clear of every hazard by more than the border margins; ``docs/safety.md``) keeps it
-stable under any rounding, and the fresh step is certified before it is committed.
+too (`dmps_jax.shield.certification.SampleTime.fallback`). Only at the roll-out's end, a state
+that passed `SafeEnv.is_stable`, is a backup step computed anew; the stable set's design (a
+resting agent that the brake leaves where it is, clear of every hazard by more than the border
+margins; ``docs/safety.md``) keeps it stable under any rounding, and the fresh step is certified
+before it is committed.
 
 The certificate says which state it covers by holding it: a call whose ``state`` is not
 bit-for-bit ``states[pos]`` (a new episode, a state from elsewhere) ignores it and certifies
@@ -36,10 +37,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select
-from dmps_jax.shield.recoverable import (
-    Recoverability, check_recoverable, check_successor, record_certify_state, recorded_length,
-)
+from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.shield.recoverable import Recoverability, record_certify_state, recorded_length
 
 
 @struct.dataclass
@@ -89,23 +88,6 @@ def certificate_of(env: SafeEnv, params: EnvParams, state: Any, horizon: int | N
                             valid=rec.certified)
 
 
-def certify_successor(env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
-                      horizon: int | None = None, continuous: bool = False, disturbance=None
-                      ) -> tuple[Recoverability, Any, Certificate]:
-    """``(check, next_state, certificate)``: `check_recoverable`'s verdict on ``action`` from
-    ``state``, the successor it judged (the state to commit) and its roll-out. ``action`` must
-    be in range and finite (the shields validate proposals first). With ``disturbance`` the
-    verdict is the robust one and the certificate is a placeholder (module docstring)."""
-    h = _horizon(env, horizon)
-    if disturbance is not None:
-        rec = check_recoverable(env, params, state, action, h, continuous, disturbance)
-        nxt = env.dynamics(state, action, params)
-        return rec, nxt, empty_certificate(env, nxt, h)
-    rec, nxt, states = check_successor(env, params, state, action, h, continuous, record=True)
-    return rec, nxt, Certificate(states=states, pos=jnp.int32(0), end=rec.backup_steps,
-                                 valid=rec.certified)
-
-
 def covers(cert: Certificate, state: Any) -> jax.Array:
     """True iff ``cert`` is valid, certifies exactly ``state`` (bit for bit) and its roll-out
     has a next state (``pos < end``)."""
@@ -137,32 +119,3 @@ class Fallback:
     certificate: Certificate
     certified: jax.Array
     time_limited: Any = None
-
-
-def fallback(env: SafeEnv, params: EnvParams, state: Any, cert: Certificate | None,
-             horizon: int | None = None, continuous: bool = False,
-             disturbance=None) -> Fallback:
-    """The fallback from ``state``: when ``cert`` covers it (`covers`), the next state of the
-    certified roll-out, with the certificate advanced by one; otherwise the backup action's
-    successor computed here and certified afresh (`certify_successor`; its ``certified`` flag
-    says whether that check passed)."""
-    h = _horizon(env, horizon)
-    action = jnp.asarray(env.backup_action(state, params), jnp.float32)
-    if disturbance is not None:
-        rec, nxt, fresh = certify_successor(env, params, state, action, h, continuous,
-                                            disturbance)
-    else:
-        # not recorded (the cheap early-exit check): the fresh successor gets a certificate
-        # only where it is stable itself (nothing to carry); otherwise the next call checks
-        # afresh again
-        rec, nxt, _ = check_successor(env, params, state, action, h, continuous)
-        fresh = stable_certificate(env, nxt, rec.certified & (rec.backup_steps == 0), h)
-    if cert is None or disturbance is not None:
-        return Fallback(action=action, next_state=nxt, certificate=fresh,
-                        certified=rec.certified, time_limited=rec.time_limited)
-    use = covers(cert, state)
-    carried_next = jax.tree_util.tree_map(lambda xs: xs[cert.pos + 1], cert.states)
-    advanced = cert.replace(pos=cert.pos + 1)
-    return Fallback(action=action, next_state=tree_select(use, carried_next, nxt),
-                    certificate=tree_select(use, advanced, fresh),
-                    certified=use | rec.certified)

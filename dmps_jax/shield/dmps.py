@@ -54,7 +54,8 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
-from dmps_jax.shield.certificate import Certificate, certify_successor, fallback
+from dmps_jax.shield.certificate import Certificate
+from dmps_jax.shield.certification import Certification, certification_of
 from dmps_jax.shield.planners.shooting import ShootingPlanner
 from dmps_jax.shield.planners.types import PlanInfo
 from dmps_jax.shield.recoverable import INVALID_ACTION, validate_concrete_params
@@ -72,40 +73,19 @@ def _placeholder_info(shapes: PlanInfo, action: jax.Array) -> PlanInfo:
                                first_certified=jnp.ones(shapes.first_certified.shape, bool))
 
 
-def planner_for(planner, continuous: bool, disturbance):
-    """``planner`` switched to continuous-time checks when ``continuous``; ``TypeError`` for a
-    planner without that option, or without robust certification when ``disturbance`` is
-    given."""
-    if continuous:
-        if not hasattr(planner, "continuous"):
-            raise TypeError(f"{type(planner).__name__} has no `continuous` option")
-        planner = dataclasses.replace(planner, continuous=True)
-    if disturbance is not None and not getattr(planner, "robust", False):
-        raise TypeError(f"{type(planner).__name__} has no robust (disturbance) certification")
-    return planner
-
-
-def recheck_plan(env, params, state, action, horizon, continuous, disturbance):
+def recheck_plan(how: Certification, env, params, state, action, horizon):
     """``(action', ok, next_state, certificate)``: ``action'`` is the planner's first
     ``action`` validated like a proposal (`validate_action`: clipped to [-1, 1]; invalid if
     non-finite), ``ok`` whether it is valid and passes the shield's own check
-    (`dmps_jax.shield.certificate.certify_successor`, the function that certifies proposals),
+    (``how.successor``, the check that certifies proposals),
     ``next_state`` / ``certificate`` the successor that check certified and its roll-out. The
     shields execute ``action'`` (committing ``next_state``) only when ``ok``, else the backup.
     A planner's own certificate is never trusted: a planner may be a user's, and the shooting
     planner certifies on look-ahead states it computes batched, in another compilation
     (``docs/safety.md``)."""
     action, valid = validate_action(env, action)
-    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
-                                         disturbance)
+    check, nxt, cert = how.successor(env, params, state, action, horizon)
     return action, valid & check.certified, nxt, cert
-
-
-def run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance=None):
-    """``planner.plan(...)``, certifying against ``disturbance`` when it is given."""
-    if disturbance is None:
-        return planner.plan(env, params, state, q_fn, pi_fn, key)
-    return planner.plan(env, params, state, q_fn, pi_fn, key, disturbance=disturbance)
 
 
 def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn, pi_fn,
@@ -123,26 +103,36 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
     ``plan(..., disturbance=W)``; ``TypeError`` for a planner without robust certification).
     ``certificate``: the previous call's ``info.certificate`` (as in `mps_shield`); commit
     ``info.next_state`` (`SafeEnv.commit`)."""
+    return dmps_decision(env, params, state, proposed, q_fn, pi_fn, key, planner,
+                         certification_of(bool(continuous), disturbance), axis_name,
+                         certificate)
+
+
+def dmps_decision(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array, q_fn,
+                  pi_fn, key: jax.Array, planner, how: Certification,
+                  axis_name: str | None = None,
+                  certificate: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """`dmps_shield` with its certification given as the object ``how``
+    (`dmps_jax.shield.certification`; a protocol shield passes its own); the planner is
+    switched to it (``how.planner``)."""
     validate_concrete_params(env, params)
     horizon = getattr(planner, "check_horizon", None)
-    continuous = bool(continuous)
-    planner = planner_for(planner, continuous, disturbance)
+    planner = how.planner(planner)
     action, valid = validate_action(env, proposed)
-    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
-                                         disturbance)
+    check, nxt, cert = how.successor(env, params, state, action, horizon)
     accept = valid & check.certified
     triggered = ~accept
 
     def run_plan():
-        return run_planner(planner, env, params, state, q_fn, pi_fn, key, disturbance)
+        return how.plan(planner, env, params, state, q_fn, pi_fn, key)
 
     plan_shapes = jax.eval_shape(run_plan)
     placeholder = _placeholder_info(plan_shapes[1], action)
 
     def plan_branch(_):
         a, info = run_plan()
-        a, ok, p_nxt, p_cert = recheck_plan(env, params, state, jnp.asarray(a, jnp.float32),
-                                            horizon, continuous, disturbance)
+        a, ok, p_nxt, p_cert = recheck_plan(how, env, params, state,
+                                            jnp.asarray(a, jnp.float32), horizon)
         return a, info, ok, p_nxt, p_cert
 
     def skip_branch(_):
@@ -154,7 +144,7 @@ def dmps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array
         pred = jax.lax.psum(triggered.astype(jnp.int32), axis_name) > 0
     plan_action, plan_info, plan_ok, plan_nxt, plan_cert = jax.lax.cond(
         pred, plan_branch, skip_branch, None)
-    back = fallback(env, params, state, certificate, horizon, continuous, disturbance)
+    back = how.fallback(env, params, state, certificate, horizon)
     use_plan = triggered & plan_ok
     executed = jnp.where(accept, action, jnp.where(plan_ok, plan_action, back.action))
     plan_info = tree_select(triggered, plan_info, placeholder)
@@ -185,13 +175,14 @@ def dmps_shield_batch(env: SafeEnv, params: EnvParams, states: Any, proposed: ja
     some element triggered (a named ``vmap`` axis + ``psum`` keeps the ``cond`` a real
     ``cond``), so one trigger costs a planner call per element; ``slots=K``: only the first K
     triggered elements plan (`dmps_shield_slots`)."""
+    how = certification_of(bool(continuous), disturbance)
     if slots is not None:
-        return dmps_shield_slots(env, params, states, proposed, q_fn, pi_fn, keys, planner,
-                                 slots, None, continuous, disturbance, certificates)
+        return dmps_slots_decision(env, params, states, proposed, q_fn, pi_fn, keys, planner,
+                                   slots, how, None, certificates)
 
     def one(s, a, k, c):
-        return dmps_shield(env, params, s, a, q_fn, pi_fn, k, planner, axis_name=_BATCH_AXIS,
-                           continuous=continuous, disturbance=disturbance, certificate=c)
+        return dmps_decision(env, params, s, a, q_fn, pi_fn, k, planner, how,
+                             axis_name=_BATCH_AXIS, certificate=c)
 
     return jax.vmap(one, axis_name=_BATCH_AXIS)(states, proposed, keys, certificates)
 
@@ -207,17 +198,27 @@ def dmps_shield_slots(env: SafeEnv, params: EnvParams, states: Any, proposed: ja
     slot's planner calls, not 1,024. ``axis_name``: enclosing vmap axes the planner gate psums
     over. As safe as MPS: every executed action is a certified proposal, a plan's first action
     the shield's own check certified (`recheck_plan`), or the fallback."""
+    return dmps_slots_decision(env, params, states, proposed, q_fn, pi_fn, keys, planner,
+                               slots, certification_of(bool(continuous), disturbance),
+                               axis_name, certificates)
+
+
+def dmps_slots_decision(env: SafeEnv, params: EnvParams, states: Any, proposed: jax.Array,
+                        q_fn, pi_fn, keys: jax.Array, planner, slots: int, how: Certification,
+                        axis_name=None, certificates: Certificate | None = None
+                        ) -> tuple[jax.Array, ShieldInfo]:
+    """`dmps_shield_slots` with its certification given as the object ``how``
+    (`dmps_jax.shield.certification`)."""
     if int(slots) < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")
     validate_concrete_params(env, params)
-    cont, W = bool(continuous), disturbance
     horizon = getattr(planner, "check_horizon", None)
-    planner = planner_for(planner, cont, W)
+    planner = how.planner(planner)
 
     def check(s, p, c):
         action, valid = validate_action(env, p)
-        rec, nxt, cert = certify_successor(env, params, s, action, horizon, cont, W)
-        return action, valid, rec, nxt, cert, fallback(env, params, s, c, horizon, cont, W)
+        rec, nxt, cert = how.successor(env, params, s, action, horizon)
+        return action, valid, rec, nxt, cert, how.fallback(env, params, s, c, horizon)
 
     action, valid, rec, nxt, cert, back = jax.vmap(check)(states, proposed, certificates)
     backup = back.action
@@ -231,9 +232,9 @@ def dmps_shield_slots(env: SafeEnv, params: EnvParams, states: Any, proposed: ja
     sub_states = jax.tree_util.tree_map(lambda x: x[idx], states)
 
     def plan_one(s, key):
-        a, info = run_planner(planner, env, params, s, q_fn, pi_fn, key, W)
-        return (info,) + recheck_plan(env, params, s, jnp.asarray(a, jnp.float32), horizon,
-                                      cont, W)
+        a, info = how.plan(planner, env, params, s, q_fn, pi_fn, key)
+        return (info,) + recheck_plan(how, env, params, s, jnp.asarray(a, jnp.float32),
+                                      horizon)
 
     def plan_all(_):
         return jax.vmap(plan_one)(sub_states, keys[idx])

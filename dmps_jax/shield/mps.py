@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import EnvParams, SafeEnv, tree_select, validate_action
-from dmps_jax.shield.certificate import Certificate, certify_successor, fallback
+from dmps_jax.shield.certificate import Certificate
+from dmps_jax.shield.certification import Certification, certification_of
 from dmps_jax.shield.recoverable import INVALID_ACTION, validate_concrete_params
 from dmps_jax.shield.types import ShieldInfo
 
@@ -42,11 +43,19 @@ def mps_shield(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
     ``certificate``: the previous call's ``info.certificate`` (None: none); the fallback then
     follows that certified roll-out (`dmps_jax.shield.certificate`). Commit
     ``info.next_state``, the successor certified for the returned action (`SafeEnv.commit`)."""
+    return mps_decision(env, params, state, proposed, certification_of(continuous, disturbance),
+                        horizon, certificate)
+
+
+def mps_decision(env: SafeEnv, params: EnvParams, state: Any, proposed: jax.Array,
+                 how: Certification, horizon: int | None = None,
+                 certificate: Certificate | None = None) -> tuple[jax.Array, ShieldInfo]:
+    """`mps_shield` with its certification given as the object ``how``
+    (`dmps_jax.shield.certification`; a protocol shield passes its own)."""
     validate_concrete_params(env, params)
     action, valid = validate_action(env, proposed)
-    check, nxt, cert = certify_successor(env, params, state, action, horizon, continuous,
-                                         disturbance)
-    back = fallback(env, params, state, certificate, horizon, continuous, disturbance)
+    check, nxt, cert = how.successor(env, params, state, action, horizon)
+    back = how.fallback(env, params, state, certificate, horizon)
     accept = valid & check.certified
     info = ShieldInfo(
         triggered=~accept,

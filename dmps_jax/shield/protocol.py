@@ -42,9 +42,9 @@ import jax.numpy as jnp
 
 from dmps_jax.envs.base import validate_action
 from dmps_jax.hyperparams import param
-from dmps_jax.shield.certificate import certificate_of, empty_certificate
-from dmps_jax.shield.dmps import dmps_shield, dmps_shield_slots
-from dmps_jax.shield.mps import mps_shield
+from dmps_jax.shield.certification import SampleTime, certification_of
+from dmps_jax.shield.dmps import dmps_decision, dmps_slots_decision
+from dmps_jax.shield.mps import mps_decision
 from dmps_jax.shield.recoverable import INVALID_ACTION, REASONS
 from dmps_jax.shield.types import ShieldInfo
 
@@ -92,11 +92,11 @@ class Shield(abc.ABC):
 
     def initial_certificate(self, env, params, state):
         """The certificate of an episode's first ``state`` (one env; vmap it for a batch), to
-        pass as the first call's ``certificate``; later calls pass ``info.certificate``."""
-        if getattr(self, "disturbance", None) is not None:
-            return empty_certificate(env, state, self.horizon)
-        return certificate_of(env, params, state, self.horizon,
-                              getattr(self, "continuous", False))[1]
+        pass as the first call's ``certificate``; later calls pass ``info.certificate``. A
+        shield with a ``certification`` (`dmps_jax.shield.certification`) asks it; otherwise
+        the sample-time one."""
+        how = getattr(self, "certification", None) or SampleTime()
+        return how.initial_certificate(env, params, state, self.horizon)
 
     def describe(self) -> str:
         """A readable, stable description of this shield and all its options (`describe`)."""
@@ -155,8 +155,18 @@ class ShieldParams:
                                ge=0)
 
 
+class _Certifying:
+    """A shield whose options ``continuous`` / ``disturbance`` choose its `Certification`
+    once, when it is built (``self.certification``; ``ValueError`` for both at once), which
+    every call passes down."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "certification",
+                           certification_of(bool(self.continuous), self.disturbance))
+
+
 @dataclasses.dataclass(frozen=True)
-class MPSShield(Shield):
+class MPSShield(_Certifying, Shield):
     continuous: bool = False
     disturbance: float | None = None
     name: ClassVar[str] = "mps"
@@ -164,12 +174,12 @@ class MPSShield(Shield):
 
     def __call__(self, env, params, state, proposed, actor_fn=None, critic_fn=None, key=None,
                  axis_name=None, certificate=None):
-        return mps_shield(env, params, state, proposed, continuous=self.continuous,
-                          disturbance=self.disturbance, certificate=certificate)
+        return mps_decision(env, params, state, proposed, self.certification,
+                            certificate=certificate)
 
 
 @dataclasses.dataclass(frozen=True)
-class DMPSShield(Shield):
+class DMPSShield(_Certifying, Shield):
     planner: Any
     slots: int | None = None
     continuous: bool = False
@@ -180,6 +190,7 @@ class DMPSShield(Shield):
     def __post_init__(self):
         if self.slots is not None and int(self.slots) < 1:
             raise ValueError(f"DMPSShield: slots must be None or >= 1, got {self.slots}")
+        super().__post_init__()
 
     @property
     def horizon(self):
@@ -190,10 +201,9 @@ class DMPSShield(Shield):
         if critic_fn is None or actor_fn is None:
             raise ValueError("the dmps shield needs actor_fn and critic_fn (the planner's "
                              "rollout policy and the critic it bootstraps with)")
-        return dmps_shield(env, params, state, proposed, critic_fn, actor_fn, key,
-                           planner=self.planner, axis_name=axis_name,
-                           continuous=self.continuous, disturbance=self.disturbance,
-                           certificate=certificate)
+        return dmps_decision(env, params, state, proposed, critic_fn, actor_fn, key,
+                             self.planner, self.certification, axis_name=axis_name,
+                             certificate=certificate)
 
     def batch(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name=None,
               certificates=None):
@@ -205,9 +215,9 @@ class DMPSShield(Shield):
 
     def _slots(self, env, params, states, proposed, actor_fn, critic_fn, keys, axis_name,
                certificates):
-        return dmps_shield_slots(env, params, states, proposed, critic_fn, actor_fn, keys,
-                                 self.planner, int(self.slots), axis_name, self.continuous,
-                                 self.disturbance, certificates)
+        return dmps_slots_decision(env, params, states, proposed, critic_fn, actor_fn, keys,
+                                   self.planner, int(self.slots), self.certification,
+                                   axis_name, certificates)
 
 
 SHIELDS = {"none": NoShield, "mps": MPSShield, "dmps": DMPSShield}
@@ -245,12 +255,6 @@ def _planner_text(planner) -> str:
     return f"{type(planner).__name__}({', '.join(changed)})"
 
 
-def _disturbance_text(w) -> str:
-    import numpy as np
-    arr = np.asarray(w, np.float64)
-    return f"{float(arr):g}" if arr.ndim == 0 else "[" + ", ".join(f"{v:g}" for v in arr) + "]"
-
-
 def describe(shield) -> str:
     """What ``shield`` certifies, in one line: its name, the certification (``sample-time``
     against the deterministic model, ``continuous-time``, or ``robust, disturbance W``) and, for
@@ -267,10 +271,7 @@ def describe(shield) -> str:
         return repr(shield)
     if shield.name == "none":
         return "none (unshielded)"
-    if shield.disturbance is not None:
-        parts = [f"robust, disturbance {_disturbance_text(shield.disturbance)}"]
-    else:
-        parts = ["continuous-time" if shield.continuous else "sample-time"]
+    parts = [shield.certification.describe()]
     if shield.plans:
         parts.append(_planner_text(shield.planner))
         if shield.slots:
