@@ -241,6 +241,16 @@ def make_true(preset: str):
     return TrueSystem(env, **factors), env, params
 
 
+def executed(true, state: Any, action: Array, params: EnvParams, certified: Any) -> Any:
+    """The state an executed ``action`` enters: the shield's ``certified`` successor when
+    ``true`` is None (the model executes), else the true system's (`TrueSystem.dynamics`, the
+    actuator at rest: no delay; the trainer, the evaluation and the episode pictures step
+    through this)."""
+    if true is None:
+        return certified
+    return true.dynamics(state, action, params, true.init_memory())[0]
+
+
 def residual(env: SafeEnv, params: EnvParams, state: Any, action: Array,
              true_next: Any) -> Array:
     """``agent_vector(true_next) - agent_vector(dynamics(state, action))`` (float32,

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs.base import sanitize_action
+from dmps_jax.envs.mismatch import executed
 from dmps_jax.shield.protocol import SHIELDS, describe, make_shield
 from dmps_jax.shield.recoverable import TRIGGER_REASONS
 
@@ -71,8 +72,7 @@ def run_episode(env, params, pi_fn, q_fn, key, shield, axis_name=None, reasons=F
         triggered, cert = info.triggered, info.certificate
         by_reason = (triggered & (info.reason == jnp.asarray(TRIGGER_REASONS))
                      if reasons else None)
-        entered = info.next_state if true_system is None else true_system.dynamics(
-            c["state"], action, params, true_system.init_memory())[0]
+        entered = executed(true_system, c["state"], action, params, info.next_state)
         obs, state, reward, terminated, truncated, info = env.commit(
             k_env, c["state"], action, entered, params)
         out = dict(

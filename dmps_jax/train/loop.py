@@ -54,6 +54,8 @@ import jax.numpy as jnp
 from flax import struct
 
 from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
+from dmps_jax.envs.mismatch import executed
+from dmps_jax.shield.monitor import Monitor
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
@@ -307,14 +309,10 @@ class Trainer:
         """``(successor, outside)`` of one env: the shield's certified successor, or the true
         system's (``outside``: it left the box the shield certified, `Monitor.check`; None
         without a true system or a box)."""
-        if self.true_system is None:
-            return certified, None
         params = self.env_params
-        entered = self.true_system.dynamics(state, action, params,
-                                            self.true_system.init_memory())[0]
+        entered = executed(self.true_system, state, action, params, certified)
         if self._box is None:
             return entered, None
-        from dmps_jax.shield.monitor import Monitor
         info = Monitor(self.env, mode="report").check(params, state, action, entered,
                                                       jnp.asarray(self._box, jnp.float32))
         return entered, info.outside

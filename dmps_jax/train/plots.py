@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs.base import sanitize_action
+from dmps_jax.envs.mismatch import executed
 from dmps_jax.shield.protocol import describe
 
 
@@ -33,8 +34,7 @@ def _record(env, params, pi_fn, q_fn, key, shield, steps, true_system=None):
         proposed = sanitize_action(pi_fn(obs))
         action, sinfo = shield(env, params, state, proposed, pi_fn, q_fn, k_shield, None, cert)
         triggered = sinfo.triggered
-        nxt = sinfo.next_state if true_system is None else true_system.dynamics(
-            state, action, params, true_system.init_memory())[0]
+        nxt = executed(true_system, state, action, params, sinfo.next_state)
         _, _, reward, terminated, truncated, info = env.commit(k_env, state, action, nxt,
                                                                params)
         entered = info["final_state"]
