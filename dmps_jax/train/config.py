@@ -49,7 +49,7 @@ from dmps_jax.agents.learner import SharedLearnerParams
 from dmps_jax.agents.on_policy import OnPolicyParams
 from dmps_jax.agents.td3 import TD3Params
 from dmps_jax.envs.mismatch import ModelErrorParams
-from dmps_jax.hyperparams import check_ranges, fields_of, help_of, paper_values, param, targets
+from dmps_jax.hyperparams import check_ranges, fields_of, help_of, paper_values, param
 from dmps_jax.shield.planners.types import PlannerParams
 from dmps_jax.shield.protocol import ShieldParams
 
@@ -171,9 +171,6 @@ class TrainConfig(*reversed(SECTION_CLASSES)):
 #: the config's sections: title -> its fields (the CLI groups its options so; every field is in
 #: exactly one section)
 SECTIONS = {cls.TITLE: tuple(f.name for f in fields_of(cls)) for cls in SECTION_CLASSES}
-#: on-policy hyper-parameters: config field -> the learner's field (None in the config = the
-#: learner's own default); the learner rejects what it does not have
-ON_POLICY_FIELDS = targets(OnPolicyParams)
 
 
 # ------------------------------------------------------------------------------ validation
