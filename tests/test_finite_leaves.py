@@ -9,7 +9,7 @@ import pytest
 from dmps_jax.envs.base import all_finite
 from dmps_jax.shield import certify_state, mps_shield
 from dmps_jax.shield.recoverable import UNSAFE_NEXT, check_recoverable
-from dmps_jax.shield.system import make_system
+from dmps_jax.envs.system import make_system
 
 DT, WALL = 0.1, 1.0
 NAN, INF = float("nan"), float("inf")

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dmps_jax.shield import mps_shield
-from dmps_jax.shield.system import (
+from dmps_jax.envs.system import (
     affine_box_step, make_system, monotone_box_backup_step, monotone_box_step,
 )
 

@@ -1,4 +1,4 @@
-"""Shields around a user's own dynamics (`dmps_jax.shield.system`): a 1-D double integrator that
+"""Shields around a user's own dynamics (`dmps_jax.envs.system`): a 1-D double integrator that
 must stay left of a wall, driven by hypothesis-drawn (garbage included) proposals."""
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ from hypothesis import given, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from dmps_jax.shield import certify_state, mps_shield
-from dmps_jax.shield.system import make_system
+from dmps_jax.envs.system import make_system
 
 DT, WALL = 0.1, 1.0
 

@@ -73,7 +73,7 @@ def episode_states(env, params, pi_fn, q_fn, key, shield="dmps", planner=None,
 def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     """``plots/episode.png``: one episode of the first seed's final agent through the run's own
     shield object (td3: none), with all its options. Returns its path; ``None`` (nothing
-    drawn) for an env without a ``draw`` method (e.g. a `dmps_jax.shield.system.System`)."""
+    drawn) for an env without a ``draw`` method (e.g. a `dmps_jax.envs.system.System`)."""
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
                             q_fn, trainer.shield, seeds[0], trainer.true_system)

@@ -1,7 +1,7 @@
 """Shields around your own dynamics: wrap plain functions as a `SafeEnv` the shields accept.
 
     from dmps_jax.shield import mps_shield
-    from dmps_jax.shield.system import make_system
+    from dmps_jax.envs.system import make_system
     system = make_system(dynamics=f, is_safe=safe, stable=stable, backup=backup,
                          action_dim=2, backup_horizon=50)
     action, info = mps_shield(system, None, state, proposal)
