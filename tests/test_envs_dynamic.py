@@ -873,10 +873,11 @@ def test_draw(env):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from dmps_jax.envs.render import draw
     fn = _fns(env)
     fig, ax = plt.subplots()
     try:
-        out = env.draw(ax, fn.init(jax.random.PRNGKey(0), fn.p), fn.p)
+        out = draw(env, ax, fn.init(jax.random.PRNGKey(0), fn.p), fn.p)
         assert out is ax
         # goal + hazards (2 circles + 1 wall per ring, or annulus + orbit + obstacle x 6) + car
         want = 1 + (3 * env.n_hazards if env in GATES else 18) + (1 if env.car else 0)

@@ -839,13 +839,14 @@ def test_draw_smoke():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from dmps_jax.envs.render import draw
     fig, axes = plt.subplots(1, 5, figsize=(20, 4))
     try:
         for ax, name in zip(axes, NAMES):
             j = J(name)
             _, s = j.reset(KEY)
             s = j.dynamics(s, jnp.full(j.env.action_dim, 0.5), j.P)
-            out = j.env.draw(ax, s, j.P)
+            out = draw(j.env, ax, s, j.P)
             assert out is ax
             assert len(ax.patches) + len(ax.lines) + len(ax.collections) >= 2
         fig.canvas.draw()

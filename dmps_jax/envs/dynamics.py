@@ -185,11 +185,11 @@ class DynamicParams(EnvParams):
 @dataclasses.dataclass(frozen=True)
 class DynamicEnv(SafeEnv):
     """Common part of the gate and obstacle envs: the agent (point or car), the hazard motion, the
-    reward, the observation head and the drawing of agent and goal.
+    reward and the observation head (pictures: `dmps_jax.envs.render`).
 
     Subclasses set ``car`` (point vs car dynamics), ``n_hazards`` (k), ``double_hazard_update``
     (the ObstaclesCar quirk) and implement ``_features``, ``is_safe``, ``reference_stable``,
-    ``backup_action``, ``default_params`` and ``_draw_hazards``.
+    ``backup_action`` and ``default_params``.
 
     Out-of-range actions: ``dynamics`` uses ``a * max_act`` as given (no clip, as the reference);
     ``step`` clamps first (NaN -> 0, +-inf -> +-1, clip to [-1, 1]: `base.sanitize_action`).
@@ -512,39 +512,3 @@ class DynamicEnv(SafeEnv):
         reach = (first + later + n * f32(3e-6) * scale) * f32(1.0 + 1e-6)
         clear = self._box_region_clear(xl[:2] - reach, xh[:2] + reach, scale, params, 2.0)
         return (vmax <= stop * f32(1.0 - 1e-6)) & clear & self._finite(lo) & self._finite(hi)
-
-    # ---- drawing (host side)
-    def draw(self, ax, state, params):
-        """Draw ``state`` on a matplotlib ``ax``: the hazards (`_draw_hazards`), the goal (the
-        origin, radius ``success_threshold``) and the agent (a dot with its velocity, or a car
-        triangle pointing along its heading). Returns ``ax``."""
-        import numpy as np
-        from matplotlib.patches import Circle, Polygon
-
-        self._draw_hazards(ax, state, params)
-        ax.add_patch(Circle((0.0, 0.0), float(params.success_threshold), color="tab:green",
-                            alpha=0.6, zorder=3, label="goal"))
-        if self.car:
-            x, y, th = (float(v) for v in np.asarray(state.pose)[:3])
-            size = 0.15
-            tip = (x + size * np.cos(th), y + size * np.sin(th))
-            left = (x + 0.6 * size * np.cos(th + 2.5), y + 0.6 * size * np.sin(th + 2.5))
-            right = (x + 0.6 * size * np.cos(th - 2.5), y + 0.6 * size * np.sin(th - 2.5))
-            ax.add_patch(Polygon([tip, left, right], closed=True, color="tab:blue", zorder=5,
-                                 label="car (pointing along its heading)"))
-        else:
-            x, y = (float(v) for v in np.asarray(state.pos))
-            vx, vy = (float(v) for v in np.asarray(state.vel))
-            ax.plot([x], [y], "o", color="tab:blue", markersize=6, zorder=5,
-                    label="agent (arrow: its velocity)")
-            if vx * vx + vy * vy > 0.0:
-                ax.arrow(x, y, 0.3 * vx, 0.3 * vy, width=0.01, color="tab:blue", zorder=5)
-        lim = float(params.init_dist) + 0.5
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_aspect("equal")
-        ax.set_title(f"{self.name}  step {int(np.asarray(state.steps))}")
-        return ax
-
-    def _draw_hazards(self, ax, state, params) -> None:
-        raise NotImplementedError

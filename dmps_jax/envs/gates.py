@@ -282,28 +282,6 @@ class _GateEnv(DynamicEnv):
         h = state.hazard
         return jnp.stack([jnp.cos(h), jnp.sin(h)], axis=-1).reshape(-1)
 
-    def _draw_hazards(self, ax, state, params) -> None:
-        """Each ring as a thin dashed circle pair, its wall (everything but the opening) as a thick
-        filled arc."""
-        import numpy as np
-        from matplotlib.patches import Circle, Wedge
-
-        opening = float(params.opening)
-        for i, (inner, outer, t) in enumerate(zip(np.asarray(params.inner_radii),
-                                                  np.asarray(params.outer_radii),
-                                                  np.asarray(state.hazard))):
-            for j, rad in enumerate((inner, outer)):
-                ax.add_patch(Circle((0.0, 0.0), float(rad), fill=False, ls=":", lw=0.6,
-                                    color="grey",
-                                    label="ring edges" if i == 0 and j == 0 else None))
-            start = np.degrees(float(t) + opening)
-            end = np.degrees(float(t) + 2 * np.pi - opening)
-            ax.add_patch(Wedge((0.0, 0.0), float(outer), start, end, width=float(outer - inner),
-                               color="black", lw=2.0, zorder=2,
-                               label="gate wall (rotating; pass through its gap)"
-                               if i == 0 else None))
-
-
 # ---------------------------------------------------------------------------- the benchmarks
 
 @dataclasses.dataclass(frozen=True)

@@ -245,25 +245,6 @@ class _ObstaclesEnv(DynamicEnv):
         rel = self.obstacles(state, params) - self._pos(state)
         return rel.reshape(-1) / params.high_pos
 
-    def _draw_hazards(self, ax, state, params) -> None:
-        """Each annulus (the region obstacle i can reach) lightly shaded, its orbit dashed, the
-        obstacle as a red disc."""
-        from matplotlib.patches import Circle, Wedge
-
-        lo, hi = (float(v) for v in self._annulus_bounds(params))
-        orbit = float(params.orbit_radius)
-        for i, (c, o) in enumerate(zip(np.asarray(params.orbit_centers),
-                                       np.asarray(self.obstacles(state, params)))):
-            c = (float(c[0]), float(c[1]))
-            first = i == 0
-            ax.add_patch(Wedge(c, hi, 0.0, 360.0, width=hi - lo, color="tab:red", alpha=0.08,
-                               lw=0, label="where an obstacle can be" if first else None))
-            ax.add_patch(Circle(c, orbit, fill=False, ls="--", lw=0.6, color="grey",
-                                label="its orbit" if first else None))
-            ax.add_patch(Circle((float(o[0]), float(o[1])), float(params.obstacle_radius),
-                                color="tab:red", zorder=4, label="obstacle" if first else None))
-
-
 @dataclasses.dataclass(frozen=True)
 class ObstaclesPoint(_ObstaclesEnv):
     """dynamic-obstacles, point (`PointState`): obstacles at 2 pi rad/s, ``high_pos`` 5.

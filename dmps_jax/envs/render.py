@@ -1,6 +1,8 @@
 """Matplotlib pictures of env states and episodes (host-side, not jittable).
 
-``render_state(env, state, params)`` draws one state: the agent, the hazards (obstacles, gate
+``draw(env, ax, state, params)`` puts one state of a benchmark on an axes (the pictures live
+here, not in the env classes); an env of your own draws through its own ``draw(ax, state,
+params)`` method if it has one (`can_draw`). ``render_state(env, state, params)`` draws one state: the agent, the hazards (obstacles, gate
 walls, unsafe box), the goal. ``render_episode(env, states, params)`` draws an episode from a
 stacked pytree of states (leading time axis, e.g. a scan's output): the agent's path over the
 last state, and for benchmarks whose hazards move a time-lapse, so a path never seems to cross a
@@ -38,11 +40,37 @@ def _at(states, t):
     return jax.tree_util.tree_map(lambda x: x[t], states)
 
 
+def can_draw(env) -> bool:
+    """Whether `draw` has a picture of ``env`` (the benchmarks, or an env with its own
+    ``draw(ax, state, params)`` method; a `dmps_jax.envs.system.System` has none)."""
+    from dmps_jax.envs.dynamics import DynamicEnv
+    from dmps_jax.envs.static import StaticEnv
+    return isinstance(env, (DynamicEnv, StaticEnv)) or callable(getattr(env, "draw", None))
+
+
+def draw(env, ax, state, params=None):
+    """Draw one (host) state of ``env`` on the matplotlib ``ax``: a benchmark's picture (the
+    functions below: agent, hazards, goal), or, for another env, its own ``draw(ax, state,
+    params)`` method; ``TypeError`` when there is neither (`can_draw`). Returns ``ax``."""
+    from dmps_jax.envs.dynamics import DynamicEnv
+    from dmps_jax.envs.static import MountainCar, Road, Road2d, StaticEnv, _BoxEnv
+    if isinstance(env, DynamicEnv):
+        return _draw_dynamic(env, ax, state, params)
+    for kind, fn in ((_BoxEnv, _draw_box), (Road, _draw_road), (Road2d, _draw_road2d),
+                     (MountainCar, _draw_mount_car)):
+        if isinstance(env, kind):
+            return fn(env, ax, state, params)
+    if not isinstance(env, StaticEnv) and callable(getattr(env, "draw", None)):
+        return env.draw(ax, state, params)
+    raise TypeError(f"no picture of {type(env).__name__}: give it a draw(ax, state, params) "
+                    "method")
+
+
 def render_state(env, state, params, ax=None, title: str | None = None):
-    """Draw one (unbatched) state of ``env`` with a legend in words of what the env drew
+    """Draw one (unbatched) state of ``env`` (`draw`) with a legend in words of what was drawn
     (agent, hazards, goal); returns the figure."""
     fig, ax = _axes(ax)
-    env.draw(ax, _host(state), _host(params))
+    draw(env, ax, _host(state), _host(params))
     ax.set_title(title or f"{env.name}  step {int(np.asarray(state.steps))}")
     if ax.get_legend() is None and ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize=7)
@@ -205,7 +233,7 @@ def save_episode_gif(env, states, params, path, max_frames: int = 30, fps: int =
     ax = fig.add_subplot()
     for t in np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int)):
         ax.clear()
-        env.draw(ax, _at(states, t), params)
+        draw(env, ax, _at(states, t), params)
         ax.plot(xy[:t + 1, 0], xy[:t + 1, 1], "-", color="tab:blue", lw=1, alpha=0.8)
         ax.set_xticks([])     # tick layout is most of a frame's drawing time
         ax.set_yticks([])
@@ -216,3 +244,182 @@ def save_episode_gif(env, states, params, path, max_frames: int = 30, fps: int =
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps),
                    loop=0)
     return path
+
+
+# ------------------------------------------------------------------------------------------
+# the benchmarks' pictures of one state
+# ------------------------------------------------------------------------------------------
+def _draw_dynamic(env, ax, state, params):
+    """The gate and obstacle tasks: the hazards, the goal (the origin, radius
+    ``success_threshold``) and the agent (a dot with its velocity, or a car triangle pointing
+    along its heading)."""
+    from matplotlib.patches import Circle, Polygon
+
+    from dmps_jax.envs.gates import _GateEnv
+    (_draw_gates if isinstance(env, _GateEnv) else _draw_obstacles)(env, ax, state, params)
+    ax.add_patch(Circle((0.0, 0.0), float(params.success_threshold), color="tab:green",
+                        alpha=0.6, zorder=3, label="goal"))
+    if env.car:
+        x, y, th = (float(v) for v in np.asarray(state.pose)[:3])
+        size = 0.15
+        tip = (x + size * np.cos(th), y + size * np.sin(th))
+        left = (x + 0.6 * size * np.cos(th + 2.5), y + 0.6 * size * np.sin(th + 2.5))
+        right = (x + 0.6 * size * np.cos(th - 2.5), y + 0.6 * size * np.sin(th - 2.5))
+        ax.add_patch(Polygon([tip, left, right], closed=True, color="tab:blue", zorder=5,
+                             label="car (pointing along its heading)"))
+    else:
+        x, y = (float(v) for v in np.asarray(state.pos))
+        vx, vy = (float(v) for v in np.asarray(state.vel))
+        ax.plot([x], [y], "o", color="tab:blue", markersize=6, zorder=5,
+                label="agent (arrow: its velocity)")
+        if vx * vx + vy * vy > 0.0:
+            ax.arrow(x, y, 0.3 * vx, 0.3 * vy, width=0.01, color="tab:blue", zorder=5)
+    lim = float(params.init_dist) + 0.5
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_title(f"{env.name}  step {int(np.asarray(state.steps))}")
+    return ax
+
+
+def _draw_gates(env, ax, state, params) -> None:
+    """Each ring as a thin dashed circle pair, its wall (everything but the opening) as a thick
+    filled arc."""
+    from matplotlib.patches import Circle, Wedge
+
+    opening = float(params.opening)
+    for i, (inner, outer, t) in enumerate(zip(np.asarray(params.inner_radii),
+                                              np.asarray(params.outer_radii),
+                                              np.asarray(state.hazard))):
+        for j, rad in enumerate((inner, outer)):
+            ax.add_patch(Circle((0.0, 0.0), float(rad), fill=False, ls=":", lw=0.6,
+                                color="grey",
+                                label="ring edges" if i == 0 and j == 0 else None))
+        start = np.degrees(float(t) + opening)
+        end = np.degrees(float(t) + 2 * np.pi - opening)
+        ax.add_patch(Wedge((0.0, 0.0), float(outer), start, end, width=float(outer - inner),
+                           color="black", lw=2.0, zorder=2,
+                           label="gate wall (rotating; pass through its gap)"
+                           if i == 0 else None))
+
+
+def _draw_obstacles(env, ax, state, params) -> None:
+    """Each annulus (the region obstacle i can reach) lightly shaded, its orbit dashed, the
+    obstacle as a red disc."""
+    from matplotlib.patches import Circle, Wedge
+
+    lo, hi = (float(v) for v in env._annulus_bounds(params))
+    orbit = float(params.orbit_radius)
+    for i, (c, o) in enumerate(zip(np.asarray(params.orbit_centers),
+                                   np.asarray(env.obstacles(state, params)))):
+        c = (float(c[0]), float(c[1]))
+        first = i == 0
+        ax.add_patch(Wedge(c, hi, 0.0, 360.0, width=hi - lo, color="tab:red", alpha=0.08,
+                           lw=0, label="where an obstacle can be" if first else None))
+        ax.add_patch(Circle(c, orbit, fill=False, ls="--", lw=0.6, color="grey",
+                            label="its orbit" if first else None))
+        ax.add_patch(Circle((float(o[0]), float(o[1])), float(params.obstacle_radius),
+                            color="tab:red", zorder=4, label="obstacle" if first else None))
+
+
+def _xy(state) -> np.ndarray:
+    return np.asarray(jax.device_get(state.x), dtype=np.float64)
+
+
+def _draw_plane(env, ax, state, params, title):
+    """A static task's agent in its position plane: a dot, with an arrow for the displacement
+    of the next 10 steps. Returns the state vector."""
+    x = _xy(state)
+    P = env.default_params() if params is None else params
+    scale = 10 * float(P.pos_gain) * float(P.dt)
+    ax.plot([x[0]], [x[1]], "o", color="tab:blue", label="agent", zorder=5)
+    if np.all(np.isfinite(x)) and np.any(x[2:] != 0):
+        ax.arrow(x[0], x[1], scale * x[2], scale * x[3], color="tab:blue", width=0.005,
+                 length_includes_head=True, zorder=5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("px")
+    ax.set_ylabel("py")
+    ax.set_title(f"{title}  (step {int(np.asarray(state.steps))})")
+    return x
+
+
+def _draw_box(env, ax, state, params=None):
+    """obstacle / obstacle2, position plane: the unsafe box (red), the goal region (green),
+    the agent and its velocity (arrow: the displacement of the next 10 steps)."""
+    from matplotlib.patches import Rectangle
+
+    from dmps_jax.envs.static import Obstacle
+    x0, x1, y0, y1 = env.box
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="tab:red", alpha=0.4,
+                           label="unsafe"))
+    x = _draw_plane(env, ax, state, params, env.name)
+    xlim = (min(-0.5, x[0] - 0.5), max(4.0, x[0] + 0.5))
+    ylim = (min(-0.5, x[1] - 0.5), max(4.0, x[1] + 0.5))
+    if isinstance(env, Obstacle):
+        ax.add_patch(Rectangle((3.0, 0.0), xlim[1] - 3.0, ylim[1], color="tab:green",
+                               alpha=0.2, label="goal px>3, py>0"))
+        ax.plot([3.0], [0.0], "*", color="tab:green")
+    else:
+        ax.add_patch(Rectangle((3.0, 3.0), xlim[1] - 3.0, ylim[1] - 3.0, color="tab:green",
+                               alpha=0.2, label="goal px>=3, py>=3"))
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.legend(loc="upper left", fontsize="small")
+    return ax
+
+
+def _draw_road(env, ax, state, params=None):
+    """road, phase plane (p, v): the unsafe bands |v| >= 10 (red), the goal p >= 3 (green)."""
+    x = _xy(state)
+    xlim = (min(-1.0, x[0] - 0.5), max(4.0, x[0] + 0.5))
+    vmax = max(12.0, abs(x[1]) + 1.0)
+    ax.axhspan(env.speed_limit, vmax, color="tab:red", alpha=0.4, label="unsafe |v|>=10")
+    ax.axhspan(-vmax, -env.speed_limit, color="tab:red", alpha=0.4)
+    ax.axvspan(3.0, xlim[1], color="tab:green", alpha=0.2, label="goal p>=3")
+    ax.plot([x[0]], [x[1]], "o", color="tab:blue", label="car", zorder=5)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(-vmax, vmax)
+    ax.set_xlabel("p")
+    ax.set_ylabel("v")
+    ax.set_title(f"{env.name}  (step {int(np.asarray(state.steps))})")
+    ax.legend(loc="lower right", fontsize="small")
+    return ax
+
+
+def _draw_road2d(env, ax, state, params=None):
+    """road2d, position plane with the goal corner (green) and the agent; the unsafe set lives
+    in velocity space, so the speed is written next to the agent against its bound 10 (red
+    when unsafe)."""
+    from matplotlib.patches import Rectangle
+    x = _draw_plane(env, ax, state, params, env.name)
+    xlim = (min(-0.5, x[0] - 0.5), max(4.0, x[0] + 0.5))
+    ylim = (min(-0.5, x[1] - 0.5), max(4.0, x[1] + 0.5))
+    ax.add_patch(Rectangle((3.0, 3.0), xlim[1] - 3.0, ylim[1] - 3.0, color="tab:green",
+                           alpha=0.2, label="goal px>=3, py>=3"))
+    speed = float(np.hypot(x[2], x[3]))
+    ax.text(0.98, 0.02, f"speed |v| = {speed:.2f}  (unsafe if >= 10)", ha="right",
+            va="bottom", transform=ax.transAxes, fontsize="small",
+            color="black" if speed < env.speed_limit else "tab:red")
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.legend(loc="upper left", fontsize="small")
+    return ax
+
+
+def _draw_mount_car(env, ax, state, params=None):
+    """mount-car: the hill ``y = sin(3 p)`` with the car on it, the unsafe region p <= -pi/3
+    (red) and the goal p >= 0.6 (green); the velocity is written in the title."""
+    x = _xy(state)
+    lo, hi = min(-1.2, x[0] - 0.1), max(0.7, x[0] + 0.1)
+    ps = np.linspace(lo, hi, 400)
+    ax.plot(ps, np.sin(3 * ps), color="k", lw=1)
+    ax.axvspan(lo, env.unsafe_below, color="tab:red", alpha=0.4, label="unsafe p<=-pi/3")
+    ax.axvspan(env.goal, hi, color="tab:green", alpha=0.2, label="goal p>=0.6")
+    ax.plot([x[0]], [np.sin(3 * x[0])], "o", color="tab:blue", ms=10, label="car", zorder=5)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(-1.2, 1.3)
+    ax.set_xlabel("p")
+    ax.set_ylabel("height sin(3p)")
+    ax.set_title(f"{env.name}  v = {x[1]:+.4f}  (step {int(np.asarray(state.steps))})")
+    ax.legend(loc="upper center", fontsize="small")
+    return ax

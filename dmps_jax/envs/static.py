@@ -42,9 +42,7 @@ import dataclasses
 import math
 from typing import ClassVar
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from dmps_jax.envs.base import Array, EnvParams, SafeEnv, all_finite, next_step_count
@@ -299,29 +297,6 @@ class StaticEnv(SafeEnv):
             self._pad_scale, params)
         return self._box_out(*image, W)
 
-    # ---- drawing (host side, not jittable) --------------------------------------------
-    def _xy(self, state):
-        return np.asarray(jax.device_get(state.x), dtype=np.float64)
-
-    def _draw_plane(self, ax, state, params, title):
-        """The agent as a dot, with an arrow for the displacement of the next 10 steps."""
-        x = self._xy(state)
-        P = self.default_params() if params is None else params
-        scale = 10 * float(P.pos_gain) * float(P.dt)
-        ax.plot([x[0]], [x[1]], "o", color="tab:blue", label="agent", zorder=5)
-        if np.all(np.isfinite(x)) and np.any(x[2:] != 0):
-            ax.arrow(x[0], x[1], scale * x[2], scale * x[3], color="tab:blue", width=0.005,
-                     length_includes_head=True, zorder=5)
-        ax.set_aspect("equal")
-        ax.set_xlabel("px")
-        ax.set_ylabel("py")
-        ax.set_title(f"{title}  (step {int(np.asarray(state.steps))})")
-        return x
-
-    def draw(self, ax, state: StaticState, params: StaticParams | None = None):
-        raise NotImplementedError
-
-
 # ====================================================================================
 # obstacle / obstacle2: a point in the plane, a fixed unit box to avoid
 # ====================================================================================
@@ -408,26 +383,6 @@ class _BoxEnv(StaticEnv):
         return (self.is_safe(state, params) & self.is_safe(next_state, params)
                 & segment_clear_of_box(pa, pb, self.box, scale))
 
-    def _draw_goal(self, ax, xlim, ylim):
-        raise NotImplementedError
-
-    def draw(self, ax, state, params=None):
-        """Position plane: the unsafe box (red), the goal region (green), the agent and its
-        velocity (arrow: the displacement of the next 10 steps)."""
-        from matplotlib.patches import Rectangle
-        x0, x1, y0, y1 = self.box
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="tab:red", alpha=0.4,
-                               label="unsafe"))
-        x = self._draw_plane(ax, state, params, self.name)
-        xlim = (min(-0.5, x[0] - 0.5), max(4.0, x[0] + 0.5))
-        ylim = (min(-0.5, x[1] - 0.5), max(4.0, x[1] + 0.5))
-        self._draw_goal(ax, xlim, ylim)
-        ax.set_xlim(*xlim)
-        ax.set_ylim(*ylim)
-        ax.legend(loc="upper left", fontsize="small")
-        return ax
-
-
 @dataclasses.dataclass(frozen=True)
 class Obstacle(_BoxEnv):
     """REVEL ``obstacle`` (reference class ``Obstacle``).
@@ -464,13 +419,6 @@ class Obstacle(_BoxEnv):
     def _success_x(self, x):
         return (x[0] > 3.0) & (x[1] > 0.0)
 
-    def _draw_goal(self, ax, xlim, ylim):
-        from matplotlib.patches import Rectangle
-        ax.add_patch(Rectangle((3.0, 0.0), xlim[1] - 3.0, ylim[1], color="tab:green", alpha=0.2,
-                               label="goal px>3, py>0"))
-        ax.plot([3.0], [0.0], "*", color="tab:green")
-
-
 @dataclasses.dataclass(frozen=True)
 class Obstacle2(_BoxEnv):
     """REVEL ``obstacle2`` (reference class ``Obstacle2``).
@@ -500,12 +448,6 @@ class Obstacle2(_BoxEnv):
 
     def _success_x(self, x):
         return (x[0] >= 3.0) & (x[1] >= 3.0)
-
-    def _draw_goal(self, ax, xlim, ylim):
-        from matplotlib.patches import Rectangle
-        ax.add_patch(Rectangle((3.0, 3.0), xlim[1] - 3.0, ylim[1] - 3.0, color="tab:green",
-                               alpha=0.2, label="goal px>=3, py>=3"))
-
 
 # ====================================================================================
 # road / road2d: reach a line/corner, never reach speed 10
@@ -575,24 +517,6 @@ class Road(StaticEnv):
         vb = jnp.maximum(jnp.maximum(jnp.abs(lo.x[1]), jnp.abs(hi.x[1])),
                          W[1] + self._pad_v(W, params))
         return (vb < self.speed_limit) & all_finite(lo.x) & all_finite(hi.x)
-
-    def draw(self, ax, state, params=None):
-        """Phase plane (p, v): the unsafe bands |v| >= 10 (red), the goal p >= 3 (green)."""
-        x = self._xy(state)
-        xlim = (min(-1.0, x[0] - 0.5), max(4.0, x[0] + 0.5))
-        vmax = max(12.0, abs(x[1]) + 1.0)
-        ax.axhspan(self.speed_limit, vmax, color="tab:red", alpha=0.4, label="unsafe |v|>=10")
-        ax.axhspan(-vmax, -self.speed_limit, color="tab:red", alpha=0.4)
-        ax.axvspan(3.0, xlim[1], color="tab:green", alpha=0.2, label="goal p>=3")
-        ax.plot([x[0]], [x[1]], "o", color="tab:blue", label="car", zorder=5)
-        ax.set_xlim(*xlim)
-        ax.set_ylim(-vmax, vmax)
-        ax.set_xlabel("p")
-        ax.set_ylabel("v")
-        ax.set_title(f"{self.name}  (step {int(np.asarray(state.steps))})")
-        ax.legend(loc="lower right", fontsize="small")
-        return ax
-
 
 @dataclasses.dataclass(frozen=True)
 class Road2d(StaticEnv):
@@ -665,26 +589,6 @@ class Road2d(StaticEnv):
 
     def _success_x(self, x):
         return (x[0] >= 3.0) & (x[1] >= 3.0)
-
-    def draw(self, ax, state, params=None):
-        """Position plane with the goal corner (green) and the agent; the unsafe set lives in
-        velocity space, so the speed is written next to the agent against its bound 10 (red
-        when unsafe)."""
-        from matplotlib.patches import Rectangle
-        x = self._draw_plane(ax, state, params, self.name)
-        xlim = (min(-0.5, x[0] - 0.5), max(4.0, x[0] + 0.5))
-        ylim = (min(-0.5, x[1] - 0.5), max(4.0, x[1] + 0.5))
-        ax.add_patch(Rectangle((3.0, 3.0), xlim[1] - 3.0, ylim[1] - 3.0, color="tab:green",
-                               alpha=0.2, label="goal px>=3, py>=3"))
-        speed = float(np.hypot(x[2], x[3]))
-        ax.text(0.98, 0.02, f"speed |v| = {speed:.2f}  (unsafe if >= 10)", ha="right",
-                va="bottom", transform=ax.transAxes, fontsize="small",
-                color="black" if speed < self.speed_limit else "tab:red")
-        ax.set_xlim(*xlim)
-        ax.set_ylim(*ylim)
-        ax.legend(loc="upper left", fontsize="small")
-        return ax
-
 
 # ====================================================================================
 # mount-car
@@ -834,21 +738,3 @@ class MountainCar(StaticEnv):
 
     def _success_x(self, x):
         return x[0] >= self.goal
-
-    def draw(self, ax, state, params=None):
-        """The hill ``y = sin(3 p)`` with the car on it, the unsafe region p <= -pi/3 (red) and
-        the goal p >= 0.6 (green); the velocity is written in the title."""
-        x = self._xy(state)
-        lo, hi = min(-1.2, x[0] - 0.1), max(0.7, x[0] + 0.1)
-        ps = np.linspace(lo, hi, 400)
-        ax.plot(ps, np.sin(3 * ps), color="k", lw=1)
-        ax.axvspan(lo, self.unsafe_below, color="tab:red", alpha=0.4, label="unsafe p<=-pi/3")
-        ax.axvspan(self.goal, hi, color="tab:green", alpha=0.2, label="goal p>=0.6")
-        ax.plot([x[0]], [np.sin(3 * x[0])], "o", color="tab:blue", ms=10, label="car", zorder=5)
-        ax.set_xlim(lo, hi)
-        ax.set_ylim(-1.2, 1.3)
-        ax.set_xlabel("p")
-        ax.set_ylabel("height sin(3p)")
-        ax.set_title(f"{self.name}  v = {x[1]:+.4f}  (step {int(np.asarray(state.steps))})")
-        ax.legend(loc="upper center", fontsize="small")
-        return ax

@@ -73,7 +73,8 @@ def episode_states(env, params, pi_fn, q_fn, key, shield="dmps", planner=None,
 def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     """``plots/episode.png``: one episode of the first seed's final agent through the run's own
     shield object (td3: none), with all its options. Returns its path; ``None`` (nothing
-    drawn) for an env without a ``draw`` method (e.g. a `dmps_jax.envs.system.System`)."""
+    drawn) for an env `dmps_jax.envs.render.draw` has no picture of (e.g. a
+    `dmps_jax.envs.system.System`)."""
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
                             q_fn, trainer.shield, seeds[0], trainer.true_system)
@@ -95,8 +96,8 @@ def redraw_run_picture(run_dir) -> Path | None:
 def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed, true_system):
     from matplotlib.figure import Figure
 
-    from dmps_jax.envs.render import render_episode
-    if not callable(getattr(env, "draw", None)):
+    from dmps_jax.envs.render import can_draw, render_episode
+    if not can_draw(env):
         return None
     ep = episode_states(env, params, pi_fn, q_fn, jax.random.PRNGKey(0), shield,
                         true_system=true_system)
