@@ -158,11 +158,20 @@ def _largest_file(ck: Path) -> Path:
     return max(ck.glob("state/ocdbt.process_0/d/*"), key=lambda p: p.stat().st_size)
 
 
-def _flip_byte(ck: Path):
-    f = _largest_file(ck)
+def _flip_until_caught(run_dir: Path, step: int):
+    """Flip one byte of the checkpoint's largest file, from its middle on, until restoring
+    that checkpoint fails: a flip can land where it changes nothing (the arrays restore bit
+    for bit, `test_every_flipped_byte_is_caught_or_harmless`), and then another is flipped."""
+    f = _largest_file(run_dir / "checkpoints" / str(step))
     data = bytearray(f.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    f.write_bytes(bytes(data))
+    for k in range(32):
+        data[(len(data) // 2 + 997 * k) % len(data)] ^= 0xFF
+        f.write_bytes(bytes(data))
+        try:
+            runner.load_state(run_dir, step=step)
+        except runner.CheckpointError:
+            return
+    raise AssertionError(f"32 flipped bytes of {f} all restored intact")
 
 
 def _truncate(ck: Path):
@@ -179,7 +188,7 @@ def test_damaged_checkpoints_fall_back(full, tmp_path, capsys):
     reported, moved aside, and the run resumes from the third and ends exactly like `full`."""
     part = _partial(full, tmp_path / "run")
     assert runner.checkpoint_steps(part.run_dir) == [250, 500, 750]
-    _flip_byte(part.run_dir / "checkpoints" / "750")
+    _flip_until_caught(part.run_dir, 750)
     _truncate(part.run_dir / "checkpoints" / "500")
     capsys.readouterr()
     result = runner.resume(part.run_dir, progress=False, trainer=full.trainer)
@@ -231,7 +240,9 @@ def test_every_flipped_byte_is_caught_or_harmless(tmp_path):
 def test_no_intact_checkpoint_stops_with_one_line(full, tmp_path, capsys):
     part = _partial(full, tmp_path / "run", stop_at_step=500)
     _remove(part.run_dir / "checkpoints" / "500")
-    _flip_byte(part.run_dir / "checkpoints" / "250")
+    # truncated, not a flipped byte: a flip can land where it changes nothing
+    # (test_every_flipped_byte_is_caught_or_harmless), which left 250 intact in one CI run
+    _truncate(part.run_dir / "checkpoints" / "250")
     capsys.readouterr()
     with pytest.raises(runner.CheckpointError, match="no checkpoint this trainer can restore") as e:
         runner.resume(part.run_dir, progress=False, trainer=full.trainer)
