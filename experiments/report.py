@@ -500,6 +500,15 @@ def _what(cells: dict, last: int) -> str:
     return f"each seed's mean over its last {last} evaluations{since}"
 
 
+def _table1_title(methods) -> str:
+    """Table 1's title, naming the unshielded methods (whose unsafe steps it counts) if any."""
+    bare = [_label(m) for m in methods if _table1_metric(m) == "unsafe_per_episode"]
+    shielded = len(bare) < len(methods)
+    parts = (["shield triggers (shielded methods)"] if shielded else []) + (
+        [f"unsafe steps (unshielded: {', '.join(bare)})"] if bare else [])
+    return " and ".join(parts) + " per episode"
+
+
 def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     t1, t2 = table_rows(cells)
     idx1 = {(r["benchmark"], r["method"], r["metric"]): r for r in t1}
@@ -526,9 +535,7 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
              "parameters. REVEL, the paper's "
              "other shielded baseline, is not run here: its verifier needs Z3, Julia and a "
              "commercial solver.", "", *from_csv,
-             "## Table 1: shield triggers (shielded methods) and unsafe steps (unshielded: "
-             + ", ".join(_label(m) for m in methods if _table1_metric(m) == "unsafe_per_episode")
-             + ") per episode", "",
+             "## Table 1: " + _table1_title(methods), "",
              prov, "",
              "| benchmark | " + " | ".join(
                  [f"{_label(m)} {_TABLE1_WORD[_table1_metric(m)]} / ep" for m in methods] + [f"{_label(m)} unsafe steps (train + eval)"
