@@ -606,11 +606,11 @@ def cell_rows(cells: dict) -> list[dict]:
     rows = []
     for env, m, c in completed_cells(cells):
         for r in c["per_seed"]:
+            # the cell's provenance, unless the seed row carries its own (a joined cell's)
             source = {"wall_time_s": c["wall_time_s"], "env_steps_per_s": c["env_steps_per_s"],
                       "commit": " ".join(x[:10] for x in c["commits"]),
                       "machine": c["machine"], "run": c["run_dir"].name}
-            source.update({k: r[k] for k in _SOURCE_FIELDS if k in r})   # a joined cell's
-            rows.append({**r, **source, "benchmark": env, "method": m, "profile": c["profile"],
+            rows.append({**source, **r, "benchmark": env, "method": m, "profile": c["profile"],
                          "steps": c["config"].total_steps, "seeds": len(c["seeds"]),
                          "eval_episodes": c["config"].eval_episodes,
                          "num_envs": num_envs(c), "env_steps": env_steps(c)})

@@ -48,6 +48,14 @@ def _rows(path):
         return list(csv.DictReader(fh))
 
 
+def _write_rows(path, rows):
+    """A cells.csv of ``rows`` (dicts with the same keys, in that order)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
 def test_bad_input_one_line_error(tmp_path, capsys):
     for argv, text in ((["--envs", "nowhere"], "unknown benchmark"),
                        (["--methods", "td3,ppo"], "unknown method(s) ppo"),
@@ -163,10 +171,7 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
     out, _ = grid
     rows = _rows(out / "report" / "cells.csv")
     earlier = tmp_path / "earlier.csv"
-    with open(earlier, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows([{**r, "benchmark": "road", "return_mean": "7.5"} for r in rows] + rows)
+    _write_rows(earlier, [{**r, "benchmark": "road", "return_mean": "7.5"} for r in rows] + rows)
     res = report.write_report([out / "single-gate-point_mps"], tmp_path / "rep", [earlier])
     assert res["cells"][("single-gate-point", "mps")]["run_dir"] == out / "single-gate-point_mps"
     t2 = {(r["benchmark"], r["method"], r["metric"]): r for r in _rows(tmp_path / "rep" / "table2.csv")}
@@ -197,11 +202,8 @@ def test_report_joins_a_cells_seeds_from_runs_with_disjoint_seeds(grid, tmp_path
     out, _ = grid
     rows = _rows(out / "report" / "cells.csv")
     later = tmp_path / "later.csv"
-    with open(later, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows([{**r, "seed": str(int(r["seed"]) + 5), "commit": "feedfacecafe",
-                      "run": "later_run", "return_mean": "100.0"} for r in rows])
+    _write_rows(later, [{**r, "seed": str(int(r["seed"]) + 5), "commit": "feedfacecafe",
+                         "run": "later_run", "return_mean": "100.0"} for r in rows])
     res = report.write_report([out / "single-gate-point_mps"], tmp_path / "rep", [later],
                               tables_only=True)
     cell = res["cells"][("single-gate-point", "mps")]

@@ -36,14 +36,10 @@ def _horizon(env: SafeEnv, horizon: int | None) -> int:
 
 
 class Certification(abc.ABC):
-    """See the module docstring. ``continuous`` / ``disturbance``: the options it stands for
-    (``disturbance``: the box ``W``, None unless robust)."""
+    """See the module docstring. ``continuous``: whether the checks cover the motion between
+    samples."""
 
     continuous: ClassVar[bool] = False
-
-    @property
-    def disturbance(self):
-        return None
 
     @abc.abstractmethod
     def successor(self, env: SafeEnv, params: EnvParams, state: Any, action: jax.Array,
@@ -133,10 +129,6 @@ class Robust(Certification):
     ``(env.disturbance_dim,)`` half widths; may be traced; ``docs/robust.md``)."""
 
     W: Any
-
-    @property
-    def disturbance(self):
-        return self.W
 
     def successor(self, env, params, state, action, horizon=None):
         h = _horizon(env, horizon)

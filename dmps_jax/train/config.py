@@ -43,7 +43,7 @@ import dataclasses
 import math
 from typing import Any, ClassVar
 
-from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy
+from dmps_jax.train.registry import LEARNERS, PLANNERS, SHIELDS, is_on_policy, td3_target_max
 
 from dmps_jax.agents.learner import SharedLearnerParams
 from dmps_jax.agents.on_policy import OnPolicyParams
@@ -297,14 +297,11 @@ def _validate_safety_options(c: TrainConfig) -> None:
     _validate_model_error(c)
     if c.td3_clip_targets:
         from dmps_jax.envs import make
-        from dmps_jax.train.health import return_bound
         try:
-            env, params = make(c.env)
+            env, _ = make(c.env)
         except ValueError:
             return          # an env outside the registry: checked when the learner is built
-        if return_bound(env, params) is None:
-            raise ValueError(f"td3_clip_targets: no return bound is derived for {c.env} "
-                             "(dmps_jax.train.health)")
+        td3_target_max(c, env)
 
 
 def _validate_model_error(c: TrainConfig) -> None:

@@ -36,7 +36,7 @@ def build_td3(config, env):
               actor_lr=config.actor_lr, critic_lr=config.critic_lr, gamma=config.gamma,
               tau=config.tau, policy_delay=config.policy_delay,
               target_noise=config.target_noise, target_noise_clip=config.target_noise_clip,
-              target_max=_target_max(config, env))
+              target_max=td3_target_max(config, env))
     noise = ExplorationNoise(config.exploration, config.exploration_sigma, config.ou_theta,
                              config.ou_dt)
     learner = TD3Learner(
@@ -47,10 +47,10 @@ def build_td3(config, env):
     return learner, ReplayStorage(config.buffer_size)
 
 
-def _target_max(config, env):
-    """The TD-target clip of ``td3_clip_targets``: the task's return bound
+def td3_target_max(config, env):
+    """The TD-target clip of ``td3_clip_targets`` (None when off): the task's return bound
     (`dmps_jax.train.health.return_bound` with the env's default params); ``ValueError`` for a
-    task without one."""
+    task without one (the config checks it for the registry's envs)."""
     if not config.td3_clip_targets:
         return None
     from dmps_jax.train.health import return_bound
