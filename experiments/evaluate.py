@@ -58,8 +58,9 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
                  **planner_changes) -> dict:
     """Evaluate the run's seeds through the shield the run trained with, rebuilt from its
     config with every option (`dmps_jax.train.registry.make_shield`: planner, slots,
-    continuous time, disturbance); ``shield`` (a name) and ``planner_changes`` replace only
-    what they name. Returns ``{"rows": [per-seed dicts], "mean": .., "std": .., "config":
+    continuous time, disturbance; a run that re-calibrated online certifies with each seed's
+    own box, `Trainer.seed_box`, and its rows say which); ``shield`` (a name) and
+    ``planner_changes`` replace only what they name. Returns ``{"rows": [per-seed dicts], "mean": .., "std": .., "config":
     TrainConfig, "shield": the shield's description (`dmps_jax.shield.protocol.describe`),
     "planner": planner or None}``. ``progress``: one line per seed on stderr as it finishes
     (the first includes compilation)."""
@@ -94,10 +95,14 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     for i, seed in enumerate(seeds):
         t0 = time.monotonic()
         pi_fn, q_fn = trainer.agent_fns(state, stored.index(seed))
+        box = trainer.seed_box(state, stored.index(seed))     # online re-calibration
+        own = (shield if box is None or getattr(shield, "disturbance", None) is None
+               else dataclasses.replace(shield, disturbance=box))
         res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(key),
-                       shield=shield, episodes=episodes, planner=planner,
+                       shield=own, episodes=episodes, planner=planner,
                        true_system=trainer.true_system)
-        rows.append({"seed": seed, "step": step, **{k: res[k] for k, _ in METRICS}})
+        rows.append({"seed": seed, "step": step, **{k: res[k] for k, _ in METRICS},
+                     **({} if own is shield else {"shield": res["shield"]})})
         if progress:
             print(f"seed {seed} ({i + 1}/{len(seeds)}): return {res['return_mean']:.2f}, "
                   f"{res['triggers']:.2f} triggers / episode, "
@@ -105,8 +110,11 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
                   file=sys.stderr, flush=True)
     mean = {k: float(np.mean([r[k] for r in rows])) for k, _ in METRICS}
     std = {k: float(np.std([r[k] for r in rows])) for k, _ in METRICS}
+    recal = any("shield" in r for r in rows)
     return {"rows": rows, "mean": mean, "std": std, "config": config,
-            "shield": describe(shield), "planner": planner, "episodes": episodes,
+            "shield": describe(shield) + (", each seed's re-calibrated box (rows)" if recal
+                                          else ""),
+            "planner": planner, "episodes": episodes,
             "system": None if trainer.true_system is None else trainer.true_system.name}
 
 

@@ -113,3 +113,98 @@ def test_td3_dmps_trains_safely_behind_the_calibrated_box_and_evaluates_on_the_t
                         true_system=registry.make_true_system(config))
     assert not ep["unsafe"].any()
     assert "**true system**: single-gate-point [gain 0.95" in (run_dir / "summary.md").read_text()
+
+
+# ---- online re-calibration (config.recalibrate) ---------------------------------------------
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(recalibrate=True), "recalibrate: needs a true_system"),
+    (dict(true_system=PRESET, recalibrate=True, shield="none"), "not with shield='none'"),
+    (dict(true_system=PRESET, recalibrate=True, shield="mps", continuous=True),
+     "and continuous=true"),
+])
+def test_config_refuses_recalibration_it_cannot_do(changes, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**{**TINY, **changes})
+
+
+def test_observe_batch_judges_every_env_and_widens_once_from_the_worst():
+    from dmps_jax.shield.monitor import Monitor
+    true, env, params = make_true(PRESET)
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    states = jax.vmap(lambda k: env.reset(k, params)[1])(keys)
+    states = states.replace(vel=jnp.array([[0.0, 0.0], [0.3, 0.2], [0.5, -0.4]], jnp.float32))
+    actions = jnp.array([[0.0, 0.0], [1.0, -1.0], [0.2, 0.1]], jnp.float32)
+    observed = jax.vmap(lambda s, a: true.dynamics(s, a, params, true.init_memory())[0])(
+        states, actions)
+    mon = Monitor(env, mode="widen", factor=2.0)
+    start = mon.init(0.0, params)
+    new, info = mon.observe_batch(params, states, actions, observed, start)
+    res = np.abs(np.asarray(info.residual))
+    # the resting env with no action has no residual: inside; the two moving ones are outside
+    np.testing.assert_array_equal(np.asarray(info.outside), [False, True, True])
+    assert int(new.violations) == 2 and int(new.steps) == 3 and int(new.first) == 0
+    np.testing.assert_array_equal(np.asarray(new.worst), res.max(axis=0))
+    np.testing.assert_array_equal(np.asarray(new.W), np.float32(2.0) * res.max(axis=0))
+    # one env at a time gives the same box in the end
+    seq = start
+    for i in range(3):
+        seq, _ = mon.observe(params, jax.tree_util.tree_map(lambda x: x[i], states), actions[i],
+                             jax.tree_util.tree_map(lambda x: x[i], observed), seq)
+    np.testing.assert_array_equal(np.asarray(seq.W), np.asarray(new.W))
+
+
+def test_recalibrating_trainer_widens_from_zero_and_stays_safe(tmp_path):
+    """TD3 + MPS from the robust box W = 0 on the true system: a few steps leave the box (the
+    nominal shield's leave it on every step), the box grows to cover the residuals, nothing
+    unsafe is entered; the summary, `shield_of`, `evaluate_agent` and a resumed run agree."""
+    from dmps_jax.train.runner import evaluate_agent, load_state, run
+
+    config = TrainConfig(**TINY, learner="td3", shield="mps", true_system=PRESET,
+                         recalibrate=True)
+    run(config, seeds=2, out=tmp_path, progress=False)
+    run_dir = next(p for p in tmp_path.iterdir() if p.is_dir())
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["mean"]["train_unsafe_total"] == 0 and s["mean"]["eval_unsafe_total"] == 0
+    assert 0 < s["mean"]["train_model_outside_total"] <= 10
+    assert s["mean"]["train_model_backup_total"] == 0
+    trainer, state, _, seeds, _ = load_state(run_dir)
+    for i, seed in enumerate(seeds):
+        rec = s["recalibration"]["seeds"][str(seed)]
+        W, worst = np.asarray(rec["W"], np.float32), np.asarray(rec["worst"], np.float32)
+        assert np.all(W[2:] > 0) and np.all(W[:2] == 0) and np.all(W >= worst)
+        assert rec["first_outside_step"] == 0 and not rec["backup_only"]
+        assert trainer.seed_box(state, i) == tuple(float(w) for w in W)
+    shield = trainer.shield_of(state, 1)
+    assert shield.disturbance == trainer.seed_box(state, 1)
+    res = evaluate_agent(run_dir, seed=seeds[1], episodes=2)
+    assert res["shield"] == shield.describe() and res["unsafe"] == 0
+    assert "**re-calibrated online**" in (run_dir / "summary.md").read_text()
+    # the box is trainer state: two chunks one at a time give train()'s box
+    fresh = make_train(config)
+    st = fresh.init(seed_keys(seeds))
+    for _ in range(fresh.num_chunks):
+        st, _ = fresh.run_chunk(st)
+    np.testing.assert_array_equal(np.asarray(st.seeds.monitor.W),
+                                  np.asarray(state.seeds.monitor.W))
+
+
+def test_a_box_past_w_max_sends_the_seed_to_the_backup():
+    """PPO-Lag + MPS, 2 envs per seed (the batched path), with a monitor whose largest box is
+    smaller than the residuals: from the first outside step on, every step is the backup's."""
+    from dmps_jax.shield.monitor import Monitor
+    from dmps_jax.train.loop import Trainer
+
+    config = TrainConfig(**{**TINY, "warmup_steps": 0}, learner="ppo-lag", shield="mps",
+                         num_envs=2, update_every=250, true_system=PRESET, recalibrate=True)
+    base = make_train(config)
+    tiny = Monitor(base.env, mode="widen", factor=1.5, w_max=(1e-6,) * 4)
+    trainer = Trainer(config, base.env, base.env_params, base.learner, base.storage,
+                      base.shield, true_system=base.true_system, monitor=tiny)
+    state, m = trainer.run_chunk(trainer.init(seed_keys([0])))
+    mon = state.seeds.monitor
+    assert bool(mon.backup_only[0]) and int(mon.first[0]) >= 0
+    np.testing.assert_array_equal(np.asarray(mon.W), 0.0)          # never widened past w_max
+    first_step = int(mon.first[0]) // 2                             # 2 envs per step
+    assert int(m.train_model_backup[0]) == 2 * (500 - first_step - 1)
+    assert int(m.train_unsafe[0]) == 0

@@ -63,6 +63,13 @@ class ModelErrorParams:
                            "--disturbance)", ge=0)
     calibrate_factor: float = param(1.5, "the calibrated box's safety factor on the worst "
                                     "residual (>= 1)", ge=1)
+    recalibrate: bool = param(False, "with true_system, mps/dmps: re-calibrate online: each "
+                              "seed's shield certifies against a box W carried in the "
+                              "trainer's state (starting at the calibrated box, "
+                              "--disturbance or 0), widened to calibrate_factor x the worst "
+                              "residual seen whenever a true successor leaves it; a box past "
+                              "the brake limit is not certifiable, and that seed executes the "
+                              "backup from then on (docs/model_error.md)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,14 +87,18 @@ class MonitorInfo:
 
 def brake_limit(env: SafeEnv, params: EnvParams) -> np.ndarray:
     """The largest disturbance box the dynamic benchmarks' robust certification supports
-    (host side, float32 ``(disturbance_dim,)``): speed components ``max_act dt / 2`` (the
-    shields refuse a faster disturbance, `SafeEnv.disturbance_relations`), positions and
+    (host side, float32 ``(disturbance_dim,)``): speed components ``max_act dt / 2`` rounded
+    down to float32 (the shields refuse a faster disturbance, `SafeEnv.disturbance_relations`),
+    positions and
     headings unbounded (``inf``). ``ValueError`` for an env without point or car agent."""
     if not hasattr(env, "car"):
         raise ValueError(f"brake_limit: {env.name} is not a point or car benchmark; pass "
                          "w_max yourself")
     limit = np.full(env.disturbance_dim, np.inf, np.float32)
-    stop = np.float32(float(params.max_act) * float(params.dt) / 2)
+    half = float(params.max_act) * float(params.dt) / 2
+    stop = np.float32(half)
+    if float(stop) > half:          # rounded down: the shields' check is in float64
+        stop = np.nextafter(stop, np.float32(0))
     if env.car:
         limit[3] = stop
     else:
@@ -170,9 +174,29 @@ class Monitor:
         """Record one executed step (`check` against ``mon.W``) and update the mode (module
         docstring). Returns the new state and this step's `MonitorInfo`."""
         info = self.check(params, state, action, observed, mon.W)
-        worst = jnp.maximum(mon.worst, jnp.abs(jnp.nan_to_num(info.residual, nan=jnp.inf)))
-        conservative = mon.conservative | info.outside
-        first = jnp.where((mon.first < 0) & info.outside, mon.steps, mon.first)
+        new = self._advance(mon, info.outside[None], info.residual[None])
+        return new, info.replace(conservative=new.conservative)
+
+    def observe_batch(self, params: EnvParams, states: Any, actions: Array, observed: Any,
+                      mon: MonitorState) -> tuple[MonitorState, MonitorInfo]:
+        """`observe` for B envs of one system stepped at once (a leading axis B on
+        ``states``, ``actions`` and ``observed``; one ``mon`` for all): each step is checked
+        against ``mon.W``, then the mode is updated once from all of them (the worst residual
+        over the batch; ``steps`` grows by B, ``first`` is the count before the batch). The
+        `MonitorInfo` has the leading axis B."""
+        info = jax.vmap(lambda s, a, o: self.check(params, s, a, o, mon.W))(
+            states, actions, observed)
+        new = self._advance(mon, info.outside, info.residual)
+        return new, info.replace(conservative=jnp.broadcast_to(new.conservative,
+                                                               info.outside.shape))
+
+    def _advance(self, mon: MonitorState, outside: Array, residual: Array) -> MonitorState:
+        """The monitor after steps with flags ``outside`` (B,) and residuals (B, d)."""
+        seen = jnp.max(jnp.abs(jnp.nan_to_num(residual, nan=jnp.inf)), axis=0)
+        worst = jnp.maximum(mon.worst, seen)
+        any_out = jnp.any(outside)
+        conservative = mon.conservative | any_out
+        first = jnp.where((mon.first < 0) & any_out, mon.steps, mon.first)
         W, backup_only = mon.W, conservative
         if self.mode == "report":
             backup_only = jnp.zeros((), bool)
@@ -181,9 +205,8 @@ class Monitor:
             limit = (jnp.full_like(wide, jnp.inf) if self.w_max is None
                      else jnp.asarray(self.w_max, jnp.float32))
             over = ~jnp.all(wide <= limit)
-            backup_only = mon.backup_only | (info.outside & over)
-            W = jnp.where(info.outside & ~backup_only, wide, mon.W)
-        new = MonitorState(W=W, violations=mon.violations + info.outside.astype(jnp.int32),
-                           steps=mon.steps + 1, first=first, worst=worst,
-                           conservative=conservative, backup_only=backup_only)
-        return new, info.replace(conservative=conservative)
+            backup_only = mon.backup_only | (any_out & over)
+            W = jnp.where(any_out & ~backup_only, wide, mon.W)
+        return MonitorState(W=W, violations=mon.violations + jnp.sum(outside.astype(jnp.int32)),
+                            steps=mon.steps + outside.shape[0], first=first, worst=worst,
+                            conservative=conservative, backup_only=backup_only)

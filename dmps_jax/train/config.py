@@ -311,6 +311,9 @@ def _validate_model_error(c: TrainConfig) -> None:
     if not c.true_system:
         if c.calibrate:
             raise ValueError("calibrate: needs a true_system to measure (docs/model_error.md)")
+        if c.recalibrate:
+            raise ValueError("recalibrate: needs a true_system whose residuals it watches "
+                             "(docs/model_error.md)")
         return
     from dmps_jax.envs.mismatch import PRESETS
     if c.true_system not in PRESETS:
@@ -328,6 +331,10 @@ def _validate_model_error(c: TrainConfig) -> None:
     if c.calibrate and (c.disturbance or c.continuous):
         raise ValueError("calibrate: the calibrated box replaces --disturbance and is "
                          "sample-time only (not with disturbance or continuous)")
+    if c.recalibrate and (c.continuous or c.shield not in ("mps", "dmps")):
+        raise ValueError("recalibrate: the box it widens is the robust mps / dmps shields' "
+                         f"(sample-time only); not with shield={c.shield!r}"
+                         + (" and continuous=true" if c.continuous else ""))
 
 
 # ------------------------------------------------------------------------------ profiles

@@ -83,6 +83,9 @@ ROW_FIELDS = {
 #: run's row, read as 0 by the summary), and has them when a current trainer wrote it
 OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited": int,
                                     "model_outside": int,
+                                    # online re-calibration: the box after the chunk, and
+                                    # the steps the monitor forced to the backup
+                                    "model_W": list, "model_backup": int,
                                     # a shield's own metrics (`Shield.metric_names`), when any
                                     "shield": dict}}
 
@@ -120,6 +123,10 @@ def _row_problem(row: Any, fields: tuple[dict, dict] | None) -> str | None:
                     x is not None and (not isinstance(x, (int, float)) or isinstance(x, bool))
                     for x in v.values()):
                 return f"{k}={v!r} is not an object of numbers"
+        elif tp is list:
+            if not isinstance(v, list) or any(
+                    not isinstance(x, (int, float)) or isinstance(x, bool) for x in v):
+                return f"{k}={v!r} is not a list of numbers"
         elif v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
             return f"{k}={v!r} is not a number"
     return None

@@ -46,21 +46,23 @@ read it).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dmps_jax.agents.learner import Learner, Mean, StepRecord, Storage
 from dmps_jax.envs.mismatch import executed
-from dmps_jax.shield.monitor import Monitor
+from dmps_jax.shield.monitor import Monitor, MonitorState
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
-from dmps_jax.train.registry import (make_actor_check, make_learner, make_planner,
-                                     make_shield, make_true_system)
+from dmps_jax.train.registry import (make_actor_check, make_learner, make_monitor,
+                                     make_planner, make_shield, make_true_system)
 
 SEED_AXIS = "seeds"
 _EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
@@ -92,6 +94,9 @@ class SeedState:
     #: the shield's certificate of ``env_state`` (`dmps_jax.shield.certificate`; None for the
     #: ``none`` shield), threaded from one shielded step to the next
     cert: Any = None
+    #: the online re-calibration's `MonitorState` (the box this seed's shield certifies
+    #: against now, ``monitor.W``); None without ``Trainer.monitor``
+    monitor: Any = None
 
 
 @struct.dataclass
@@ -120,7 +125,10 @@ class ChunkMetrics:
     ``train_model_outside`` (S,): with a true system (``config.true_system``) of an env with
     robust certification, steps whose true successor left the box the shield certified
     (`dmps_jax.shield.monitor.Monitor.check`; the nominal shield's box is the model's successor
-    padded for float32); None otherwise.
+    padded for float32); None otherwise. With online re-calibration (``Trainer.monitor``):
+    ``model_W`` (S, d) the box each seed's shield certifies against after the chunk,
+    ``train_model_backup`` (S,) steps that executed the backup because the box needed was past
+    the monitor's ``w_max``; both None otherwise.
     ``plan_first_certified`` (S,): the fraction of planner calls
     whose returned first action was certified, ``plan_score`` (S,): their mean plan score (both
     NaN when no plan ran or the shield does not plan).
@@ -157,6 +165,8 @@ class ChunkMetrics:
     train_fallback_time_limited: jax.Array = None
     shield: dict = None
     train_model_outside: jax.Array = None
+    model_W: jax.Array = None
+    train_model_backup: jax.Array = None
 
 
 @struct.dataclass
@@ -176,16 +186,20 @@ class _ChunkAcc:
     fallback_time_limited: jax.Array  # () fallbacks certified only until the time limit
     shield: dict             # name -> Mean, the shield's own metrics
     model_outside: jax.Array = None  # () true successors outside the certified box, or None
+    model_backup: jax.Array = None   # () backup steps forced by the monitor (w_max), or None
 
 
 class Trainer:
     """See the module docstring. Attributes: ``config``, ``env``, ``env_params``, ``learner``,
     ``storage``, ``shield``, ``planner`` (the shield's, or None), ``num_chunks``,
     ``trace_count`` (how many times the chunk body was traced for ``run_chunk``: 1 after any
-    number of calls)."""
+    number of calls), ``true_system`` and ``monitor`` (online re-calibration: a
+    `dmps_jax.shield.monitor.Monitor`, ``"widen"`` or ``"backup"`` mode, watching the true
+    system; each seed's shield then certifies against its ``SeedState.monitor.W``; see
+    `shield_of`)."""
 
     def __init__(self, config: TrainConfig, env, env_params, learner: Learner, storage: Storage,
-                 shield, actor_check=None, mesh=None, true_system=None):
+                 shield, actor_check=None, mesh=None, true_system=None, monitor=None):
         if jax.config.jax_enable_x64:
             raise ValueError("the trainer computes in float32 and does not run with "
                              "jax_enable_x64 on (JAX_ENABLE_X64=1 or jax.config.update): "
@@ -221,6 +235,15 @@ class Trainer:
             w = getattr(shield, "disturbance", None)
             self._box = tuple(float(x) for x in jnp.broadcast_to(
                 jnp.asarray(0.0 if w is None else w, jnp.float32), (env.disturbance_dim,)))
+        self.monitor = monitor
+        if monitor is not None:
+            if true_system is None or getattr(shield, "disturbance", None) is None:
+                raise ValueError("monitor: online re-calibration watches a true system and "
+                                 "widens a robust shield's box (true_system and a shield "
+                                 "with a disturbance box)")
+            if monitor.mode == "report":
+                raise ValueError("monitor: 'report' mode changes nothing; the trainer counts "
+                                 "the steps outside the box without a monitor")
         self.planner = getattr(shield, "planner", None)
         self.num_envs = learner.num_envs
         self.num_chunks = config.total_steps // config.chunk_steps
@@ -259,12 +282,14 @@ class Trainer:
         explore = jax.tree_util.tree_map(self._env_shape, learner.init_explore())
         example = jax.eval_shape(lambda: self._record_example(state, explore, obs))
         f32, i32 = jnp.float32, jnp.int32
+        monitor = (None if self.monitor is None else
+                   self.monitor.init(self.shield.disturbance, self.env_params))
         return SeedState(
             learner=state, store=self.storage.init(example), env_state=env_state, obs=obs,
             explore=explore, key=k_run,
             episode=Episodes(ret=self._env_shape(f32(0.0)), length=self._env_shape(i32(0)),
                              triggers=self._env_shape(i32(0)), unsafe=self._env_shape(i32(0))),
-            cert=cert)
+            cert=cert, monitor=monitor)
 
     def _record_example(self, state, explore, obs) -> StepRecord:
         """A `StepRecord` of the right shapes (for `Storage.init`)."""
@@ -291,27 +316,42 @@ class Trainer:
         return TrainState(step=jnp.int32(0), seeds=jax.vmap(self._init_seed)(keys))
 
     # ---- one env step -----------------------------------------------------------------------
-    def _one_env(self, lstate, explore, obs, env_state, cert, keys, t, axis):
+    def _shield_now(self, shield, mon: MonitorState | None):
+        """``shield`` certifying against the seed's current box ``mon.W`` (traced) under
+        online re-calibration; ``shield`` itself otherwise."""
+        if mon is None or shield is None:
+            return shield
+        return dataclasses.replace(shield, disturbance=mon.W)
+
+    def _one_env(self, lstate, explore, obs, env_state, cert, mon, keys, t, axis):
         """Propose, shield, commit one env (the shield's certified successor, `SafeEnv.commit`);
-        ``keys``: (num_act_keys + 2, 2)."""
+        ``keys``: (num_act_keys + 2, 2). With a monitor, the action executed is the backup
+        while it says so (`Monitor.act`), and it observes the true successor."""
         env, params, learner = self.env, self.env_params, self.learner
         n = learner.num_act_keys
         proposed, explore, extras = learner.act(lstate, explore, obs, keys[:n], t)
-        action, sinfo = self.shield(env, params, env_state, proposed, learner.actor_fn(lstate),
-                                    learner.critic_fn(lstate), keys[n], axis, cert)
+        action, sinfo = self._shield_now(self.shield, mon)(
+            env, params, env_state, proposed, learner.actor_fn(lstate),
+            learner.critic_fn(lstate), keys[n], axis, cert)
+        if mon is not None:
+            action = self.monitor.act(params, env_state, action, mon)
         entered, outside = self._executed(env_state, action, sinfo.next_state)
+        if mon is not None:
+            mon, minfo = self.monitor.observe(params, env_state, action, entered, mon)
+            outside = minfo.outside
         obs2, state2, reward, terminated, truncated, info = env.commit(
             keys[n + 1], env_state, action, entered, params, self.disturbance)
         return proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, \
-            truncated, info, outside
+            truncated, info, outside, mon
 
     def _executed(self, state, action, certified):
         """``(successor, outside)`` of one env: the shield's certified successor, or the true
         system's (``outside``: it left the box the shield certified, `Monitor.check`; None
-        without a true system or a box)."""
+        without a true system or a box, and under online re-calibration, whose monitor judges
+        against the seed's current box)."""
         params = self.env_params
         entered = executed(self.true_system, state, action, params, certified)
-        if self._box is None:
+        if self._box is None or self.monitor is not None:
             return entered, None
         info = Monitor(self.env, mode="report").check(params, state, action, entered,
                                                       jnp.asarray(self._box, jnp.float32))
@@ -322,16 +362,23 @@ class Trainer:
         (`Shield.batch`, which may plan in slots); ``keys``: (N, num_act_keys + 2, 2)."""
         env, params, learner = self.env, self.env_params, self.learner
         n = learner.num_act_keys
-        lstate = seed.learner
+        lstate, mon = seed.learner, seed.monitor
         proposed, explore, extras = jax.vmap(
             lambda e, o, k: learner.act(lstate, e, o, k[:n], t))(seed.explore, seed.obs, keys)
-        action, sinfo = self.shield.batch(env, params, seed.env_state, proposed,
-                                          learner.actor_fn(lstate), learner.critic_fn(lstate),
-                                          keys[:, n], axis, seed.cert)
+        action, sinfo = self._shield_now(self.shield, mon).batch(
+            env, params, seed.env_state, proposed, learner.actor_fn(lstate),
+            learner.critic_fn(lstate), keys[:, n], axis, seed.cert)
+        if mon is not None:
+            action = jax.vmap(lambda s, a: self.monitor.act(params, s, a, mon))(
+                seed.env_state, action)
         entered, outside = jax.vmap(self._executed)(seed.env_state, action, sinfo.next_state)
+        if mon is not None:
+            mon, minfo = self.monitor.observe_batch(params, seed.env_state, action, entered,
+                                                    mon)
+            outside = minfo.outside
         stepped = jax.vmap(lambda k, s, a, s2: env.commit(k, s, a, s2, params, self.disturbance))(
             keys[:, n + 1], seed.env_state, action, entered)
-        return (proposed, explore, extras, action, sinfo) + tuple(stepped) + (outside,)
+        return (proposed, explore, extras, action, sinfo) + tuple(stepped) + (outside, mon)
 
     def _env_step(self, seed: SeedState, acc: _ChunkAcc, t, axis):
         n = self.learner.num_act_keys
@@ -339,18 +386,21 @@ class Trainer:
         key = keys[0]
         if self.num_envs is None:
             out = self._one_env(seed.learner, seed.explore, seed.obs, seed.env_state, seed.cert,
-                                keys[1:], t, axis)
+                                seed.monitor, keys[1:], t, axis)
         else:
             out = self._envs(seed, jax.vmap(lambda k: jax.random.split(k, 2 + n))(
                 jax.random.split(keys[1], self.num_envs)), t, axis)
         (proposed, explore, extras, action, sinfo, obs2, state2, reward, terminated, truncated,
-         info, outside) = out
+         info, outside, mon) = out
         unsafe = info["unsafe"]
         episode, acc = self._step_episodes(seed.episode, acc, reward, sinfo, unsafe,
                                            terminated | truncated)
         if outside is not None:
             acc = acc.replace(model_outside=acc.model_outside
                               + jnp.sum(outside.astype(jnp.int32)))
+        if seed.monitor is not None:       # the steps just executed under a forced backup
+            forced = seed.monitor.backup_only.astype(jnp.int32) * (self.num_envs or 1)
+            acc = acc.replace(model_backup=acc.model_backup + forced)
         record = StepRecord(
             obs=seed.obs, proposed=proposed, action=action, reward=reward,
             cost=unsafe.astype(jnp.float32), next_obs=info["final_obs"], terminated=terminated,
@@ -362,17 +412,18 @@ class Trainer:
             record = record.replace(actor_action=actor_action, actor_triggered=actor_triggered)
         store = self.learner.record(self.storage, seed.store, record)
         seed = seed.replace(store=store, env_state=state2, obs=obs2, explore=explore, key=key,
-                            episode=episode, cert=sinfo.certificate)
+                            episode=episode, cert=sinfo.certificate, monitor=mon)
         return seed, acc
 
     def _check_actor(self, seed: SeedState):
         """``(actor_fn(obs), the actor_check's trigger flag)`` at the seed's current env
         state(s), before the step."""
         pi = self.learner.actor_fn(seed.learner)
+        check = self._shield_now(self.actor_check, seed.monitor)
 
         def one(env_state, obs):
             action = pi(obs)
-            _, info = self.actor_check(self.env, self.env_params, env_state, action)
+            _, info = check(self.env, self.env_params, env_state, action)
             return action, info.triggered
 
         if self.num_envs is None:
@@ -437,7 +488,8 @@ class Trainer:
             plan_score=jnp.float32(0.0), planned=i32(0), no_slot=i32(0), plan_rejected=i32(0),
             losses={k: Mean.zero() for k in learner.metric_names}, fallback_time_limited=i32(0),
             shield={k: Mean.zero() for k in getattr(self.shield, "metric_names", ())},
-            model_outside=None if self._box is None else i32(0))
+            model_outside=None if self._box is None else i32(0),
+            model_backup=None if self.monitor is None else i32(0))
         first_block_end = (cfg.warmup_steps // U + 1) * U     # first block end > warmup
 
         def update(s, phase):
@@ -473,7 +525,8 @@ class Trainer:
         def run_eval(seed):
             key, k_eval = jax.random.split(seed.key)
             out = episode_batch(self.env, self.env_params, learner.actor_fn(seed.learner),
-                                learner.critic_fn(seed.learner), k_eval, self.shield,
+                                learner.critic_fn(seed.learner), k_eval,
+                                self._shield_now(self.shield, seed.monitor),
                                 cfg.eval_episodes, outer_axes=axis,
                                 true_system=self.true_system)
             return seed.replace(key=key), summarize(*out)
@@ -493,6 +546,8 @@ class Trainer:
             train_no_slot=acc.no_slot, train_plan_rejected=acc.plan_rejected,
             train_fallback_time_limited=acc.fallback_time_limited,
             train_model_outside=acc.model_outside,
+            train_model_backup=acc.model_backup,
+            model_W=None if seed.monitor is None else seed.monitor.W,
             plan_first_certified=jnp.where(plan_ok, acc.plan_certified / planned, nan),
             plan_score=jnp.where(plan_ok, acc.plan_score / planned, nan),
             learner={k: acc.losses[k].value() for k in learner.metric_names},
@@ -544,21 +599,38 @@ class Trainer:
         lstate = jax.tree_util.tree_map(lambda x: x[seed], state.seeds.learner)
         return self.learner.actor_fn(lstate), self.learner.critic_fn(lstate)
 
+    def shield_of(self, state: TrainState, seed: int = 0, shield=None):
+        """The shield seed index ``seed`` trained behind, with every option: ``self.shield``,
+        certifying against the seed's re-calibrated box (``state.seeds.monitor.W``, as a tuple)
+        under online re-calibration. ``shield`` a name other than this shield's: that shield
+        from the config with the same certification options and box
+        (`registry.make_shield(config, name)`); a shield object: used as it is."""
+        if shield is not None and not isinstance(shield, str):
+            return shield
+        own = (self.shield if shield is None or shield == self.shield.name
+               else make_shield(self.config, shield))
+        box = self.seed_box(state, seed)
+        if box is None or getattr(own, "disturbance", None) is None:
+            return own
+        return dataclasses.replace(own, disturbance=box)
+
+    def seed_box(self, state: TrainState, seed: int = 0) -> tuple | None:
+        """The box seed index ``seed``'s shield certifies against in ``state`` under online
+        re-calibration (a tuple of ``disturbance_dim`` float32 values); None without it."""
+        if self.monitor is None:
+            return None
+        return tuple(float(w) for w in np.asarray(state.seeds.monitor.W[seed], np.float32))
+
     def evaluate(self, state: TrainState, key, seed: int = 0, episodes: int | None = None,
                  shield=None, planner=None) -> dict:
         """`dmps_jax.train.evaluate.evaluate` of one seed's agent with this trainer's env and
-        its own shield object (``self.shield``, with every option it trained with: continuous
-        time, disturbance, planner and slots). Overrides change only what they name:
-        ``shield`` a name other than this shield's builds that shield from the config with the
-        same certification options (`registry.make_shield(config, name)`), a shield object is
-        used as it is; ``planner`` replaces the planner of a planning shield. The result's
-        ``"shield"`` describes the shield used."""
+        the shield it trained behind (`shield_of`: every option, continuous time, disturbance
+        or re-calibrated box, planner and slots). Overrides change only what they name:
+        ``shield`` a name or object (`shield_of`); ``planner`` replaces the planner of a
+        planning shield. The result's ``"shield"`` describes the shield used."""
         from dmps_jax.train.evaluate import evaluate
         pi_fn, q_fn = self.agent_fns(state, seed)
-        if shield is None or shield == self.shield.name:
-            shield = self.shield
-        elif isinstance(shield, str):
-            shield = make_shield(self.config, shield)
+        shield = self.shield_of(state, seed, shield)
         return evaluate(self.env, self.env_params, pi_fn, q_fn, key, shield=shield,
                         episodes=episodes or self.config.eval_episodes, planner=planner,
                         true_system=self.true_system)
@@ -579,7 +651,8 @@ def make_train(config: TrainConfig, env=None, env_params=None, mesh=None) -> Tra
         env_params = env.default_params()
     learner, storage = make_learner(config, env)
     return Trainer(config, env, env_params, learner, storage, make_shield(config),
-                   make_actor_check(config), mesh=mesh, true_system=make_true_system(config))
+                   make_actor_check(config), mesh=mesh, true_system=make_true_system(config),
+                   monitor=make_monitor(config, env, env_params))
 
 
 def seed_keys(seeds) -> jax.Array:

@@ -77,20 +77,16 @@ def write_run_pictures(run_dir, trainer, state, seeds) -> Path | None:
     `dmps_jax.envs.system.System`)."""
     pi_fn, q_fn = trainer.agent_fns(state, 0)
     return _episode_picture(run_dir, trainer.config, trainer.env, trainer.env_params, pi_fn,
-                            q_fn, trainer.shield, seeds[0], trainer.true_system)
+                            q_fn, trainer.shield_of(state, 0), seeds[0], trainer.true_system)
 
 
 def redraw_run_picture(run_dir) -> Path | None:
     """``plots/episode.png`` of a finished run drawn again from its last checkpoint (the first
     seed), as `write_run_pictures` draws it: for a run made before a change of the drawing."""
-    from dmps_jax.train import results as R
     from dmps_jax.train import runner
-    from dmps_jax.train.registry import make_shield, make_true_system
 
-    seed = R.read_json(Path(run_dir) / runner.RUN_FILE).get("seeds", [0])[0]
-    env, params, pi_fn, q_fn, config = runner.load_agent(run_dir, seed=seed)
-    return _episode_picture(run_dir, config, env, params, pi_fn, q_fn, make_shield(config),
-                            seed, make_true_system(config))
+    trainer, state, _, seeds, _ = runner.load_state(run_dir)
+    return write_run_pictures(run_dir, trainer, state, seeds)
 
 
 def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed, true_system):

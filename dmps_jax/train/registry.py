@@ -261,6 +261,17 @@ def make_true_system(config):
     return make_true(config.true_system)[0]
 
 
+def make_monitor(config, env, params):
+    """The online re-calibration of ``config.recalibrate`` (`dmps_jax.shield.monitor.Monitor`
+    in ``"widen"`` mode, ``factor = config.calibrate_factor``, ``w_max`` the env's
+    `brake_limit`), or None."""
+    if not config.recalibrate:
+        return None
+    from dmps_jax.shield.monitor import Monitor, brake_limit
+    return Monitor(env, mode="widen", factor=float(config.calibrate_factor),
+                   w_max=tuple(float(w) for w in brake_limit(env, params)))
+
+
 def calibration(config):
     """The `dmps_jax.shield.calibrate.Calibration` of a run with ``config.calibrate > 0``:
     residuals of ``config.calibrate`` transitions of the true system (random proposals through
@@ -289,10 +300,13 @@ def _calibrate(preset: str, transitions: int, factor: float):
 def shield_disturbance(config):
     """The box the config's mps / dmps shields certify against: the calibrated ``W`` (a tuple
     of float32 values, `calibration`), else ``config.disturbance`` (None when 0: the
-    deterministic model)."""
+    deterministic model; with ``recalibrate`` 0.0, a robust box to widen; the trainer's
+    `make_monitor` carries it from there)."""
     cal = calibration(config)
     if cal is not None:
         return tuple(float(w) for w in cal.W)
+    if config.recalibrate:
+        return float(config.disturbance)
     return config.disturbance or None
 
 

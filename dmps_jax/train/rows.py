@@ -71,6 +71,9 @@ def train_rows(metrics, seeds: Sequence[int]) -> list[dict]:
                 int(np.asarray(metrics.train_fallback_time_limited[i]))}),
             **({} if getattr(metrics, "train_model_outside", None) is None else
                {"model_outside": int(np.asarray(metrics.train_model_outside[i]))}),
+            **({} if getattr(metrics, "model_W", None) is None else
+               {"model_W": [float(w) for w in np.asarray(metrics.model_W[i])],
+                "model_backup": int(np.asarray(metrics.train_model_backup[i]))}),
             "episodes": int(mask[i].sum()),
             "episode_cost": (float(np.mean(cost[i][mask[i]])) if mask[i].any() else None),
             "reasons": {name: int(reasons[i, j]) for j, name in enumerate(REASONS)},

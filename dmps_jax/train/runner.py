@@ -836,6 +836,8 @@ def _finish(ses: _Session, signals: DeferredSignals, t_start: float) -> RunResul
     if trainer.true_system is not None:
         info["true_system"] = trainer.true_system.name
         info["shield"] = run_info["shield"]
+    if trainer.monitor is not None:
+        info["recalibration"] = recalibration_record(trainer, ses.state, seeds)
     with writing(f"the results of {run_dir}"):
         summary = write_results(run_dir, config, seeds, info, trainer.env, trainer.env_params)
         from dmps_jax.train.plots import write_run_pictures
@@ -893,6 +895,21 @@ def resume(run_dir: str | os.PathLike, **kwargs) -> RunResult:
 # ------------------------------------------------------------------------------------------
 # loading a trained agent back
 # ------------------------------------------------------------------------------------------
+def recalibration_record(trainer, state, seeds) -> dict:
+    """Where online re-calibration left each seed (`dmps_jax.shield.monitor.MonitorState`):
+    ``{"factor", "w_max", "seeds": {seed: {"W", "worst", "outside_steps",
+    "first_outside_step", "backup_only"}}}`` (the summary's ``recalibration``)."""
+    mon = trainer.monitor
+    m = jax.tree_util.tree_map(np.asarray, state.seeds.monitor)
+    return {"factor": mon.factor, "w_max": [float(w) for w in mon.w_max],
+            "seeds": {str(s): {"W": [float(w) for w in m.W[i]],
+                               "worst": [float(w) for w in m.worst[i]],
+                               "outside_steps": int(m.violations[i]),
+                               "first_outside_step": int(m.first[i]),
+                               "backup_only": bool(m.backup_only[i])}
+                      for i, s in enumerate(seeds)}}
+
+
 def load_state(run_dir: str | os.PathLike, step: int | None = None):
     """``(trainer, state, config, seeds, step)`` from a run's checkpoint: ``step``, or by default
     the newest intact one (damaged ones are reported on stderr and skipped, not moved).
@@ -930,7 +947,9 @@ def load_agent(run_dir: str | os.PathLike, seed: int = 0, step: int | None = Non
     ready for `dmps_jax.train.evaluate.evaluate`. Pass it the run's own shield,
     ``dmps_jax.train.registry.make_shield(config)`` (with all its options: a robust or
     continuous-time run keeps its certification); a shield *name* there means the plain
-    sample-time shield."""
+    sample-time shield. A run that re-calibrated online (``config.recalibrate``) certifies
+    with each seed's own box: take the shield from `load_state`'s trainer,
+    ``trainer.shield_of(state, index)`` (as `evaluate_agent` does)."""
     from dmps_jax.envs.registry import make
 
     trainer, state, config, seeds, _ = load_state(run_dir, step)
@@ -945,20 +964,22 @@ def evaluate_agent(run_dir: str | os.PathLike, seed: int = 0, shield=None,
                    episodes: int = 10, key: int | jax.Array = 0, planner=None,
                    step: int | None = None) -> dict:
     """Evaluate a trained seed with `dmps_jax.train.evaluate.evaluate` through the shield the
-    run trained with, rebuilt from its config with every option (`registry.make_shield`:
-    planner, planner slots, continuous time, disturbance or calibrated box), on the run's true
+    run trained with, rebuilt with every option (`Trainer.shield_of`: planner, planner slots,
+    continuous time, disturbance, calibrated or re-calibrated box), on the run's true
     system when it trained on one (``config.true_system``; the result's ``"system"``).
     Overrides change only what they name: ``shield`` a name ("dmps", "mps", "none") swaps the
     shield and keeps the run's certification options (a dmps shield gets the run's planner
     fields), a shield object is used as it is; ``planner`` replaces the dmps planner. The
     result's ``"shield"`` describes the shield used."""
     from dmps_jax.train.evaluate import evaluate
-    from dmps_jax.train.registry import make_shield, make_true_system
 
-    env, params, pi_fn, q_fn, config = load_agent(run_dir, seed, step)
-    if shield is None or isinstance(shield, str):
-        shield = make_shield(config, shield)
+    trainer, state, _, seeds, _ = load_state(run_dir, step)
+    if seed not in seeds:
+        raise ValueError(f"seed {seed} is not in this run (seeds {seeds})")
+    index = seeds.index(seed)
+    pi_fn, q_fn = trainer.agent_fns(state, index)
     if isinstance(key, (int, np.integer)):
         key = jax.random.PRNGKey(int(key))
-    return evaluate(env, params, pi_fn, q_fn, key, shield=shield, episodes=episodes,
-                    planner=planner, true_system=make_true_system(config))
+    return evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, key,
+                    shield=trainer.shield_of(state, index, shield), episodes=episodes,
+                    planner=planner, true_system=trainer.true_system)

@@ -59,6 +59,8 @@ def summarize(evals: Sequence[Mapping], trains: Sequence[Mapping], seeds: Sequen
         row["train_plan_rejected_total"] = int(sum(r.get("plan_rejected", 0) for r in tr))
         if any("model_outside" in r for r in tr):     # a run on a mismatched true system
             row["train_model_outside_total"] = int(sum(r.get("model_outside", 0) for r in tr))
+        if any("model_backup" in r for r in tr):      # ... that re-calibrated online
+            row["train_model_backup_total"] = int(sum(r.get("model_backup", 0) for r in tr))
         row["train_episodes"] = int(sum(r["episodes"] for r in tr))
         costs = [(r["episode_cost"], r["episodes"]) for r in tr if r["episode_cost"] is not None]
         n_ep = sum(n for _, n in costs)
@@ -136,6 +138,14 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
                      + ("" if outside is None else
                         f"; {outside:.0f} training steps per seed left the certified box")
                      + " (docs/model_error.md)")
+        lines.append("")
+    recal = summary.get("recalibration")
+    if recal:
+        boxes = "; ".join(f"seed {s}: [{', '.join(f'{w:.3g}' for w in r['W'])}]"
+                          + (", backup only (past w_max)" if r["backup_only"] else "")
+                          for s, r in recal["seeds"].items())
+        lines.append(f"**re-calibrated online** (factor {recal['factor']:g} x the worst "
+                     f"residual seen): the boxes at the end, {boxes}")
         lines.append("")
     invalid = (summary.get("mean") or {}).get("train_invalid_total")
     if invalid:
