@@ -216,77 +216,10 @@ class SafeEnv:
         del state, params
         return jnp.array(True)
 
-    # ---- robust certification under a bounded disturbance (`dmps_jax.envs.robust`) ------
-    #: length of `agent_vector`, the state components an additive disturbance acts on; 0 where
-    #: robust certification is not available (mjx-reacher; a user's `System` without the bounds)
+    #: length of the agent's state vector an additive disturbance acts on, and the flag of the
+    #: optional robust capability: 0 here, > 0 for an env that is also a
+    #: `dmps_jax.envs.robust.RobustEnv` (its methods: ``docs/robust.md``)
     disturbance_dim: ClassVar[int] = 0
-
-    def _no_robust(self):
-        return NotImplementedError(
-            f"{self.name}: robust certification under a disturbance is not available for this "
-            f"env (docs/robust.md lists the supported ones); use disturbance=None")
-
-    def agent_vector(self, state: Any) -> Array:
-        """(disturbance_dim,) float32: the agent's state components the disturbance acts on."""
-        raise self._no_robust()
-
-    def with_agent_vector(self, state: Any, x: Array) -> Any:
-        """``state`` with its agent components replaced by ``x`` (inverse of `agent_vector`)."""
-        raise self._no_robust()
-
-    def disturb(self, state: Any, w: Array) -> Any:
-        """The disturbed state: ``agent_vector(state) + w`` in float32 (hazards and the step
-        counter are not disturbed). The disturbed model's step is ``disturb(dynamics(s, a), w)``
-        with ``|w_j| <= W_j``."""
-        x = self.agent_vector(state)
-        return self.with_agent_vector(state, x + jnp.asarray(w, x.dtype))
-
-    def disturbance_relations(self, W, params: EnvParams) -> list[str]:
-        """Violated relations between a concrete disturbance box ``W`` (NumPy float64) and
-        ``params``; one message each (e.g. the disturbance must not outrun the brake)."""
-        del W, params
-        return []
-
-    def box_step(self, lo: Any, hi: Any, action: Array, W: Array, params: EnvParams):
-        """``(lo', hi')``: a box containing ``disturb(dynamics(s, action), w)`` for every state
-        ``s`` of the box ``[lo, hi]`` (two states equal but for `agent_vector`) and every
-        ``|w| <= W``."""
-        raise self._no_robust()
-
-    def box_backup_step(self, lo: Any, hi: Any, W: Array, params: EnvParams):
-        """As `box_step`, in closed loop with the backup: a box containing
-        ``disturb(dynamics(s, backup_action(s)), w)`` for every ``s`` of the box and ``|w| <=
-        W``."""
-        raise self._no_robust()
-
-    def box_is_safe(self, lo: Any, hi: Any, params: EnvParams) -> Array:
-        """True only if every state of the box ``[lo, hi]`` passes `is_safe`."""
-        raise self._no_robust()
-
-    def box_is_stable(self, lo: Any, hi: Any, W: Array, params: EnvParams) -> Array:
-        """The robust stable set: True only if every state of the box is safe and, for every
-        disturbance sequence in ``W``, the backup keeps it safe until the episode ends (its time
-        limit ``params.max_steps``), with `box_backup_step` of a stable box stable again one
-        step later (robustly invariant over the episode), or every state of the box ends the
-        episode itself (mount-car's goal, where success terminates it; ``docs/robust.md``)."""
-        raise self._no_robust()
-
-    def _monotone_image(self, lo: Any, hi: Any, f, scale_fn, params: EnvParams):
-        """``(flo, fhi, xlo, xhi)``: the states ``f(lo)``, ``f(hi)`` and padded agent vectors
-        enclosing ``agent_vector(f(s))`` for every ``s`` of the box, for a map ``f`` that is
-        monotone (non-decreasing in every component) over the reals; ``scale_fn(x_lo, x_hi,
-        fx_lo, fx_hi, params)`` bounds the magnitudes involved per component (the float32 pad,
-        `dmps_jax.envs.robust.pad`)."""
-        from dmps_jax.envs.robust import pad
-        flo, fhi = f(lo), f(hi)
-        xl, xh = self.agent_vector(flo), self.agent_vector(fhi)
-        scale = scale_fn(self.agent_vector(lo), self.agent_vector(hi), xl, xh, params)
-        xl, xh = pad(jnp.minimum(xl, xh), jnp.maximum(xl, xh), scale)
-        return flo, fhi, xl, xh
-
-    def _box_out(self, flo: Any, fhi: Any, xl: Array, xh: Array, W: Array):
-        """The disturbed box ``(fl(xl - W), fl(xh + W))`` as two states."""
-        return self.with_agent_vector(flo, xl - W), self.with_agent_vector(fhi, xh + W)
 
     def param_ranges(self) -> dict[str, tuple[float, float]]:
         """The tested range ``(low, high)`` (inclusive, every element of an array field) of each

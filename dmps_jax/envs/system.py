@@ -48,7 +48,7 @@ from typing import Any, Callable, Optional
 import jax.numpy as jnp
 
 from dmps_jax.envs.base import SafeEnv, all_finite
-from dmps_jax.envs.robust import REL_PAD
+from dmps_jax.envs.robust import REL_PAD, RobustEnv, not_robust
 
 
 def _boolean_scalar(name: str, value):
@@ -71,7 +71,7 @@ def _missing(name):
 
 
 @dataclasses.dataclass(frozen=True)
-class System(SafeEnv):
+class System(RobustEnv, SafeEnv):
     """A user-defined deterministic system for the shields (see the module docstring)."""
 
     dynamics_fn: Callable[[Any, Any, Any], Any] = None
@@ -132,7 +132,7 @@ class System(SafeEnv):
     def agent_vector(self, state):
         state = jnp.asarray(state)
         if not self.disturbance_dim:
-            raise self._no_robust()
+            raise not_robust(self)
         if state.shape != (self.disturbance_dim,):
             raise ValueError(f"System: robust certification needs a state of shape "
                              f"({self.disturbance_dim},), got {state.shape}")

@@ -1,7 +1,7 @@
 """Calibrating the disturbance box ``W`` of a robust shield from data of the real system.
 
 The robust shields (``disturbance=W``, ``docs/robust.md``) certify against every additive
-residual ``|x' - f(s, a)|_j <= W_j`` on the agent's state vector (`SafeEnv.agent_vector`), where
+residual ``|x' - f(s, a)|_j <= W_j`` on the agent's state vector (`RobustEnv.agent_vector`), where
 ``f`` is the env's model and ``x'`` the real successor. This module measures those residuals on
 transitions of the real system and turns them into a box with a stated meaning:
 
@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.robust import not_robust
 
 METHODS = ("max", "conformal")
 
@@ -85,7 +86,7 @@ def residuals(env: SafeEnv, params: EnvParams, states: Any, actions, next_states
     from the model's successor by more than ``tol`` (the additive model does not cover it), or
     if a residual is not finite."""
     if not env.disturbance_dim:
-        raise env._no_robust()
+        raise not_robust(env)
     actions = jnp.asarray(actions, jnp.float32)
 
     @jax.jit

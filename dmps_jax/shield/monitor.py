@@ -11,7 +11,7 @@ monitor checks exactly that on every executed step, from what was observed:
     observed = ...                                          # the real successor (before reset)
     mon, minfo = monitor.observe(params, state, action, observed, mon)
 
-A step is *outside* when the observed successor's agent vector (`SafeEnv.agent_vector`) leaves
+A step is *outside* when the observed successor's agent vector (`RobustEnv.agent_vector`) leaves
 ``[lo, hi] = box_step(state, state, action, W)`` in any component, or any other state field
 (hazards, step counter) differs from the model's successor: both break the additive-disturbance
 assumption the certificate rests on. Outside steps are counted (`MonitorState.violations`) and
@@ -45,6 +45,7 @@ import numpy as np
 from flax import struct
 
 from dmps_jax.envs.base import EnvParams, SafeEnv
+from dmps_jax.envs.robust import not_robust
 
 Array = jax.Array
 MODES = ("backup", "widen", "report")
@@ -88,7 +89,7 @@ class MonitorInfo:
 def brake_limit(env: SafeEnv, params: EnvParams) -> np.ndarray:
     """The largest disturbance box the dynamic benchmarks' robust certification supports
     (host side, float32 ``(disturbance_dim,)``): speed components ``max_act dt / 2`` rounded
-    down to float32 (the shields refuse a faster disturbance, `SafeEnv.disturbance_relations`),
+    down to float32 (the shields refuse a faster disturbance, `RobustEnv.disturbance_relations`),
     positions and
     headings unbounded (``inf``). ``ValueError`` for an env without point or car agent."""
     if not hasattr(env, "car"):
@@ -125,7 +126,7 @@ class Monitor:
         if not float(self.factor) >= 1.0:
             raise ValueError(f"Monitor: factor must be >= 1 (it widens), got {self.factor}")
         if not self.env.disturbance_dim:
-            raise self.env._no_robust()
+            raise not_robust(self.env)
         if self.w_max is not None and len(self.w_max) != self.env.disturbance_dim:
             raise ValueError(f"Monitor: w_max needs {self.env.disturbance_dim} entries, got "
                              f"{len(self.w_max)}")

@@ -1,10 +1,10 @@
 """Robust recoverability under a bounded additive disturbance: interval reachability of the backup.
 
 `certify_box(env, params, lo, hi, W)` certifies every state of the box ``[lo, hi]`` (two states
-of the env's pytree type, equal but for the agent's vector, `SafeEnv.agent_vector`) against every
+of the env's pytree type, equal but for the agent's vector, `RobustEnv.agent_vector`) against every
 disturbance sequence in the box ``W`` (half widths, a traced float32 array): the box is safe
-(`SafeEnv.box_is_safe`) and its closed-loop backup enclosure (`SafeEnv.box_backup_step`, the
-disturbance added every step) reaches the robust stable set (`SafeEnv.box_is_stable`) within
+(`RobustEnv.box_is_safe`) and its closed-loop backup enclosure (`RobustEnv.box_backup_step`, the
+disturbance added every step) reaches the robust stable set (`RobustEnv.box_is_stable`) within
 ``horizon`` steps, every enclosure safe on the way. `check_recoverable_robust` certifies the
 successor box of a state under an action: ``disturb(dynamics(state, action), w)`` for every
 ``|w| <= W``. The reasons are those of `dmps_jax.shield.recoverable`. Pure, jittable, vmappable;
@@ -72,7 +72,7 @@ def certify_box(env: SafeEnv, params: EnvParams, lo: Any, hi: Any, W: jax.Array,
 
 def _stable_without_time_limit(env: SafeEnv, params: EnvParams, lo: Any, hi: Any,
                                W: jax.Array) -> jax.Array:
-    """`SafeEnv.box_is_stable` of the box with the episode's time limit lifted
+    """`RobustEnv.box_is_stable` of the box with the episode's time limit lifted
     (``params.max_steps`` set to `MAX_STEPS_COUNT`, the step counter's saturation: the
     remaining horizon as long as the counter can count). True when the stable set's invariance
     does not rest on the episode ending: road / road2d's speed set, mount-car's goal, a user's

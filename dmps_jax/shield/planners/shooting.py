@@ -59,7 +59,7 @@ planner instance on CPU. The samples only steer the search, never safety.
 Robust planning: ``plan(..., disturbance=W)`` (W the half widths of an additive disturbance box,
 may be traced) certifies each candidate's look-ahead *boxes* instead of its nominal states: the
 box ``X_{i+1}`` encloses ``disturb(dynamics(s, a_i), w)`` for every ``s`` in ``X_i`` and ``|w| <=
-W`` (`SafeEnv.box_step`, ``X_0 = {state}``), and each is certified with
+W`` (`RobustEnv.box_step`, ``X_0 = {state}``), and each is certified with
 `dmps_jax.shield.robust.certify_box`; the returned first action is then certified for every
 disturbance. Rewards and the critic still follow the nominal look-ahead (``docs/robust.md``).
 """

@@ -1,0 +1,46 @@
+"""The envs' optional capabilities: robust certification is a mixin (`RobustEnv`), not methods
+of `SafeEnv` that raise. Claims: `SafeEnv` has none of the robust methods; every benchmark is a
+`RobustEnv` with ``disturbance_dim > 0`` and its family's pieces in `dmps_jax.envs.robust`; an
+env without the capability (the MJX reacher, a `System` without box bounds) is refused by the
+robust shield with the one ``NotImplementedError``."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import pytest
+
+from dmps_jax.envs.base import SafeEnv
+from dmps_jax.envs.registry import BENCHMARKS, make
+from dmps_jax.envs.robust import RobustEnv, disturbance_box, supports_robust
+
+
+ROBUST_METHODS = ("agent_vector", "with_agent_vector", "disturb", "box_step", "box_backup_step",
+                  "box_is_safe", "box_is_stable", "_monotone_image", "_box_out")
+
+
+def test_safe_env_has_no_robust_methods():
+    assert not [m for m in ROBUST_METHODS if hasattr(SafeEnv, m)]
+    assert SafeEnv.disturbance_dim == 0
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_every_benchmark_is_robust_by_its_familys_mixin(name):
+    env, params = make(name)
+    assert isinstance(env, RobustEnv) and supports_robust(env) and env.disturbance_dim > 0
+    family = {c.__module__ for c in type(env).__mro__ if c.__module__.startswith(
+        "dmps_jax.envs.robust.")}
+    assert family, type(env).__mro__
+    assert disturbance_box(env, 0.0, params).shape == (env.disturbance_dim,)
+
+
+def test_an_env_without_the_capability_is_refused_with_one_error():
+    from dmps_jax.envs.system import make_system
+    plain = make_system(lambda s, a, p: s + a, lambda s, p: jnp.all(jnp.abs(s) < 1),
+                        lambda s, p: jnp.all(s == 0), lambda s, p: -s, action_dim=1)
+    assert isinstance(plain, RobustEnv) and not supports_robust(plain)
+    with pytest.raises(NotImplementedError, match="robust certification .* not available"):
+        disturbance_box(plain, 0.1)
+    from dmps_jax.envs.mjx_reacher import MjxReacher
+    reacher = MjxReacher()
+    assert not isinstance(reacher, RobustEnv) and not supports_robust(reacher)
+    with pytest.raises(NotImplementedError, match="robust certification .* not available"):
+        disturbance_box(reacher, 0.1)
