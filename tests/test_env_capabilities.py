@@ -44,3 +44,16 @@ def test_an_env_without_the_capability_is_refused_with_one_error():
     assert not isinstance(reacher, RobustEnv) and not supports_robust(reacher)
     with pytest.raises(NotImplementedError, match="robust certification .* not available"):
         disturbance_box(reacher, 0.1)
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_continuous_time_pieces_come_from_the_familys_module(name):
+    """The gate, obstacle and box tasks judge the motion between samples with their family's
+    mixin of `dmps_jax.envs.continuous`; road, road2d and mount-car (convex safe sets, linear
+    motion) keep `SafeEnv`'s default."""
+    env, _ = make(name)
+    where = type(env).is_safe_between.__module__
+    if name in ("road", "road2d", "mount-car"):
+        assert type(env).is_safe_between is SafeEnv.is_safe_between
+    else:
+        assert where.startswith("dmps_jax.envs.continuous."), where

@@ -47,7 +47,7 @@ from flax import struct
 
 from dmps_jax.envs.base import Array, EnvParams, SafeEnv, all_finite, next_step_count
 from dmps_jax.envs.borders import REL_MARGIN
-from dmps_jax.envs.continuous import segment_clear_of_box
+from dmps_jax.envs.continuous.static import BoxContinuous
 from dmps_jax.envs.robust.static import (BoxRobust, MountainCarRobust, Road2dRobust,
                                          RoadRobust)
 
@@ -232,7 +232,7 @@ class StaticEnv(SafeEnv):
 # ====================================================================================
 
 @dataclasses.dataclass(frozen=True)
-class _BoxEnv(BoxRobust, StaticEnv):
+class _BoxEnv(BoxRobust, BoxContinuous, StaticEnv):
     """Shared by obstacle and obstacle2: the unsafe set is the closed box ``box``
     ``(x0, x1, y0, y1)``, the reference stable set is ``|vx| < 1e-3 and |vy| < 1e-3``."""
 
@@ -271,15 +271,6 @@ class _BoxEnv(BoxRobust, StaticEnv):
     def _reference_stable_x(self, x):
         return (jnp.abs(x[2]) < self.stable_speed) & (jnp.abs(x[3]) < self.stable_speed)
 
-    def is_safe_between(self, state, next_state, params):
-        """Both samples safe and the straight segment between the two positions (the Euler
-        motion ``p + s pos_gain v dt``, s in [0, 1]) provably misses the closed box: an exact
-        separating-axis test (`dmps_jax.envs.continuous.segment_clear_of_box`) with a float32
-        margin on the oblique axis. The velocity is not part of the hazard."""
-        pa, pb = state.x[:2], next_state.x[:2]
-        scale = jnp.maximum(jnp.max(jnp.abs(pa)), jnp.max(jnp.abs(pb)))
-        return (self.is_safe(state, params) & self.is_safe(next_state, params)
-                & segment_clear_of_box(pa, pb, self.box, scale))
 
 @dataclasses.dataclass(frozen=True)
 class Obstacle(_BoxEnv):

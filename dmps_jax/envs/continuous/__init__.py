@@ -9,6 +9,12 @@ old velocity, the car along its old heading at its old speed, the static point t
 building blocks of those predicates; each returns True only when it *proves* the property, and
 an inconclusive bound counts as not safe. Derivation and limits: ``docs/continuous_time.md``.
 
+Each env family's predicates live in their own module and the env classes compose them as
+mixins: `dmps_jax.envs.continuous.dynamic` (the dynamic benchmarks' `is_safe_between` and
+`rests_clear`), ``.gates`` and ``.obstacles`` (the pieces against rings and orbiting obstacles),
+``.static`` (obstacle and obstacle2's box); the other envs keep `SafeEnv`'s default (both end
+points safe: exact where the safe set is convex and the motion linear).
+
 Pieces with static shapes: the step ``t in [0, 1]`` (in units of ``dt``) is cut into `PIECES`
 equal pieces on a grid of ``PIECES + 1`` instants; the per-instant quantities (positions,
 distances, angles) are computed once on the grid and each piece's bound uses its two end
