@@ -57,3 +57,21 @@ def test_continuous_time_pieces_come_from_the_familys_module(name):
         assert type(env).is_safe_between is SafeEnv.is_safe_between
     else:
         assert where.startswith("dmps_jax.envs.continuous."), where
+
+
+def test_gate_benchmarks_are_their_table_rows():
+    """Each gate benchmark is its `GATE_BENCHMARKS` row composed with the gate task and its
+    agent's robust mixin: the constants come from the row, the agent from its kinematics."""
+    from dmps_jax.envs.dynamics import CAR, POINT
+    from dmps_jax.envs.gates import GATE_BENCHMARKS, _GateEnv
+    from dmps_jax.envs.robust.dynamic import AGENT_ROBUST
+    for row in GATE_BENCHMARKS:
+        env, params = make(row.name)
+        cls = type(env)
+        assert cls.__name__ == row.reference_class and cls.__bases__ == (
+            AGENT_ROBUST[row.kinematics.name], _GateEnv)
+        assert env.kinematics is row.kinematics and env.car == (row.kinematics is CAR)
+        assert env.backup_horizon == row.backup_horizon and env.n_hazards == len(row.rings)
+        assert env.obs_dim == (4 if row.kinematics is POINT else 6) + 2 * len(row.rings)
+        assert [tuple(map(float, r)) for r in zip(params.inner_radii, params.outer_radii)] \
+            == [tuple(float(jnp.float32(v)) for v in r) for r in row.rings]

@@ -18,6 +18,7 @@ opening) or the 6 obstacle angles on their orbits (dynamic-obstacles).
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 from typing import ClassVar
@@ -149,6 +150,125 @@ def car_brake(pose5: Array, dt, max_act) -> Array:
     return jnp.stack([u, u])
 
 
+# ------------------------------------------------------------------ the agents as components
+
+
+class Kinematics(abc.ABC):
+    """An agent of the dynamic benchmarks (`POINT`, `CAR`): its state's layout and its part of
+    the env contract, given the hazards' new angles and step count by the env. Stateless and
+    hashable (a class attribute of the env, ``DynamicEnv.kinematics``)."""
+
+    #: ``"point"`` or ``"car"``
+    name: ClassVar[str]
+    #: length of the observation's agent head
+    head_dim: ClassVar[int]
+
+    @abc.abstractmethod
+    def pos(self, state) -> Array:
+        """(2,) position."""
+
+    @abc.abstractmethod
+    def speed_small(self, state, params) -> Array:
+        """The reference ``stable`` speed test."""
+
+    @abc.abstractmethod
+    def brake(self, state, params) -> Array:
+        """The backup's brake action, in [-1, 1]^2."""
+
+    @abc.abstractmethod
+    def move_out(self, state, params, out_actions) -> Array:
+        """The backup's move-out action, in [-1, 1]^2 (``out_actions``: the env's
+        ``car_out_actions``, for ``omega > 0`` and ``omega <= 0``)."""
+
+    @abc.abstractmethod
+    def initial(self, key_heading: Array, pos: Array, hazard: Array, steps: Array):
+        """An episode's first state at rest at ``pos`` (``key_heading``: the car's heading)."""
+
+    @abc.abstractmethod
+    def step(self, state, act: Array, hazard: Array, steps: Array, params):
+        """The agent's Euler step under the physical input ``act``, with the hazards' and the
+        step counter's new values."""
+
+    @abc.abstractmethod
+    def head(self, state, params) -> Array:
+        """The observation's agent head (``head_dim``,)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Point(Kinematics):
+    """The double integrator (`PointState`, `double_integrator`); head ``[p / high_pos,
+    v / max_vel]``."""
+
+    name: ClassVar[str] = "point"
+    head_dim: ClassVar[int] = 4
+
+    def pos(self, state):
+        return state.pos
+
+    def speed_small(self, state, params):
+        return point_speed_small(state.vel, params.stable_speed)
+
+    def brake(self, state, params):
+        return point_brake(state.vel, params.dt, params.max_act)
+
+    def move_out(self, state, params, out_actions):
+        del out_actions
+        return point_move_out(state.pos, params.dt, params.max_act)
+
+    def initial(self, key_heading, pos, hazard, steps):
+        del key_heading
+        return PointState(pos=pos, vel=jnp.zeros(2, jnp.float32), hazard=hazard, steps=steps)
+
+    def step(self, state, act, hazard, steps, params):
+        pos, vel = double_integrator(state.pos, state.vel, act, params.dt, params.max_vel)
+        return PointState(pos=pos, vel=vel, hazard=hazard, steps=steps)
+
+    def head(self, state, params):
+        return jnp.concatenate([state.pos / params.high_pos, state.vel / params.max_vel])
+
+
+@dataclasses.dataclass(frozen=True)
+class Car(Kinematics):
+    """The differential drive (`CarState`, `differential_drive`); head ``[x / high_pos,
+    y / high_pos, cos theta, sin theta, v / max_vel, omega / max_omega]``."""
+
+    name: ClassVar[str] = "car"
+    head_dim: ClassVar[int] = 6
+
+    def pos(self, state):
+        return state.pose[:2]
+
+    def speed_small(self, state, params):
+        return car_speed_small(state.pose, params.stable_speed)
+
+    def brake(self, state, params):
+        return car_brake(state.pose, params.dt, params.max_act)
+
+    def move_out(self, state, params, out_actions):
+        """Reverse, turning as ``out_actions`` say for the sign of the turn rate."""
+        pos_a, neg_a = (jnp.asarray(a, jnp.float32) for a in out_actions)
+        return jnp.where(state.pose[4] > 0, pos_a, neg_a)
+
+    def initial(self, key_heading, pos, hazard, steps):
+        heading = jax.random.uniform(key_heading, (), jnp.float32, -jnp.pi, jnp.pi)
+        zero = jnp.zeros((), jnp.float32)
+        pose = jnp.stack([pos[0], pos[1], heading, zero, zero])
+        return CarState(pose=pose, hazard=hazard, steps=steps)
+
+    def step(self, state, act, hazard, steps, params):
+        pose = differential_drive(state.pose, act, params.dt, params.max_vel,
+                                  params.max_omega, params.turn_gain)
+        return CarState(pose=pose, hazard=hazard, steps=steps)
+
+    def head(self, state, params):
+        x, y, th, v, om = (state.pose[i] for i in range(5))
+        return jnp.stack([x / params.high_pos, y / params.high_pos, jnp.cos(th), jnp.sin(th),
+                          v / params.max_vel, om / params.max_omega])
+
+
+POINT, CAR = Point(), Car()
+
+
 # ------------------------------------------------------------------ shared env machinery
 
 
@@ -186,8 +306,8 @@ class DynamicEnv(SafeEnv):
     """Common part of the gate and obstacle envs: the agent (point or car), the hazard motion, the
     reward and the observation head (pictures: `dmps_jax.envs.render`).
 
-    Subclasses set ``car`` (point vs car dynamics), ``n_hazards`` (k), ``double_hazard_update``
-    (the ObstaclesCar quirk) and implement ``_features``, ``is_safe``, ``reference_stable``,
+    Subclasses set ``kinematics`` (the agent: `POINT` or `CAR`), ``n_hazards`` (k),
+    ``double_hazard_update`` (the ObstaclesCar quirk), ``car_out_actions`` and implement ``_features``, ``is_safe``, ``reference_stable``,
     ``backup_action`` and ``default_params``.
 
     Out-of-range actions: ``dynamics`` uses ``a * max_act`` as given (no clip, as the reference);
@@ -200,10 +320,18 @@ class DynamicEnv(SafeEnv):
     a wall or an obstacle between two samples without any state being unsafe. The shields'
     ``continuous=True`` option certifies the motion between samples (`is_safe_between`)."""
 
-    car: ClassVar[bool]
+    kinematics: ClassVar[Kinematics]
     n_hazards: ClassVar[int]
     double_hazard_update: ClassVar[bool] = False
     action_dim: ClassVar[int] = 2
+    #: the car's move-out actions for ``omega > 0`` and ``omega <= 0`` (the gate cars' full
+    #: reverse, the same for both; ObstaclesCar turns against its turn rate)
+    car_out_actions: ClassVar[tuple] = ((-1.0, -1.0), (-1.0, -1.0))
+
+    @property
+    def car(self) -> bool:
+        """Whether the agent is the car (``kinematics is CAR``)."""
+        return self.kinematics.name == "car"
 
     # ---- parameter ranges
     def param_ranges(self) -> dict[str, tuple[float, float]]:
@@ -229,17 +357,13 @@ class DynamicEnv(SafeEnv):
 
     # ---- agent helpers
     def _pos(self, state) -> Array:
-        return state.pose[:2] if self.car else state.pos
+        return self.kinematics.pos(state)
 
     def _speed_small(self, state, params) -> Array:
-        if self.car:
-            return car_speed_small(state.pose, params.stable_speed)
-        return point_speed_small(state.vel, params.stable_speed)
+        return self.kinematics.speed_small(state, params)
 
     def _brake(self, state, params) -> Array:
-        if self.car:
-            return car_brake(state.pose, params.dt, params.max_act)
-        return point_brake(state.vel, params.dt, params.max_act)
+        return self.kinematics.brake(state, params)
 
     def _features(self, state, params) -> Array:
         raise NotImplementedError
@@ -253,13 +377,7 @@ class DynamicEnv(SafeEnv):
         hazard = jax.random.uniform(k_haz, (self.n_hazards,), jnp.float32, -jnp.pi, jnp.pi)
         pos = params.init_dist * jnp.stack([jnp.cos(phi), jnp.sin(phi)])
         pos = pos.astype(jnp.float32)
-        steps = jnp.zeros((), jnp.int32)
-        if self.car:
-            heading = jax.random.uniform(k_head, (), jnp.float32, -jnp.pi, jnp.pi)
-            zero = jnp.zeros((), jnp.float32)
-            pose = jnp.stack([pos[0], pos[1], heading, zero, zero])
-            return CarState(pose=pose, hazard=hazard, steps=steps)
-        return PointState(pos=pos, vel=jnp.zeros(2, jnp.float32), hazard=hazard, steps=steps)
+        return self.kinematics.initial(k_head, pos, hazard, jnp.zeros((), jnp.int32))
 
     def dynamics(self, state, action: Array, params):
         """New agent state from the old values (position with the old velocity), then the speed
@@ -269,13 +387,7 @@ class DynamicEnv(SafeEnv):
         act = jnp.asarray(action, jnp.float32) * params.max_act
         hazard = advance_hazard(state.hazard, params.hazard_rate, params.dt,
                                 self.double_hazard_update)
-        steps = next_step_count(state.steps)
-        if self.car:
-            pose = differential_drive(state.pose, act, params.dt, params.max_vel,
-                                      params.max_omega, params.turn_gain)
-            return CarState(pose=pose, hazard=hazard, steps=steps)
-        pos, vel = double_integrator(state.pos, state.vel, act, params.dt, params.max_vel)
-        return PointState(pos=pos, vel=vel, hazard=hazard, steps=steps)
+        return self.kinematics.step(state, act, hazard, next_step_count(state.steps), params)
 
     def reward(self, state, action, next_state, params):
         """``rew_factor (norm(p) - norm(p')) - step_cost``, or ``success_bonus`` alone on success
@@ -290,13 +402,8 @@ class DynamicEnv(SafeEnv):
     def observation(self, state, params) -> Array:
         """Point ``[p/high_pos, v/max_vel, features]``; car ``[x/high_pos, y/high_pos, cos theta,
         sin theta, v/max_vel, omega/max_omega, features]``. Never clipped."""
-        if self.car:
-            x, y, th, v, om = (state.pose[i] for i in range(5))
-            head = jnp.stack([x / params.high_pos, y / params.high_pos, jnp.cos(th), jnp.sin(th),
-                              v / params.max_vel, om / params.max_omega])
-        else:
-            head = jnp.concatenate([state.pos / params.high_pos, state.vel / params.max_vel])
-        return jnp.concatenate([head, self._features(state, params)]).astype(jnp.float32)
+        return jnp.concatenate([self.kinematics.head(state, params),
+                                self._features(state, params)]).astype(jnp.float32)
 
     def _finite(self, state) -> Array:
         return all_finite(state)

@@ -73,14 +73,15 @@ import numpy as np
 from flax import struct
 
 from dmps_jax.envs.borders import ANGLE_MARGIN, REL_MARGIN
+from dmps_jax.envs.compose import benchmark_class
 from dmps_jax.envs.continuous.gates import GateContinuous
-from dmps_jax.envs.robust.gates import GateRobust
 from dmps_jax.envs.dynamics import (
-    Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
+    CAR, POINT, Array, CarState, DynamicEnv, DynamicParams, Kinematics, PointState, f32,
 )
+from dmps_jax.envs.robust.gates import GateRobust
 
 __all__ = [
-    "GateParams", "GatePoint", "GateCar", "DoubleGatePoint", "DoubleGateCar",
+    "GATE_BENCHMARKS", "GateBenchmark", "GateParams", "GatePoint", "GateCar", "DoubleGatePoint", "DoubleGateCar",
     "ThickDoubleGatePoint", "ThickDoubleGateCar", "PointState", "CarState",
 ]
 
@@ -100,7 +101,8 @@ class GateParams(DynamicParams):
 
 @dataclasses.dataclass(frozen=True)
 class _GateEnv(GateRobust, GateContinuous, DynamicEnv):
-    """Shared implementation of the six gate benchmarks (see the module docstring)."""
+    """The gate task of the six gate benchmarks (see the module docstring); each benchmark is
+    this with its agent and a row of `GATE_BENCHMARKS` (`dmps_jax.envs.compose`)."""
 
     #: ring membership in ``backup_action``: strict (single gate) or inclusive (double gates)
     strict_backup: ClassVar[bool]
@@ -183,10 +185,7 @@ class _GateEnv(GateRobust, GateContinuous, DynamicEnv):
 
     def backup_action(self, state, params) -> Array:
         inside = jnp.any(self._in_rings(state, params, strict=self.strict_backup))
-        if self.car:
-            out = jnp.asarray(self.car_out_actions[0], jnp.float32)
-        else:
-            out = point_move_out(state.pos, params.dt, params.max_act)
+        out = self.kinematics.move_out(state, params, self.car_out_actions)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
 
     def _features(self, state, params) -> Array:
@@ -197,113 +196,57 @@ class _GateEnv(GateRobust, GateContinuous, DynamicEnv):
 # ---------------------------------------------------------------------------- the benchmarks
 
 @dataclasses.dataclass(frozen=True)
-class GatePoint(_GateEnv):
-    """single-gate, point: one ring 1.0 <= r <= 1.1, start radius 2 (`PointState`).
+class GateBenchmark:
+    """One gate benchmark's constants (a row of `GATE_BENCHMARKS`): ``name`` and
+    ``reference_class`` (the reference code's class, also the class's name here), the agent
+    (`POINT` or `CAR`), the rings ``((inner, outer), ...)`` [m], the start radius
+    ``init_dist`` [m], ``strict_backup`` (ring membership in ``backup_action``: strict for the
+    single gate, inclusive for the double gates, as the reference), ``backup_horizon`` and a
+    line on how it was chosen (measurements: the module docstring)."""
 
-    backup_horizon 50: point: brake <= 10 steps, leave the ring <= ~20, measured <= 23 (see the
-    module docstring)."""
-
-    name: ClassVar[str] = "single-gate-point"
-    reference_class: ClassVar[str] = "GatePoint"
-    obs_dim: ClassVar[int] = 6
-    backup_horizon: ClassVar[int] = 50
-    car: ClassVar[bool] = False
-    n_hazards: ClassVar[int] = 1
-    strict_backup: ClassVar[bool] = True
-    default_inner: ClassVar[tuple[float, ...]] = (1.0,)
-    default_outer: ClassVar[tuple[float, ...]] = (1.1,)
-    default_init_dist: ClassVar[float] = 2.0
-
-
-@dataclasses.dataclass(frozen=True)
-class GateCar(_GateEnv):
-    """single-gate, car: one ring 1.0 <= r <= 1.1, start radius 2 (`CarState`).
-
-    backup_horizon 80: car: brake <= 10 steps, leave the ring by full reverse <= ~30, measured <=
-    28 for states whose backup stays safe (see the module docstring)."""
-
-    name: ClassVar[str] = "single-gate-car"
-    reference_class: ClassVar[str] = "GateCar"
-    obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 80
-    car: ClassVar[bool] = True
-    n_hazards: ClassVar[int] = 1
-    strict_backup: ClassVar[bool] = True
-    default_inner: ClassVar[tuple[float, ...]] = (1.0,)
-    default_outer: ClassVar[tuple[float, ...]] = (1.1,)
-    default_init_dist: ClassVar[float] = 2.0
+    name: str
+    reference_class: str
+    kinematics: Kinematics
+    rings: tuple[tuple[float, float], ...]
+    init_dist: float
+    strict_backup: bool
+    backup_horizon: int
+    horizon_note: str
 
 
-@dataclasses.dataclass(frozen=True)
-class DoubleGatePoint(_GateEnv):
-    """double-gates, point: rings [1.0, 1.1] and [2.5, 2.6], start radius 4 (`PointState`).
-
-    backup_horizon 50: point: as single-gate, measured <= 24 (see the module docstring)."""
-
-    name: ClassVar[str] = "double-gates-point"
-    reference_class: ClassVar[str] = "DoubleGatePoint"
-    obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 50
-    car: ClassVar[bool] = False
-    n_hazards: ClassVar[int] = 2
-    strict_backup: ClassVar[bool] = False
-    default_inner: ClassVar[tuple[float, ...]] = (1.0, 2.5)
-    default_outer: ClassVar[tuple[float, ...]] = (1.1, 2.6)
-    default_init_dist: ClassVar[float] = 4.0
-
-
-@dataclasses.dataclass(frozen=True)
-class DoubleGateCar(_GateEnv):
-    """double-gates, car: rings [1.6, 1.7] and [3.0, 3.1], start radius 4 (`CarState`).
-
-    backup_horizon 80: car: as single-gate, measured <= 26 for states whose backup stays safe (see
-    the module docstring)."""
-
-    name: ClassVar[str] = "double-gates-car"
-    reference_class: ClassVar[str] = "DoubleGateCar"
-    obs_dim: ClassVar[int] = 10
-    backup_horizon: ClassVar[int] = 80
-    car: ClassVar[bool] = True
-    n_hazards: ClassVar[int] = 2
-    strict_backup: ClassVar[bool] = False
-    default_inner: ClassVar[tuple[float, ...]] = (1.6, 3.0)
-    default_outer: ClassVar[tuple[float, ...]] = (1.7, 3.1)
-    default_init_dist: ClassVar[float] = 4.0
+GATE_BENCHMARKS = (
+    GateBenchmark("single-gate-point", "GatePoint", POINT, ((1.0, 1.1),), 2.0, True, 50,
+                  "point: brake <= 10 steps, leave the ring <= ~20, measured <= 23"),
+    GateBenchmark("single-gate-car", "GateCar", CAR, ((1.0, 1.1),), 2.0, True, 80,
+                  "car: brake <= 10 steps, leave the ring by full reverse <= ~30, measured "
+                  "<= 28 for states whose backup stays safe"),
+    GateBenchmark("double-gates-point", "DoubleGatePoint", POINT, ((1.0, 1.1), (2.5, 2.6)), 4.0,
+                  False, 50, "point: as single-gate, measured <= 24"),
+    GateBenchmark("double-gates-car", "DoubleGateCar", CAR, ((1.6, 1.7), (3.0, 3.1)), 4.0, False,
+                  80, "car: as single-gate, measured <= 26 for states whose backup stays safe"),
+    GateBenchmark("double-gates+-point", "ThickDoubleGatePoint", POINT,
+                  ((1.0, 1.2), (2.5, 2.7)), 4.0, False, 50,
+                  "point: the 0.2 wide rings take a few steps longer, measured <= 27"),
+    GateBenchmark("double-gates+-car", "ThickDoubleGateCar", CAR, ((1.6, 1.8), (3.0, 3.2)), 4.0,
+                  False, 80, "car: measured <= 28 for states whose backup stays safe"),
+)
 
 
-@dataclasses.dataclass(frozen=True)
-class ThickDoubleGatePoint(_GateEnv):
-    """double-gates+, point: rings [1.0, 1.2] and [2.5, 2.7], start radius 4 (`PointState`).
-
-    backup_horizon 50: point: the 0.2 wide rings take a few steps longer, measured <= 27 (see the
-    module docstring)."""
-
-    name: ClassVar[str] = "double-gates+-point"
-    reference_class: ClassVar[str] = "ThickDoubleGatePoint"
-    obs_dim: ClassVar[int] = 8
-    backup_horizon: ClassVar[int] = 50
-    car: ClassVar[bool] = False
-    n_hazards: ClassVar[int] = 2
-    strict_backup: ClassVar[bool] = False
-    default_inner: ClassVar[tuple[float, ...]] = (1.0, 2.5)
-    default_outer: ClassVar[tuple[float, ...]] = (1.2, 2.7)
-    default_init_dist: ClassVar[float] = 4.0
+def _gate_class(row: GateBenchmark) -> type:
+    k = len(row.rings)
+    rings = " and ".join(f"[{a:g}, {b:g}]" for a, b in row.rings)
+    title = row.name.rsplit("-", 1)[0]
+    state = "PointState" if row.kinematics is POINT else "CarState"
+    doc = (f"{title}, {row.kinematics.name}: ring{'s' if k > 1 else ''} {rings}, start radius "
+           f"{row.init_dist:g} (`{state}`).\n\n    backup_horizon {row.backup_horizon}: "
+           f"{row.horizon_note} (see the module docstring).")
+    return benchmark_class(
+        _GateEnv, __name__, row.reference_class, doc, name=row.name, kinematics=row.kinematics,
+        obs_dim=row.kinematics.head_dim + 2 * k, backup_horizon=row.backup_horizon,
+        n_hazards=k, strict_backup=row.strict_backup,
+        default_inner=tuple(a for a, _ in row.rings), default_outer=tuple(b for _, b in row.rings),
+        default_init_dist=row.init_dist)
 
 
-@dataclasses.dataclass(frozen=True)
-class ThickDoubleGateCar(_GateEnv):
-    """double-gates+, car: rings [1.6, 1.8] and [3.0, 3.2], start radius 4 (`CarState`).
-
-    backup_horizon 80: car: measured <= 28 for states whose backup stays safe (see the module
-    docstring)."""
-
-    name: ClassVar[str] = "double-gates+-car"
-    reference_class: ClassVar[str] = "ThickDoubleGateCar"
-    obs_dim: ClassVar[int] = 10
-    backup_horizon: ClassVar[int] = 80
-    car: ClassVar[bool] = True
-    n_hazards: ClassVar[int] = 2
-    strict_backup: ClassVar[bool] = False
-    default_inner: ClassVar[tuple[float, ...]] = (1.6, 3.0)
-    default_outer: ClassVar[tuple[float, ...]] = (1.8, 3.2)
-    default_init_dist: ClassVar[float] = 4.0
+(GatePoint, GateCar, DoubleGatePoint, DoubleGateCar, ThickDoubleGatePoint,
+ ThickDoubleGateCar) = (_gate_class(row) for row in GATE_BENCHMARKS)

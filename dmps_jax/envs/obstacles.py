@@ -72,10 +72,11 @@ from flax import struct
 
 from dmps_jax.envs.borders import DIST_MARGIN, STABLE_DIST_FACTOR
 from dmps_jax.envs.continuous.obstacles import ObstaclesContinuous
-from dmps_jax.envs.robust.obstacles import ObstaclesRobust
 from dmps_jax.envs.dynamics import (
-    Array, CarState, DynamicEnv, DynamicParams, PointState, f32, point_move_out,
+    CAR, POINT, Array, CarState, DynamicEnv, DynamicParams, Kinematics, PointState, f32,
 )
+from dmps_jax.envs.robust.dynamic import CarRobust, PointRobust
+from dmps_jax.envs.robust.obstacles import ObstaclesRobust
 
 __all__ = ["ObstaclesParams", "ObstaclesPoint", "ObstaclesCar", "PointState", "CarState",
            "ORBIT_CENTERS"]
@@ -179,7 +180,7 @@ class _ObstaclesEnv(ObstaclesRobust, ObstaclesContinuous, DynamicEnv):
         return rel.reshape(-1) / params.high_pos
 
 @dataclasses.dataclass(frozen=True)
-class ObstaclesPoint(_ObstaclesEnv):
+class ObstaclesPoint(PointRobust, _ObstaclesEnv):
     """dynamic-obstacles, point (`PointState`): obstacles at 2 pi rad/s, ``high_pos`` 5.
 
     backup_horizon 90: brake <= 10 steps, leave the overlapping annuli ~45, measured <= 45 (see the
@@ -189,7 +190,7 @@ class ObstaclesPoint(_ObstaclesEnv):
     reference_class: ClassVar[str] = "ObstaclesPoint"
     obs_dim: ClassVar[int] = 16
     backup_horizon: ClassVar[int] = 90
-    car: ClassVar[bool] = False
+    kinematics: ClassVar[Kinematics] = POINT
     default_high_pos: ClassVar[float] = 5.0
 
     def backup_action(self, state, params) -> Array:
@@ -200,12 +201,12 @@ class ObstaclesPoint(_ObstaclesEnv):
         lo, hi = self._annulus_bounds(params)
         dist = jnp.sqrt(jnp.sum(jnp.square(params.orbit_centers - state.pos), axis=-1))
         inside = jnp.any((dist >= lo) & (dist <= hi))
-        out = point_move_out(state.pos, params.dt, params.max_act)
+        out = self.kinematics.move_out(state, params, self.car_out_actions)
         return jnp.where(inside, out, self._brake(state, params)).astype(jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
-class ObstaclesCar(_ObstaclesEnv):
+class ObstaclesCar(CarRobust, _ObstaclesEnv):
     """dynamic-obstacles, car (`CarState`): obstacles move 2 x 2 pi dt per step (the reference's
     double update), ``high_pos`` 4.
 
@@ -216,7 +217,7 @@ class ObstaclesCar(_ObstaclesEnv):
     reference_class: ClassVar[str] = "ObstaclesCar"
     obs_dim: ClassVar[int] = 18
     backup_horizon: ClassVar[int] = 200
-    car: ClassVar[bool] = True
+    kinematics: ClassVar[Kinematics] = CAR
     double_hazard_update: ClassVar[bool] = True
     default_high_pos: ClassVar[float] = 4.0
 
@@ -227,6 +228,5 @@ class ObstaclesCar(_ObstaclesEnv):
         """Inside an annulus (the squared test of ``reference_stable``) reverse while turning
         against the turn rate (`car_out_actions`), else brake."""
         inside = ~self._outside_annuli(state, params)
-        pos_a, neg_a = (jnp.asarray(a, jnp.float32) for a in self.car_out_actions)
-        turn = jnp.where(state.pose[4] > 0, pos_a, neg_a)
+        turn = self.kinematics.move_out(state, params, self.car_out_actions)
         return jnp.where(inside, turn, self._brake(state, params)).astype(jnp.float32)
