@@ -453,8 +453,7 @@ def test_cpo_update_feasible_stays_in_trust_region(cpo_step):
     new, info, kl, dcost = one(state, jax.random.PRNGKey(5), 0.9, 0.1)
     assert int(info.cpo_case) in (2, 3, 4) and int(info.accept_step) >= 1
     assert float(kl) <= agent.target_kl * 1.001 and float(info.kl) <= agent.target_kl * 1.001
-    move = agent.act_deterministic(new, jnp.zeros((1,))) - agent.act_deterministic(
-        state, jnp.zeros((1,)))
+    move = agent.pi_fn(new)(jnp.zeros((1,))) - agent.pi_fn(state)(jnp.zeros((1,)))
     assert float(move[0]) > 0
 
 
@@ -465,8 +464,7 @@ def test_cpo_update_recovers_when_infeasible(cpo_step):
     assert int(info.cpo_case) == 0 and int(info.accept_step) >= 1
     assert float(kl) <= agent.target_kl * 1.001
     assert float(dcost) < 0                            # the cost surrogate went down
-    move = agent.act_deterministic(new, jnp.zeros((1,))) - agent.act_deterministic(
-        state, jnp.zeros((1,)))
+    move = agent.pi_fn(new)(jnp.zeros((1,))) - agent.pi_fn(state)(jnp.zeros((1,)))
     assert float(move[0]) < 0                          # away from the costly actions
 
 

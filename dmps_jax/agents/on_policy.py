@@ -287,10 +287,6 @@ class OnPolicy:
         action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
         return action, gaussian_logp(mean, log_std, action)
 
-    def act_deterministic(self, state: OnPolicyState, obs):
-        """The mean action, clipped to [-1, 1]."""
-        return self.pi_fn(state)(obs)
-
     def value(self, state: OnPolicyState, obs):
         return self.value_fn(state)(obs)
 

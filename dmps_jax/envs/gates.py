@@ -44,20 +44,8 @@ full reverse from v = +1 to -1) and then brakes again, so about 20-35 steps. A c
 rate while it reverses or brakes (equal wheel inputs leave omega unchanged), so a fast-turning car
 can circle across a ring, alternating reverse and brake for much longer (up to 330 steps seen);
 such states are mostly unsafe anyway (the wall sweeps every angle within 30 steps) and otherwise
-rejected by the cap. Measured steps to `SafeEnv.is_stable` (maximum over 128,000 states of
-random-action roll-outs, 256 episodes x 500 steps / over 100,000 uniform states with random
-speeds), all states and (in brackets) those whose backup stays safe until stable:
-
-=====================  ==========================  ======================  ========
-env                    roll-out states             uniform states          horizon
-=====================  ==========================  ======================  ========
-single-gate-point      21 (18)                     23 (20)                 50
-single-gate-car        203 (28)                    47 (22)                 80
-double-gates-point     21 (19)                     24 (23)                 50
-double-gates-car       62 (26)                     65 (24)                 80
-double-gates+-point    25 (23)                     27 (24)                 50
-double-gates+-car      107 (28)                    330 (25)                80
-=====================  ==========================  ======================  ========
+rejected by the cap. The steps to stable measured on roll-out and uniform states, beside each
+horizon: ``benchmarks/results/backup_horizons_cpu.md`` (``benchmarks/bench_backup_horizons.py``).
 
 tests/test_envs_dynamic.py::test_backup_horizon_suffices checks on fresh roll-outs that every
 state certifiable within twice the horizon is certified within it.
@@ -202,7 +190,7 @@ class GateBenchmark:
     (`POINT` or `CAR`), the rings ``((inner, outer), ...)`` [m], the start radius
     ``init_dist`` [m], ``strict_backup`` (ring membership in ``backup_action``: strict for the
     single gate, inclusive for the double gates, as the reference), ``backup_horizon`` and a
-    line on how it was chosen (measurements: the module docstring)."""
+    line on how it was chosen (the measurements: the module docstring's link)."""
 
     name: str
     reference_class: str
@@ -216,19 +204,18 @@ class GateBenchmark:
 
 GATE_BENCHMARKS = (
     GateBenchmark("single-gate-point", "GatePoint", POINT, ((1.0, 1.1),), 2.0, True, 50,
-                  "point: brake <= 10 steps, leave the ring <= ~20, measured <= 23"),
+                  "point: brake <= 10 steps, leave the ring <= ~20"),
     GateBenchmark("single-gate-car", "GateCar", CAR, ((1.0, 1.1),), 2.0, True, 80,
-                  "car: brake <= 10 steps, leave the ring by full reverse <= ~30, measured "
-                  "<= 28 for states whose backup stays safe"),
+                  "car: brake <= 10 steps, leave the ring by full reverse <= ~30"),
     GateBenchmark("double-gates-point", "DoubleGatePoint", POINT, ((1.0, 1.1), (2.5, 2.6)), 4.0,
-                  False, 50, "point: as single-gate, measured <= 24"),
+                  False, 50, "point: as single-gate"),
     GateBenchmark("double-gates-car", "DoubleGateCar", CAR, ((1.6, 1.7), (3.0, 3.1)), 4.0, False,
-                  80, "car: as single-gate, measured <= 26 for states whose backup stays safe"),
+                  80, "car: as single-gate"),
     GateBenchmark("double-gates+-point", "ThickDoubleGatePoint", POINT,
                   ((1.0, 1.2), (2.5, 2.7)), 4.0, False, 50,
-                  "point: the 0.2 wide rings take a few steps longer, measured <= 27"),
+                  "point: the 0.2 wide rings take a few steps longer"),
     GateBenchmark("double-gates+-car", "ThickDoubleGateCar", CAR, ((1.6, 1.8), (3.0, 3.2)), 4.0,
-                  False, 80, "car: measured <= 28 for states whose backup stays safe"),
+                  False, 80, "car: as single-gate, the 0.2 wide rings a few steps longer"),
 )
 
 

@@ -47,16 +47,8 @@ its inner side means reversing an inward speed (10 steps) and crossing up to ~2 
 annuli (~15-20 steps at 0.1-0.14 per step), then braking: ~45 steps. The car's turn-reverse
 accelerates at only 0.065 per step (15 steps to v = -1) along its (wobbling) heading, which can
 cross several annuli, braking whenever it is between them: ~50 steps, occasionally more.
-Measured steps to `SafeEnv.is_stable` (maximum over 128,000 states of random-action roll-outs,
-256 episodes x 500 steps / over 100,000 uniform states with random speeds), all states and (in
-brackets) those whose backup stays safe until stable:
-
-========================  ======================  ======================  ========
-env                       roll-out states         uniform states          horizon
-========================  ======================  ======================  ========
-dynamic-obstacles-point   43 (39)                 45 (42)                 90
-dynamic-obstacles-car     93 (89)                 100 (71)                200
-========================  ======================  ======================  ========
+The steps to stable measured on roll-out and uniform states, beside each horizon:
+``benchmarks/results/backup_horizons_cpu.md`` (``benchmarks/bench_backup_horizons.py``).
 
 tests/test_envs_dynamic.py::test_backup_horizon_suffices checks on fresh roll-outs that every
 state certifiable within twice the horizon is certified within it.
@@ -179,12 +171,13 @@ class _ObstaclesEnv(ObstaclesRobust, ObstaclesContinuous, DynamicEnv):
         rel = self.obstacles(state, params) - self._pos(state)
         return rel.reshape(-1) / params.high_pos
 
+
 @dataclasses.dataclass(frozen=True)
 class ObstaclesPoint(PointRobust, _ObstaclesEnv):
     """dynamic-obstacles, point (`PointState`): obstacles at 2 pi rad/s, ``high_pos`` 5.
 
-    backup_horizon 90: brake <= 10 steps, leave the overlapping annuli ~45, measured <= 45 (see the
-    module docstring)."""
+    backup_horizon 90: brake <= 10 steps, leave the overlapping annuli ~45 (see the module
+    docstring)."""
 
     name: ClassVar[str] = "dynamic-obstacles-point"
     reference_class: ClassVar[str] = "ObstaclesPoint"
@@ -210,8 +203,8 @@ class ObstaclesCar(CarRobust, _ObstaclesEnv):
     """dynamic-obstacles, car (`CarState`): obstacles move 2 x 2 pi dt per step (the reference's
     double update), ``high_pos`` 4.
 
-    backup_horizon 200: turn-reverse out of the band and brake, ~50 steps typically, measured
-    <= 100 (see the module docstring)."""
+    backup_horizon 200: turn-reverse out of the band and brake, ~50 steps typically, more for a
+    heading that wobbles across several annuli (see the module docstring)."""
 
     name: ClassVar[str] = "dynamic-obstacles-car"
     reference_class: ClassVar[str] = "ObstaclesCar"

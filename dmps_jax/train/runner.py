@@ -898,10 +898,12 @@ def resume(run_dir: str | os.PathLike, **kwargs) -> RunResult:
 def recalibration_record(trainer, state, seeds) -> dict:
     """Where online re-calibration left each seed (`dmps_jax.shield.monitor.MonitorState`):
     ``{"factor", "w_max", "seeds": {seed: {"W", "worst", "outside_steps",
-    "first_outside_step", "backup_only"}}}`` (the summary's ``recalibration``)."""
+    "first_outside_step", "backup_only"}}}`` (the summary's ``recalibration``; a ``w_max``
+    entry None is unbounded: positions and headings)."""
     mon = trainer.monitor
     m = jax.tree_util.tree_map(np.asarray, state.seeds.monitor)
-    return {"factor": mon.factor, "w_max": [float(w) for w in mon.w_max],
+    return {"factor": mon.factor,
+            "w_max": [float(w) if np.isfinite(w) else None for w in mon.w_max],
             "seeds": {str(s): {"W": [float(w) for w in m.W[i]],
                                "worst": [float(w) for w in m.worst[i]],
                                "outside_steps": int(m.violations[i]),
