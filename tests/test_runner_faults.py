@@ -175,8 +175,17 @@ def _flip_until_caught(run_dir: Path, step: int):
 
 
 def _truncate(ck: Path):
-    f = _largest_file(ck)
-    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    """Truncate checkpoint folder ``ck``'s array data files to half, largest first, until
+    restoring it fails: a file's second half can hold nothing the restore reads (seen once in
+    a full run: the checkpoint restored intact, every array's checksum equal)."""
+    run_dir, step = ck.parent.parent, int(ck.name)
+    for f in sorted(ck.glob("state/ocdbt.process_0/d/*"), key=lambda p: -p.stat().st_size):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+        try:
+            runner.load_state(run_dir, step=step)
+        except runner.CheckpointError:
+            return
+    raise AssertionError(f"every data file of {ck} truncated, and it restored intact")
 
 
 def _remove(ck: Path):
