@@ -250,6 +250,44 @@ def _synthetic_state():
         counter=jnp.array([1, 2], jnp.int32)))
 
 
+def test_a_checkpoint_written_before_a_seed_field_existed_restores(tmp_path):
+    """A seed state field added later and None where unused (``SeedState.monitor``) leaves
+    older checkpoints readable: one written the old way, its seed state without that field,
+    restores into the current trainer's template bit for bit."""
+    import orbax.checkpoint as ocp
+    from flax import struct
+
+    from dmps_jax.train.config import TrainConfig
+    from dmps_jax.train.loop import SeedState, make_train, seed_keys
+
+    trainer = make_train(TrainConfig(env="single-gate-point", total_steps=500, warmup_steps=250,
+                                     chunk_steps=250, eval_every=500, eval_episodes=1,
+                                     shield="mps"))
+    state = trainer.init(seed_keys([0]))
+    assert state.seeds.monitor is None
+    old_fields = [f.name for f in dataclasses.fields(SeedState) if f.name != "monitor"]
+    OldSeedState = struct.dataclass(type("SeedState", (), {"__annotations__": {
+        f: object for f in old_fields}}))
+
+    @struct.dataclass
+    class OldTrainState:
+        step: jax.Array
+        seeds: OldSeedState
+
+    host = checkpoints.state_to_host(state)
+    old = OldTrainState(step=host.step, seeds=OldSeedState(
+        **{f: getattr(host.seeds, f) for f in old_fields}))
+    mgr = checkpoints.manager(tmp_path, keep=1)
+    mgr.save(250, args=ocp.args.Composite(          # the save of the trainer before the field
+        state=ocp.args.StandardSave(old), meta=ocp.args.JsonSave({"step": 250}),
+        checksum=ocp.args.JsonSave(checkpoints.array_checksums(old))))
+    mgr.wait_until_finished()
+    restored, meta = checkpoints.restore(mgr, 250, jax.eval_shape(lambda: state))
+    mgr.close()
+    assert meta == {"step": 250} and restored.seeds.monitor is None
+    _assert_bitwise(state, restored)
+
+
 def _assert_bitwise(a, b):
     la, ta = jax.tree_util.tree_flatten(a)
     lb, tb = jax.tree_util.tree_flatten(b)

@@ -6,6 +6,7 @@ verification".
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import re
@@ -135,13 +136,35 @@ def array_checksums(host) -> dict[str, str]:
     return out
 
 
+def _stored(host):
+    """The tree orbax writes and reads for a host state: a `TrainState` as ``{"step", "seeds":
+    {field: value}}`` without the seed fields that are None (a field added later, None in the
+    runs that do not use it, e.g. ``SeedState.monitor``, so that a checkpoint written before it
+    existed has the same tree: orbax refuses a template with a None field its metadata lacks);
+    any other tree as it is."""
+    seeds = getattr(host, "seeds", None)
+    if not dataclasses.is_dataclass(seeds):
+        return host
+    return {"step": host.step,
+            "seeds": {f.name: getattr(seeds, f.name) for f in dataclasses.fields(seeds)
+                      if getattr(seeds, f.name) is not None}}
+
+
+def _unstored(tree, template_host):
+    """The inverse of `_stored`: ``tree`` in the layout of ``template_host``."""
+    if not dataclasses.is_dataclass(getattr(template_host, "seeds", None)):
+        return tree
+    return template_host.replace(step=tree["step"],
+                                 seeds=template_host.seeds.replace(**tree["seeds"]))
+
+
 def save(mgr, state, meta: dict) -> None:
     """Start an asynchronous save of ``state`` with ``meta`` and the checksums of its arrays."""
     import orbax.checkpoint as ocp
     step = int(meta["step"])
     host = state_to_host(state)
     mgr.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(host),
+        state=ocp.args.StandardSave(_stored(host)),
         meta=ocp.args.JsonSave(R.to_jsonable(meta)),
         checksum=ocp.args.JsonSave(array_checksums(host))), force=True)
 
@@ -150,10 +173,12 @@ def restore(mgr, step: int, template):
     """``(state, meta)`` of checkpoint ``step``, verified against its checksums;
     `CheckpointError` (one line) if it cannot be read or an array differs."""
     import orbax.checkpoint as ocp
+    host = state_to_host(template)
     try:
         restored = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(state_to_host(template)),
+            state=ocp.args.StandardRestore(_stored(host)),
             meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
+        state = _unstored(restored["state"], host)
     except Exception as e:      # orbax and tensorstore raise many types for a damaged file
         if "tree structures do not match" in str(e):
             raise CheckpointError(
@@ -161,12 +186,12 @@ def restore(mgr, step: int, template):
                 f"(written by another learner, or by the trainer before learners and shields "
                 f"were separate parts; such runs load with that version)") from None
         raise CheckpointError(f"checkpoint {step} cannot be read ({cause(e)})") from None
-    want, got = dict(restored["checksum"] or {}), array_checksums(restored["state"])
+    want, got = dict(restored["checksum"] or {}), array_checksums(state)
     bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
     if bad:
         raise CheckpointError(f"checkpoint {step} is damaged: {len(bad)} array(s) differ from "
                               f"their saved checksum, the first {bad[0]}")
-    return state_from_host(restored["state"], template), dict(restored["meta"])
+    return state_from_host(state, template), dict(restored["meta"])
 
 
 def read_meta(run_dir: Path, step: int) -> dict | None:
