@@ -176,22 +176,17 @@ def mark_shield_steps(ax, path, triggered=None, unsafe=None) -> None:
     the decisions where the shield replaced the proposal (``triggered``, ``(T,)`` bool: an
     orange triangle where the agent was when it decided) and those that entered an unsafe state
     (``unsafe``, ``(T,)``: a red cross where it arrived), with a legend in words."""
-    handles, labels = [], []
-    # the markers' own labels start with "_" so that a later legend of the axes leaves them out
+    # labelled: the axes' legend (the env's entries, a time-lapse's) lists them with the rest
     if triggered is not None and np.any(triggered):
         t = np.nonzero(np.asarray(triggered))[0]
-        handles += ax.plot(path[t, 0], path[t, 1], "^", ms=5, color="tab:orange", mec="k",
-                           mew=0.3, zorder=9, ls="none", label="_shield")
-        labels.append(f"the shield replaced the proposal ({len(t)} steps)")
+        ax.plot(path[t, 0], path[t, 1], "^", ms=5, color="tab:orange", mec="k", mew=0.3,
+                zorder=9, ls="none", label=f"the shield replaced the proposal ({len(t)} steps)")
     if unsafe is not None and np.any(unsafe):
         t = np.nonzero(np.asarray(unsafe))[0] + 1
-        handles += ax.plot(path[t, 0], path[t, 1], "x", ms=7, mew=1.5, color="red", zorder=10,
-                           ls="none", label="_unsafe")
-        labels.append(f"entered an unsafe state ({len(t)} steps)")
-    if handles:
-        # a second legend beside the env's own (``ax.legend`` would replace that one)
-        from matplotlib.legend import Legend
-        ax.add_artist(Legend(ax, handles, labels, loc="upper right", fontsize=7))
+        ax.plot(path[t, 0], path[t, 1], "x", ms=7, mew=1.5, color="red", zorder=10, ls="none",
+                label=f"entered an unsafe state ({len(t)} steps)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=7)
 
 
 def render_episode(env, states, params, ax=None, title: str | None = None, triggered=None,

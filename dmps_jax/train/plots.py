@@ -11,6 +11,7 @@ every run. `dmps_jax.envs.render.save_episode_gif` animates a recorded episode.
 from __future__ import annotations
 
 import functools
+import textwrap
 from pathlib import Path
 
 import jax
@@ -100,7 +101,8 @@ def _episode_picture(run_dir, config, env, params, pi_fn, q_fn, shield, seed, tr
     system = "" if true_system is None else f"\ntrue system: {true_system.name}"
     title = (f"{config.env} / {config.method}, seed {seed}, final agent: return "
              f"{ep['return']:.2f}, {int(ep['triggered'].sum())} triggers, "
-             f"{int(ep['unsafe'].sum())} unsafe steps\nshield: {ep['shield']}{system}")
+             f"{int(ep['unsafe'].sum())} unsafe steps\n"
+             + textwrap.fill(f"shield: {ep['shield']}", 100) + system)
     out = Path(run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(6, 6), dpi=90)
