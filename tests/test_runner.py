@@ -250,10 +250,12 @@ def _synthetic_state():
         counter=jnp.array([1, 2], jnp.int32)))
 
 
-def test_a_checkpoint_written_before_a_seed_field_existed_restores(tmp_path):
+@pytest.mark.parametrize("shield", ["mps", "none"])
+def test_a_checkpoint_written_before_a_seed_field_existed_restores(tmp_path, shield):
     """A seed state field added later and None where unused (``SeedState.monitor``) leaves
-    older checkpoints readable: one written the old way, its seed state without that field,
-    restores into the current trainer's template bit for bit."""
+    older checkpoints readable: one written the old way, its seed state without that field
+    (and, for the none shield, with its None certificate), restores into the current
+    trainer's template bit for bit."""
     import orbax.checkpoint as ocp
     from flax import struct
 
@@ -262,7 +264,7 @@ def test_a_checkpoint_written_before_a_seed_field_existed_restores(tmp_path):
 
     trainer = make_train(TrainConfig(env="single-gate-point", total_steps=500, warmup_steps=250,
                                      chunk_steps=250, eval_every=500, eval_episodes=1,
-                                     shield="mps"))
+                                     shield=shield))
     state = trainer.init(seed_keys([0]))
     assert state.seeds.monitor is None
     old_fields = [f.name for f in dataclasses.fields(SeedState) if f.name != "monitor"]

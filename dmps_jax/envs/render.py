@@ -201,6 +201,9 @@ def render_episode(env, states, params, ax=None, title: str | None = None, trigg
     fig = render_state(env, last, params, ax=ax, title=title)
     ax = fig.axes[0] if ax is None else ax
     path = agent_xy(states)
+    from dmps_jax.envs.static import MountainCar
+    if isinstance(env, MountainCar):        # drawn on its hill: (p, sin 3p), not (p, v)
+        path = np.stack([path[:, 0], np.sin(3 * path[:, 0])], axis=-1)
     ax.plot(path[:, 0], path[:, 1], "-", color="tab:blue", lw=1, alpha=0.8, zorder=7)
     fit_axes(ax, path)
     mark_shield_steps(ax, path, triggered, unsafe)

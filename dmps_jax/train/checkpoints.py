@@ -136,18 +136,39 @@ def array_checksums(host) -> dict[str, str]:
     return out
 
 
-def _stored(host):
+#: `SeedState` fields added after runs were checkpointed, None where a run does not use them
+_ADDED_SEED_FIELDS = ("monitor",)
+
+
+def _none_fields(host) -> tuple[str, ...]:
+    """The `SeedState` fields of a host `TrainState` that are None (none for another tree)."""
+    seeds = getattr(host, "seeds", None)
+    if not dataclasses.is_dataclass(seeds):
+        return ()
+    return tuple(f.name for f in dataclasses.fields(seeds) if getattr(seeds, f.name) is None)
+
+
+def _stored(host, keep_none=()):
     """The tree orbax writes and reads for a host state: a `TrainState` as ``{"step", "seeds":
-    {field: value}}`` without the seed fields that are None (a field added later, None in the
-    runs that do not use it, e.g. ``SeedState.monitor``, so that a checkpoint written before it
-    existed has the same tree: orbax refuses a template with a None field its metadata lacks);
-    any other tree as it is."""
+    {field: value}}`` without the seed fields that are None, except those in ``keep_none``;
+    any other tree as it is. Written without them, so that a field added later (None in the
+    runs that do not use it, `_ADDED_SEED_FIELDS`) leaves the tree unchanged; orbax refuses a
+    template whose None fields differ from the checkpoint's (`_LAYOUTS` reads the older ones)."""
     seeds = getattr(host, "seeds", None)
     if not dataclasses.is_dataclass(seeds):
         return host
     return {"step": host.step,
             "seeds": {f.name: getattr(seeds, f.name) for f in dataclasses.fields(seeds)
-                      if getattr(seeds, f.name) is not None}}
+                      if getattr(seeds, f.name) is not None or f.name in keep_none}}
+
+
+def _layouts(host) -> list[tuple[str, ...]]:
+    """The ``keep_none`` of each layout a checkpoint may have, newest first: none kept (written
+    by this code), every None field but the later ones (before `_ADDED_SEED_FIELDS` existed),
+    every None field (written between the field's addition and this layout)."""
+    none = _none_fields(host)
+    old = tuple(f for f in none if f not in _ADDED_SEED_FIELDS)
+    return list(dict.fromkeys([(), old, none]))
 
 
 def _unstored(tree, template_host):
@@ -174,18 +195,27 @@ def restore(mgr, step: int, template):
     `CheckpointError` (one line) if it cannot be read or an array differs."""
     import orbax.checkpoint as ocp
     host = state_to_host(template)
-    try:
-        restored = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(_stored(host)),
-            meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
-        state = _unstored(restored["state"], host)
-    except Exception as e:      # orbax and tensorstore raise many types for a damaged file
-        if "tree structures do not match" in str(e):
+    error = None
+    for keep in _layouts(host):
+        try:
+            restored = mgr.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(_stored(host, keep)),
+                meta=ocp.args.JsonRestore(), checksum=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax and tensorstore raise many types for a damaged file
+            error = e
+            if "tree structures do not match" in str(e):
+                continue        # an older checkpoint's layout: try the next
+            break
+        error = None
+        break
+    if error is not None:
+        if "tree structures do not match" in str(error):
             raise CheckpointError(
                 f"checkpoint {step} holds another state layout than this config's trainer "
                 f"(written by another learner, or by the trainer before learners and shields "
                 f"were separate parts; such runs load with that version)") from None
-        raise CheckpointError(f"checkpoint {step} cannot be read ({cause(e)})") from None
+        raise CheckpointError(f"checkpoint {step} cannot be read ({cause(error)})") from None
+    state = _unstored(restored["state"], host)
     want, got = dict(restored["checksum"] or {}), array_checksums(state)
     bad = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
     if bad:
