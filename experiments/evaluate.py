@@ -59,9 +59,9 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     """Evaluate the run's seeds through the shield the run trained with, rebuilt from its
     config with every option (`dmps_jax.train.registry.make_shield`: planner, slots,
     continuous time, disturbance; a run that re-calibrated online certifies with each seed's
-    own box, `Trainer.seed_box`, and its rows say which); ``shield`` (a name) and
-    ``planner_changes`` replace only what they name. Returns ``{"rows": [per-seed dicts], "mean": .., "std": .., "config":
-    TrainConfig, "shield": the shield's description (`dmps_jax.shield.protocol.describe`),
+    own box, `Trainer.with_seed_box`, and its rows say which); ``shield`` (a name) and
+    ``planner_changes`` replace only what they name. Returns ``{"rows": [per-seed dicts],
+    "mean": .., "std": .., "config": TrainConfig, "shield": the shield's description (`dmps_jax.shield.protocol.describe`),
     "planner": planner or None}``. ``progress``: one line per seed on stderr as it finishes
     (the first includes compilation)."""
     import jax
@@ -95,9 +95,7 @@ def evaluate_run(run_dir, seeds: Sequence[int] | None = None, shield: str | None
     for i, seed in enumerate(seeds):
         t0 = time.monotonic()
         pi_fn, q_fn = trainer.agent_fns(state, stored.index(seed))
-        box = trainer.seed_box(state, stored.index(seed))     # online re-calibration
-        own = (shield if box is None or getattr(shield, "disturbance", None) is None
-               else dataclasses.replace(shield, disturbance=box))
+        own = trainer.with_seed_box(shield, state, stored.index(seed))  # online re-calibration
         res = evaluate(trainer.env, trainer.env_params, pi_fn, q_fn, jax.random.PRNGKey(key),
                        shield=own, episodes=episodes, planner=planner,
                        true_system=trainer.true_system)

@@ -609,10 +609,16 @@ class Trainer:
             return shield
         own = (self.shield if shield is None or shield == self.shield.name
                else make_shield(self.config, shield))
+        return self.with_seed_box(own, state, seed)
+
+    def with_seed_box(self, shield, state: TrainState, seed: int = 0):
+        """``shield`` certifying against seed index ``seed``'s re-calibrated box (`seed_box`)
+        when the trainer re-calibrates online and ``shield`` has a disturbance box; ``shield``
+        itself otherwise."""
         box = self.seed_box(state, seed)
-        if box is None or getattr(own, "disturbance", None) is None:
-            return own
-        return dataclasses.replace(own, disturbance=box)
+        if box is None or getattr(shield, "disturbance", None) is None:
+            return shield
+        return dataclasses.replace(shield, disturbance=box)
 
     def seed_box(self, state: TrainState, seed: int = 0) -> tuple | None:
         """The box seed index ``seed``'s shield certifies against in ``state`` under online
