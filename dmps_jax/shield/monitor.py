@@ -89,9 +89,8 @@ class MonitorInfo:
 def brake_limit(env: SafeEnv, params: EnvParams) -> np.ndarray:
     """The largest disturbance box the dynamic benchmarks' robust certification supports
     (host side, float32 ``(disturbance_dim,)``): speed components ``max_act dt / 2`` rounded
-    down to float32 (the shields refuse a faster disturbance, `RobustEnv.disturbance_relations`),
-    positions and
-    headings unbounded (``inf``). ``ValueError`` for an env without point or car agent."""
+    down to float32 (the shields refuse a faster disturbance,
+    `RobustEnv.disturbance_relations`), positions and headings unbounded (``inf``). ``ValueError`` for an env without point or car agent."""
     if not hasattr(env, "car"):
         raise ValueError(f"brake_limit: {env.name} is not a point or car benchmark; pass "
                          "w_max yourself")

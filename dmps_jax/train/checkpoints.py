@@ -153,13 +153,14 @@ def _stored(host, keep_none=()):
     {field: value}}`` without the seed fields that are None, except those in ``keep_none``;
     any other tree as it is. Written without them, so that a field added later (None in the
     runs that do not use it, `_ADDED_SEED_FIELDS`) leaves the tree unchanged; orbax refuses a
-    template whose None fields differ from the checkpoint's (`_LAYOUTS` reads the older ones)."""
+    template whose None fields differ from the checkpoint's (`_layouts` reads the older ones)."""
     seeds = getattr(host, "seeds", None)
     if not dataclasses.is_dataclass(seeds):
         return host
+    dropped = set(_none_fields(host)) - set(keep_none)
     return {"step": host.step,
             "seeds": {f.name: getattr(seeds, f.name) for f in dataclasses.fields(seeds)
-                      if getattr(seeds, f.name) is not None or f.name in keep_none}}
+                      if f.name not in dropped}}
 
 
 def _layouts(host) -> list[tuple[str, ...]]:
