@@ -1,27 +1,23 @@
-"""``python -m experiments.critic_health RUN [RUN ...]``: each run's critic values against the
-task's largest return (`dmps_jax.train.health`): the bound, how many chunks exceed it, the first
-and the largest. Reads ``config.json`` and ``metrics/train.jsonl`` (rows checked against their
+"""``python -m experiments.critic_health RUN [RUN ...]``: each run's critic values against its
+bound (`dmps_jax.train.health.critic_bound`: the run's configured ``critic_bound``, else the
+task's largest return): the bound, how many chunks exceed it, the first and the largest. Reads ``config.json`` and ``metrics/train.jsonl`` (rows checked against their
 checksums: a damaged row stops it with one line naming the file and line, exit 1); writes
 nothing."""
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 
 def check(run: Path) -> dict:
-    from dmps_jax.envs.registry import make
-    from dmps_jax.train.health import exceedances, return_bound
+    """``{"run", "env"}`` and `dmps_jax.train.health.critic_health`'s record of the run (its
+    ``bound`` None where there is none)."""
+    from dmps_jax.train.health import critic_health
     from dmps_jax.train.results import read_jsonl
-    config = json.loads((run / "config.json").read_text())
-    env, params = make(config["env"])
-    bound = return_bound(env, params)
-    rows = read_jsonl(run / "metrics" / "train.jsonl")
-    over = exceedances(rows, bound)
-    return dict(run=str(run), env=config["env"], bound=bound, chunks=len(rows),
-                chunks_over=len(over), first=over[0] if over else None,
-                largest=max(over, key=lambda r: r["value"]) if over else None)
+    from dmps_jax.train.runner import config_from_run
+    config = config_from_run(run)
+    health = critic_health(config, read_jsonl(run / "metrics" / "train.jsonl"))
+    return dict(run=str(run), env=config.env, **(health or {"bound": None}))
 
 
 def main(argv=None) -> int:
@@ -37,9 +33,11 @@ def main(argv=None) -> int:
             print(f"error: {run}: {e}", file=sys.stderr)
             return 1
         if r["bound"] is None:
-            print(f"{r['run']}: {r['env']}: no return bound derived for this task")
+            print(f"{r['run']}: {r['env']}: no critic bound (not a TD3-family run, or no return "
+                  "bound derived for this task and none configured)")
             continue
-        line = (f"{r['run']}: {r['env']}: bound {r['bound']:.2f}; {r['chunks_over']} of "
+        line = (f"{r['run']}: {r['env']}: bound {r['bound']:.2f} ({r['source']}); "
+                f"{r['chunks_over']} of "
                 f"{r['chunks']} chunk rows above it")
         if r["first"]:
             f, m = r["first"], r["largest"]

@@ -75,6 +75,10 @@ class TD3Params:
                                    "targets at the task's return bound "
                                    "(dmps_jax.train.health.return_bound; docs/fidelity.md), "
                                    "so the critic cannot learn values the task never pays")
+    critic_bound: float | None = param(None, "td3: the critic health check's bound on the "
+                                       "training batches' largest Q (None: the task's return "
+                                       "bound, dmps_jax.train.health.return_bound); a chunk "
+                                       "above it is flagged, warned of and counted")
 
 
 @dataclasses.dataclass(frozen=True)

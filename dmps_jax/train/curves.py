@@ -88,3 +88,54 @@ def plot_learning_curves(evals: Sequence[Mapping], out_dir: str | os.PathLike,
     fig.savefig(out_dir / "learning_curves.png")
     written.append(out_dir / "learning_curves.png")
     return written
+
+
+def plot_critic_health(trains: Sequence[Mapping], health: Mapping, out_dir: str | os.PathLike,
+                       title: str = "") -> Path | None:
+    """``critic_health.png`` under ``out_dir``: each seed's critic value per chunk
+    (`dmps_jax.train.health.critic_value` of its train rows: ``q_max``, else the mean
+    Q1(s, pi(s))) against ``health["bound"]`` (`dmps_jax.train.health.critic_health`), the
+    chunks above it marked; a log value axis when the values span more than 100x. Returns
+    its path (None if no row has a critic value)."""
+    from matplotlib.figure import Figure
+
+    from dmps_jax.train.health import critic_value
+
+    series: dict[int, list[tuple[int, float]]] = {}
+    name = ""
+    for row in trains:
+        value, n = critic_value(row)
+        if value is not None and np.isfinite(value):
+            series.setdefault(row["seed"], []).append((row["step"], value))
+            name = name or n
+    if not series:
+        return None
+    bound = float(health["bound"])
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(7, 4), dpi=100)
+    ax = fig.add_subplot()
+    for i, (seed, pts) in enumerate(sorted(series.items())):
+        steps, vals = np.array(pts, dtype=float).T
+        ax.plot(steps, vals, color=f"C{i % 10}", lw=1.2, label=f"seed {seed}")
+        over = vals > bound
+        if over.any():
+            ax.plot(steps[over], vals[over], "x", color=f"C{i % 10}", ms=5)
+    what = "configured critic bound" if health.get("source") == "config" else "return bound"
+    ax.axhline(bound, color="red", ls="--", lw=1.5, label=f"{what} {bound:.1f}")
+    allv = np.concatenate([np.array(p, dtype=float)[:, 1] for p in series.values()])
+    pos = allv[allv > 0]
+    if pos.size and bound > 0 and max(pos.max(), bound) > 100 * max(min(pos.min(), bound),
+                                                                    1e-3):
+        ax.set_yscale("symlog", linthresh=1.0)
+    steps_axis(ax)
+    ax.set_ylabel("largest Q of the training batches" if name == "q_max"
+                  else "mean Q1(s, pi(s)) of the training batches")
+    over_n = int(health.get("chunks_over", 0))
+    ax.set_title((title + "\n" if title else "") + f"critic health: {over_n} of "
+                 f"{health.get('chunks', 0)} chunk rows above the bound (x)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / "critic_health.png")
+    return out_dir / "critic_health.png"

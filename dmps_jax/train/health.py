@@ -15,11 +15,15 @@ any state, so on any true action value (``None`` where no bound is derived: road
   an episode can take the agent from the goal at the origin. Loose (84.7 on the point gates),
   but sound.
 
-``exceedances(rows, bound)`` lists the chunks of a run's ``metrics/train.jsonl`` whose critic
-value is above the bound: ``learner.q_max`` (TD3's largest Q1 / Q2 of the update phases'
-batches) where the run logged it, else ``-learner.actor_loss`` (the mean Q1(s, pi(s)) of the
-batch, a lower estimate of the largest value). ``python -m experiments.critic_health RUN``
-prints them for a run folder.
+``critic_bound(config, env, params)`` is the bound a TD3-family run is checked against: the
+config's ``critic_bound`` where the user set one, else ``return_bound``. ``exceedances(rows,
+bound)`` lists the chunks of a run's ``metrics/train.jsonl`` whose critic value is above it:
+``learner.q_max`` (TD3's largest Q1 / Q2 of the update phases' batches) where the run logged
+it, else ``-learner.actor_loss`` (the mean Q1(s, pi(s)) of the batch, a lower estimate of the
+largest value). The runner marks each new row (``critic_over_bound``), warns at the first
+such chunk of a session, counts them in the summary and draws ``plots/critic_health.png``
+(`dmps_jax.train.curves.plot_critic_health`); ``python -m experiments.critic_health RUN``
+prints them for any run folder, older ones included.
 """
 from __future__ import annotations
 
@@ -71,14 +75,16 @@ def exceedances(rows: Iterable[dict], bound: float | None) -> list[dict]:
     return out
 
 
-def critic_health(config, rows: Iterable[dict], env: Any = None, params: Any = None
-                  ) -> dict | None:
-    """The check for a run's summary: ``{"bound", "chunks", "chunks_over", "first",
-    "largest"}`` for a TD3-family run (``config.learner == "td3"``: the rows' values are Q
-    values) on a task with a bound; None otherwise. ``env`` / ``params``: the run's (default:
-    the registry's benchmark ``config.env``; None for an env outside the registry)."""
+def critic_bound(config, env: Any = None, params: Any = None) -> dict | None:
+    """``{"bound", "source"}`` for a TD3-family run (``config.learner == "td3"``: its critic
+    values are Q values): ``config.critic_bound`` (source ``"config"``) where set, else the
+    task's `return_bound` (source ``"env"``); None for another learner or a task without a
+    bound. ``env`` / ``params``: the run's (default: the registry's benchmark ``config.env``;
+    no bound for an env outside the registry unless the config sets one)."""
     if config.learner != "td3":
         return None
+    if getattr(config, "critic_bound", None) is not None:
+        return dict(bound=float(config.critic_bound), source="config")
     if env is None:
         from dmps_jax.envs.registry import make
         try:
@@ -86,11 +92,24 @@ def critic_health(config, rows: Iterable[dict], env: Any = None, params: Any = N
         except ValueError:
             return None
     bound = return_bound(env, params)
-    if bound is None:
+    return None if bound is None else dict(bound=float(bound), source="env")
+
+
+def over_bound(row: dict, bound: float) -> bool:
+    """Whether a train.jsonl row's critic value (`critic_value`) is above ``bound``."""
+    value, _ = critic_value(row)
+    return value is not None and value > bound
+
+
+def critic_health(config, rows: Iterable[dict], env: Any = None, params: Any = None
+                  ) -> dict | None:
+    """The check for a run's summary: ``{"bound", "source", "chunks", "chunks_over", "first",
+    "largest"}`` with the bound of `critic_bound` (None where it gives none)."""
+    found = critic_bound(config, env, params)
+    if found is None:
         return None
     rows = list(rows)
-    over = exceedances(rows, bound)
-    return dict(bound=bound, chunks=len(rows), chunks_over=len(over),
+    over = exceedances(rows, found["bound"])
+    return dict(**found, chunks=len(rows), chunks_over=len(over),
                 first=over[0] if over else None,
                 largest=max(over, key=lambda r: r["value"]) if over else None)
-

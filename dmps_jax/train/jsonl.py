@@ -65,7 +65,7 @@ class MetricsError(ValueError):
 
 
 #: the fields of each metrics file's rows, in order; ``int`` fields hold non-negative integers,
-#: the others numbers or null (a NaN or inf written as JSON null)
+#: ``bool`` fields true or false, the others numbers or null (a NaN or inf written as JSON null)
 ROW_FIELDS = {
     EVAL_FILE: {"step": int, "seed": int, "return_mean": float, "return_std": float,
                 "length": float, "triggers_per_episode": float, "unsafe_per_episode": float},
@@ -87,7 +87,9 @@ OPTIONAL_ROW_FIELDS = {TRAIN_FILE: {"plan_rejected": int, "fallback_time_limited
                                     # the steps the monitor forced to the backup
                                     "model_W": list, "model_backup": int,
                                     # a shield's own metrics (`Shield.metric_names`), when any
-                                    "shield": dict}}
+                                    "shield": dict,
+                                    # the critic health check (TD3 family, with a bound)
+                                    "critic_over_bound": bool}}
 
 
 def _row_fields(path: Path) -> tuple[dict, dict] | None:
@@ -123,6 +125,9 @@ def _row_problem(row: Any, fields: tuple[dict, dict] | None) -> str | None:
                     x is not None and (not isinstance(x, (int, float)) or isinstance(x, bool))
                     for x in v.values()):
                 return f"{k}={v!r} is not an object of numbers"
+        elif tp is bool:
+            if not isinstance(v, bool):
+                return f"{k}={v!r} is not true or false"
         elif tp is list:
             if not isinstance(v, list) or any(
                     not isinstance(x, (int, float)) or isinstance(x, bool) for x in v):

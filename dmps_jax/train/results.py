@@ -27,7 +27,9 @@ the row, so rows can be cut back to a checkpoint on resume):
   (absent in older rows): steps whose fallback is certified only until the episode's time
   limit (robust shields; ``docs/robust.md``); ``model_outside`` (only in runs on a mismatched
   true system, ``config.true_system``): steps whose true successor left the box the shield
-  certified (``docs/model_error.md``);
+  certified (``docs/model_error.md``); ``critic_over_bound`` (TD3-family runs on a task with a
+  bound, absent in older rows): whether the chunk's critic value (``learner.q_max``) is above
+  the run's critic bound (`dmps_jax.train.health.critic_bound`);
   ``episode_cost``: mean safety cost of the episodes that ended in the chunk,
   a step costing 1 when the state it enters is unsafe; ``reasons``: ``{reason name: count}``
   of the shield's checks of the proposals; ``plan_*``: the DMPS planner's statistics, see
@@ -48,7 +50,7 @@ arrays or row dicts.
 
 from __future__ import annotations
 
-from dmps_jax.train.curves import plot_learning_curves, seed_curves
+from dmps_jax.train.curves import plot_critic_health, plot_learning_curves, seed_curves
 from dmps_jax.train.jsonl import (
     EPISODES_FILE, EVAL_FILE, METRIC_FILES, ROW_FIELDS, TRAIN_FILE, history_problems, JsonlWriter,
     MetricsError, problems_line, read_json, read_jsonl, scan_jsonl, to_jsonable, truncate_jsonl,
@@ -62,7 +64,7 @@ from dmps_jax.train.tensorboard import TensorBoardLogger
 __all__ = [
     "critic_health_text", "divergence_text", "episode_rows", "EPISODES_FILE", "EVAL_FILE",
     "eval_rows", "history_problems", "JsonlWriter", "METRIC_FILES", "MetricsError", "peak_rss_mb",
-    "plot_learning_curves", "problems_line", "provenance", "read_json", "read_jsonl", "ROW_FIELDS",
+    "plot_critic_health", "plot_learning_curves", "problems_line", "provenance", "read_json", "read_jsonl", "ROW_FIELDS",
     "scan_jsonl", "seed_curves", "summarize", "summary_markdown", "TensorBoardLogger",
     "to_jsonable", "TRAIN_FILE", "train_rows", "truncate_jsonl", "Truncation", "unchecked_notice",
     "write_json",

@@ -100,7 +100,7 @@ from dmps_jax.train import registry
 from dmps_jax.train import results as R
 from dmps_jax.train.checkpoints import (abstract_state, checkpoint_steps, state_from_host,
                                         state_to_host)
-from dmps_jax.train.health import critic_health
+from dmps_jax.train.health import critic_bound, critic_health, critic_value, over_bound
 from dmps_jax.train.loop import seed_keys
 from dmps_jax.train.run_folder import (
     CHECKPOINT_DIR, CONFIG_FILE, DEFAULT_OUT, LOCK_FILE, PLOTS_DIR, PROVENANCE_FILE, RUN_FILE,
@@ -707,6 +707,8 @@ def _train(ses: _Session, signals: DeferredSignals, t_start: float) -> None:
     ses.t_loop = time.monotonic()
     bar = _progress(total, ses.start_step, opts.progress,
                     f"{config.env} {config.method} x{len(seeds)}")
+    critic = critic_bound(config, trainer.env, trainer.env_params)
+    critic_warned = False
 
     def confirm(saving: int) -> None:
         """Wait for the save of ``saving``; record it in run.json once it is on disk."""
@@ -749,6 +751,19 @@ def _train(ses: _Session, signals: DeferredSignals, t_start: float) -> None:
             evs = R.eval_rows(metrics, seeds)
             eps = R.episode_rows(metrics, seeds)
             trs = R.train_rows(metrics, seeds)
+            if critic is not None:
+                for row in trs:
+                    row["critic_over_bound"] = over_bound(row, critic["bound"])
+                over = [row for row in trs if row["critic_over_bound"]]
+                if over and not critic_warned:
+                    critic_warned = True
+                    value, name = critic_value(over[0])
+                    print(f"warning: {run_dir}: step {step}: the critic's {name} {value:.4g} "
+                          f"(seed {over[0]['seed']}) is above the {critic['source']} bound "
+                          f"{critic['bound']:.4g}, which no true return exceeds; training on "
+                          "(later chunks above it are counted in train.jsonl, "
+                          "critic_over_bound, and the summary; docs/fidelity.md)",
+                          file=sys.stderr)
             for f, rows in ((R.EVAL_FILE, evs), (R.EPISODES_FILE, eps), (R.TRAIN_FILE, trs)):
                 with writing(run_dir / f):
                     writers[f].write(rows)
@@ -861,8 +876,8 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
     out, and any problem is recorded in the summary and printed as one warning line. A TD3-family
     run's critic values are checked against the task's return bound
     (`dmps_jax.train.health.critic_health`, ``env`` / ``env_params``: the run's, default the
-    registry's): ``summary["critic_health"]``, one warning line and a line in summary.md when a
-    chunk exceeds it."""
+    registry's): ``summary["critic_health"]``, ``plots/critic_health.png``, and one warning
+    line and a line in summary.md when a chunk exceeds it."""
     run_dir = Path(run_dir)
     notice = R.unchecked_notice(run_dir)
     if notice and (info or {}).get("resumed_from_step") is None:   # a resume said it already
@@ -882,8 +897,10 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
             print(f"warning: {run_dir}: {R.critic_health_text(health)}", file=sys.stderr)
     R.write_json(run_dir / SUMMARY_JSON, summary)
     (run_dir / SUMMARY_MD).write_text(R.summary_markdown(summary))
-    R.plot_learning_curves(evals, run_dir / PLOTS_DIR,
-                           title=f"{config.env} / {config.method} / {config.profile}")
+    title = f"{config.env} / {config.method} / {config.profile}"
+    R.plot_learning_curves(evals, run_dir / PLOTS_DIR, title=title)
+    if health is not None:
+        R.plot_critic_health(trains, health, run_dir / PLOTS_DIR, title=title)
     return summary
 
 

@@ -98,7 +98,9 @@ def critic_health_text(health: Mapping[str, Any]) -> str:
     """One line for a `dmps_jax.train.health.critic_health` record that found chunks above the
     bound."""
     f, m = health["first"], health["largest"]
-    return (f"critic above the task's return bound {health['bound']:.1f} in "
+    what = ("the configured critic_bound" if health.get("source") == "config"
+            else "the task's return bound")
+    return (f"critic above {what} {health['bound']:.1f} in "
             f"{health['chunks_over']} of {health['chunks']} chunk rows, from step {f['step']} "
             f"(seed {f['seed']}, {f['name']} {f['value']:.4g}; largest {m['value']:.4g}): its "
             "values cannot be true returns (docs/fidelity.md)")
