@@ -14,7 +14,9 @@ from one run. From the completed cells it writes to ``--out`` (default ``<first 
   seeds' training and evaluation steps beside it, and Table 2 (return per evaluation episode); each
   entry is the mean +- std (population, over seeds) of the final evaluation (a cell of one seed:
   the value alone), each table headed by the profile, steps, seeds, commits, wall time and
-  machine of its cells. The benchmarks and methods that have a cell are listed (a 2-cell grid's
+  machine of its cells; then the paper's return (each seed's last 10 training episodes), the
+  safety cost per evaluation episode, and the shielded methods' uncertified fallbacks in
+  training (0 whenever the guarantee holds). The benchmarks and methods that have a cell are listed (a 2-cell grid's
   tables have its rows and columns only); a benchmark / method pair among them without a
   completed run says ``missing`` (``incomplete`` with its step when a run folder exists but has
   not finished), never a number.
@@ -299,6 +301,9 @@ def previous_cells(csv_path: str | Path) -> dict:
         seed_row = {k: float(r[k]) for k in _PER_SEED_FLOATS}
         seed_row.update({k: int(float(r[k])) for k in _PER_SEED_INTS})
         seed_row["train_return_last10"] = num("train_return_last10")   # None: not recorded
+        fallbacks = num("train_fallback_uncertified_total")
+        seed_row["train_fallback_uncertified_total"] = (None if fallbacks is None
+                                                        else int(fallbacks))
         # each row's own provenance: a joined cell's seeds may come from several runs
         seed_row.update(commit=r["commit"], machine=r["machine"], run=r["run"],
                         wall_time_s=num("wall_time_s"), env_steps_per_s=num("env_steps_per_s"))
@@ -437,6 +442,17 @@ def _unsafe_total(cell: dict | None) -> dict:
     return st
 
 
+def _fallback_total(cell: dict | None) -> dict:
+    """The uncertified fallbacks of a cell's training, summed over its seeds (``not recorded``
+    when a seed row from an older cells.csv lacks them)."""
+    st = _stat(cell, "train_fallback_uncertified_total", "not recorded")
+    if st["status"] == "ok":
+        vals = [r.get("train_fallback_uncertified_total") for r in cell["per_seed"]]
+        st = ({"status": "not recorded"} if None in vals else
+              {"status": "ok", "total": int(sum(vals)), "seeds": len(vals)})
+    return st
+
+
 def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
     """Long-form rows of Table 1 and Table 2 over the benchmarks x methods that have a cell
     (`benchmarks_of`, `methods_of`; a pair of them without one: ``missing``)."""
@@ -448,6 +464,9 @@ def table_rows(cells: dict) -> tuple[list[dict], list[dict]]:
                        **_stat(c, _table1_metric(m))})
             t1.append({"benchmark": env, "method": m, "metric": "unsafe_steps_total",
                        **_unsafe_total(c)})
+            if _table1_metric(m) == "triggers_per_episode":
+                t1.append({"benchmark": env, "method": m, "metric": "fallback_uncertified_total",
+                           **_fallback_total(c)})
             t2.append({"benchmark": env, "method": m, "metric": "return_mean",
                        **_stat(c, "return_mean")})
             t2.append({"benchmark": env, "method": m, "metric": "cost_per_episode",
@@ -566,6 +585,18 @@ def tables_markdown(cells: dict, profile: str, last: int = 1) -> str:
     for env in benchmarks_of(cells):
         lines.append("| " + " | ".join(
             [env] + [_entry(idx2[(env, m, "cost_per_episode")]) for m in methods]) + " |")
+    shielded = [m for m in methods if _table1_metric(m) == "triggers_per_episode"]
+    if shielded:
+        lines += ["", "## Uncertified fallbacks in training (shielded methods: steps whose "
+                  "fallback the shield could not certify, 0 whenever the guarantee holds; total "
+                  "over seeds; `not recorded`: a cell from a cells.csv written before this "
+                  "column)", "", prov, "",
+                  "| benchmark | " + " | ".join(_label(m) for m in shielded) + " |",
+                  "|" + "---|" * (1 + len(shielded))]
+        for env in benchmarks_of(cells):
+            lines.append("| " + " | ".join(
+                [env] + [_entry(idx1[(env, m, "fallback_uncertified_total")])
+                         for m in shielded]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -585,9 +616,11 @@ CELL_FIELDS = ("benchmark", "method", "seed", "profile", "steps", "seeds", "eval
                "return_mean",
                "return_std", "triggers_per_episode", "unsafe_per_episode", "train_triggers_total",
                "train_unsafe_total", "eval_unsafe_total", "wall_time_s", "env_steps_per_s",
-               "commit", "machine", "run", "num_envs", "env_steps", "train_return_last10")
+               "commit", "machine", "run", "num_envs", "env_steps", "train_return_last10",
+               "train_fallback_uncertified_total")
 #: columns an older ``cells.csv`` may lack
-OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps", "train_return_last10")
+OPTIONAL_CELL_FIELDS = ("eval_episodes", "num_envs", "env_steps", "train_return_last10",
+                        "train_fallback_uncertified_total")
 
 
 def completed_cells(cells: dict):

@@ -75,7 +75,7 @@ def test_grid_tables_and_missing_cells(grid):
     md = (out / "report" / "tables.md").read_text()
     # only what ran is listed: the one benchmark's row, the one method's columns (2 seeds: +-)
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
-    assert len(rows) == 4 and all(ln.startswith("| single-gate-point |") for ln in rows)
+    assert len(rows) == 5 and all(ln.startswith("| single-gate-point |") for ln in rows)
     cols = [c.strip() for c in rows[0].strip("|").split("|")]
     assert len(cols) == 3 and "+-" in cols[1] and cols[2] == "0"
     assert "| benchmark | MPS triggers / ep | MPS unsafe steps (train + eval) |" in md
@@ -85,7 +85,11 @@ def test_grid_tables_and_missing_cells(grid):
     ok = [r for r in t1 if r["status"] == "ok"]
     assert {(r["benchmark"], r["method"], r["metric"]) for r in ok} == {
         ("single-gate-point", "mps", "triggers_per_episode"),
-        ("single-gate-point", "mps", "unsafe_steps_total")}
+        ("single-gate-point", "mps", "unsafe_steps_total"),
+        ("single-gate-point", "mps", "fallback_uncertified_total")}
+    # the shield's uncertified fallbacks: their own section, a total over seeds (0 here)
+    assert next(r for r in ok if r["metric"] == "fallback_uncertified_total")["total"] == "0"
+    assert rows[-1].split("|")[2].strip() == "0" and "## Uncertified fallbacks" in md
     assert all(r["mean"] == "" and r["total"] == "" for r in t1 if r["status"] == "missing")
     assert next(r for r in ok if r["metric"] == "unsafe_steps_total")["total"] == "0"
     assert (out / "report" / "curves" / "single-gate-point.png").stat().st_size > 10_000
@@ -109,7 +113,7 @@ def test_report_lists_only_what_ran_and_one_seed_has_no_spread(grid):
     assert report.benchmarks_of(two) == ("road", "single-gate-point")
     md = report.tables_markdown(two, "quick")
     rows = [ln for ln in md.splitlines() if ln.startswith("| ") and "benchmark" not in ln]
-    assert [ln.split("|")[1].strip() for ln in rows] == ["road", "single-gate-point"] * 4
+    assert [ln.split("|")[1].strip() for ln in rows] == ["road", "single-gate-point"] * 5
     road = [c.strip() for c in rows[0].strip("|").split("|")]
     assert road[2] == road[4] == "missing" and "+-" not in road[1]
     assert float(road[1]) == pytest.approx(c["per_seed"][0]["unsafe_per_episode"], abs=0.01)
@@ -117,6 +121,7 @@ def test_report_lists_only_what_ran_and_one_seed_has_no_spread(grid):
     t1, t2 = report.table_rows(two)
     assert {r["benchmark"] for r in t1 + t2} == {"road", "single-gate-point"}
     assert len(t2) == 2 * 2 * 3   # return, cost, the paper's return
+    assert len(t1) == 2 * 2 * 2 + 2   # per cell: triggers or unsafe, the total; mps: fallbacks
 
 
 def test_rerun_skips_completed_and_estimates(grid, tmp_path, capsys):
@@ -171,12 +176,17 @@ def test_report_adds_cells_of_an_earlier_cells_csv(grid, tmp_path):
     out, _ = grid
     rows = _rows(out / "report" / "cells.csv")
     earlier = tmp_path / "earlier.csv"
-    _write_rows(earlier, [{**r, "benchmark": "road", "return_mean": "7.5"} for r in rows] + rows)
+    # the road rows as written before the uncertified fallbacks were recorded (empty)
+    _write_rows(earlier, [{**r, "benchmark": "road", "return_mean": "7.5",
+                           "train_fallback_uncertified_total": ""} for r in rows] + rows)
     res = report.write_report([out / "single-gate-point_mps"], tmp_path / "rep", [earlier])
     assert res["cells"][("single-gate-point", "mps")]["run_dir"] == out / "single-gate-point_mps"
     t2 = {(r["benchmark"], r["method"], r["metric"]): r for r in _rows(tmp_path / "rep" / "table2.csv")}
     assert t2[("road", "mps", "return_mean")]["status"] == "ok"
     assert float(t2[("road", "mps", "return_mean")]["mean"]) == 7.5
+    t1 = {(r["benchmark"], r["method"], r["metric"]): r for r in _rows(tmp_path / "rep" / "table1.csv")}
+    assert t1[("road", "mps", "fallback_uncertified_total")]["status"] == "not recorded"
+    assert t1[("single-gate-point", "mps", "fallback_uncertified_total")]["total"] == "0"
     assert (t2[("single-gate-point", "mps", "return_mean")]["mean"]
             == _rows(out / "report" / "table2.csv")[
                 [(r["benchmark"], r["method"], r["metric"]) for r in _rows(out / "report" / "table2.csv")]
