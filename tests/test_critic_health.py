@@ -100,6 +100,7 @@ def test_the_runner_flags_warns_once_counts_and_draws(tmp_path, capsys):
     assert len(valued) == 3 and all(row["critic_over_bound"] for row in valued)
     assert all(not row["critic_over_bound"] for row in rows if row not in valued)
     assert err.count("is above the config bound -1000") == 1
+    assert err.count("warning:") == 1               # no second line from the summary
     s = R.read_json(r.run_dir / "summary.json")["critic_health"]
     assert (s["chunks"], s["chunks_over"], s["source"]) == (4, 3, "config")
     assert (r.run_dir / "plots" / "critic_health.png").read_bytes()[:4] == b"\x89PNG"

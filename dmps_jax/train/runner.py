@@ -876,8 +876,8 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
     out, and any problem is recorded in the summary and printed as one warning line. A TD3-family
     run's critic values are checked against the task's return bound
     (`dmps_jax.train.health.critic_health`, ``env`` / ``env_params``: the run's, default the
-    registry's): ``summary["critic_health"]``, ``plots/critic_health.png``, and one warning
-    line and a line in summary.md when a chunk exceeds it."""
+    registry's): ``summary["critic_health"]``, ``plots/critic_health.png``, and a line in
+    summary.md when a chunk exceeds it (the chunk loop warns of the first one)."""
     run_dir = Path(run_dir)
     notice = R.unchecked_notice(run_dir)
     if notice and (info or {}).get("resumed_from_step") is None:   # a resume said it already
@@ -891,10 +891,8 @@ def write_results(run_dir: str | os.PathLike, config, seeds: Sequence[int],
     trains = R.scan_jsonl(run_dir / R.TRAIN_FILE).rows
     summary = R.summarize(evals, trains, seeds, config.eval_episodes, info, problems)
     health = critic_health(config, trains, env, env_params)
-    if health is not None:
+    if health is not None:      # the training loop has warned already: no second line
         summary["critic_health"] = health
-        if health["chunks_over"]:
-            print(f"warning: {run_dir}: {R.critic_health_text(health)}", file=sys.stderr)
     R.write_json(run_dir / SUMMARY_JSON, summary)
     (run_dir / SUMMARY_MD).write_text(R.summary_markdown(summary))
     title = f"{config.env} / {config.method} / {config.profile}"
