@@ -8,7 +8,8 @@ Layout of a results folder (written by `dmps_jax.train.runner.run`)::
     <run>/metrics/episodes.jsonl  one row per finished training episode per seed
     <run>/metrics/train.jsonl  one row per chunk per seed (shield triggers / unsafe steps / losses)
     <run>/summary.json, summary.md   final evaluation per seed, mean +- std over seeds
-    <run>/plots/*.png          learning curves (mean over seeds, min-max band)
+    <run>/plots/*.png          learning curves (mean over seeds, min-max band); TD3-family
+                               runs with a critic bound: critic_health.png
     <run>/checkpoints/<step>/  orbax checkpoints of the full TrainState (never committed)
     <run>/tb/                  TensorBoard logs (``tensorboard=True``)
 
