@@ -76,6 +76,9 @@ class RunParams:
                          choices=PROFILES)
     seed_mode: str = param("map", "how seeds are batched: map (lax.map, CPU) or vmap "
                            "(accelerators)", choices=SEED_MODES)
+    time_observation: bool = param(False, "append the episode's elapsed time (2 steps / "
+                                   "max_steps - 1) to the observation "
+                                   "(dmps_jax.envs.time_observation; not the reference's)")
 
 
 @dataclasses.dataclass(frozen=True)

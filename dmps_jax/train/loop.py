@@ -61,8 +61,9 @@ from dmps_jax.shield.monitor import Monitor, MonitorState
 from dmps_jax.shield.protocol import NUM_REASONS
 from dmps_jax.train.config import TrainConfig
 from dmps_jax.train.evaluate import episode_batch, summarize
-from dmps_jax.train.registry import (make_actor_check, make_learner, make_monitor,
-                                     make_planner, make_shield, make_true_system)
+from dmps_jax.train.registry import (env_with_options, make_actor_check, make_env,
+                                     make_learner, make_monitor, make_planner, make_shield,
+                                     make_true_system)
 
 SEED_AXIS = "seeds"
 _EVAL_FIELDS = ("return_mean", "return_std", "length", "triggers", "unsafe")
@@ -644,17 +645,19 @@ class Trainer:
 
 def make_train(config: TrainConfig, env=None, env_params=None, mesh=None) -> Trainer:
     """A `Trainer` for ``config``, its learner, storage and shield built by
-    `dmps_jax.train.registry`. ``env`` / ``env_params`` override the registry's env (for envs
-    outside the registry, e.g. test probes; ``config.env`` is then only a label). ``mesh``: the
+    `dmps_jax.train.registry`, its env with the config's env options
+    (`registry.env_with_options`: the elapsed time observed). ``env`` / ``env_params`` override
+    the registry's env (for envs outside the registry, e.g. test probes; ``config.env`` is then
+    only a label). ``mesh``: the
     seed mesh (`dmps_jax.train.sharding.seed_mesh`; None: one device)."""
     if not isinstance(config, TrainConfig):
         raise TypeError(f"make_train needs a TrainConfig, got {type(config).__name__}")
     if env is None:
-        from dmps_jax.envs.registry import make
-        env, default_params = make(config.env)
+        env, default_params = make_env(config)
         env_params = default_params if env_params is None else env_params
-    elif env_params is None:
-        env_params = env.default_params()
+    else:
+        env = env_with_options(config, env)
+        env_params = env.default_params() if env_params is None else env_params
     learner, storage = make_learner(config, env)
     return Trainer(config, env, env_params, learner, storage, make_shield(config),
                    make_actor_check(config), mesh=mesh, true_system=make_true_system(config),

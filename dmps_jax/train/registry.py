@@ -6,8 +6,8 @@ and the tables that name them.
 receives both; it never builds a buffer itself). ``SHIELDS[name].build(config, planner, slots)``
 builds a shield of the `dmps_jax.shield.protocol` contract (``planner``: the config's planner
 for a shield registered with ``plans=True``, else None), ``PLANNERS[name](config)`` a planner.
-`make_learner`, `make_shield`, `make_planner` and `make_actor_check` are what the trainer and
-evaluation call.
+`make_env`, `make_learner`, `make_shield`, `make_planner` and `make_actor_check` are what the
+trainer and evaluation call.
 
 A part written outside the package joins with `register_learner`, `register_shield` or
 `register_planner` (also ``dmps_jax.register_*``), typically at the import of the user's module;
@@ -27,6 +27,31 @@ from dmps_jax.agents.buffer import ReplayStorage
 from dmps_jax.agents.noise import ExplorationNoise
 from dmps_jax.agents.td3 import TD3, TD3Learner
 from dmps_jax.shield import protocol
+
+
+def env_with_options(config, env):
+    """``env`` with the config's env options: the elapsed time observed
+    (`dmps_jax.envs.time_observation`) when ``config.time_observation``; ``ValueError`` for an
+    env without an episode time limit (no ``max_steps`` in its default params)."""
+    if not config.time_observation:
+        return env
+    try:
+        params = env.default_params()
+    except NotImplementedError:     # e.g. a `dmps_jax.envs.system.System`: params are yours
+        params = None
+    if not hasattr(params, "max_steps"):
+        raise ValueError(f"time_observation: {type(env).__name__} has no episode time limit "
+                         "(no max_steps in its params)")
+    from dmps_jax.envs.time_observation import with_time_observation
+    return with_time_observation(env)
+
+
+def make_env(config):
+    """``(env, default_params)`` of the registry's benchmark ``config.env`` with the config's
+    env options (`env_with_options`): what the trainer and a run's evaluation use."""
+    from dmps_jax.envs.registry import make
+    env, params = make(config.env)
+    return env_with_options(config, env), params
 
 
 def build_td3(config, env):

@@ -967,13 +967,11 @@ def load_agent(run_dir: str | os.PathLike, seed: int = 0, step: int | None = Non
     sample-time shield. A run that re-calibrated online (``config.recalibrate``) certifies
     with each seed's own box: take the shield from `load_state`'s trainer,
     ``trainer.shield_of(state, index)`` (as `evaluate_agent` does)."""
-    from dmps_jax.envs.registry import make
-
     trainer, state, config, seeds, _ = load_state(run_dir, step)
     if seed not in seeds:
         raise ValueError(f"seed {seed} is not in this run (seeds {seeds})")
     pi_fn, q_fn = trainer.agent_fns(state, seeds.index(seed))
-    env, params = make(config.env)
+    env, params = registry.make_env(config)
     return env, params, pi_fn, q_fn, config
 
 
