@@ -99,7 +99,7 @@ def plot_critic_health(trains: Sequence[Mapping], health: Mapping, out_dir: str 
     its path (None if no row has a critic value)."""
     from matplotlib.figure import Figure
 
-    from dmps_jax.train.health import critic_value
+    from dmps_jax.train.health import bound_name, critic_value
 
     series: dict[int, list[tuple[int, float]]] = {}
     name = ""
@@ -121,8 +121,7 @@ def plot_critic_health(trains: Sequence[Mapping], health: Mapping, out_dir: str 
         over = vals > bound
         if over.any():
             ax.plot(steps[over], vals[over], "x", color=f"C{i % 10}", ms=5)
-    what = "configured critic bound" if health.get("source") == "config" else "return bound"
-    ax.axhline(bound, color="red", ls="--", lw=1.5, label=f"{what} {bound:.1f}")
+    ax.axhline(bound, color="red", ls="--", lw=1.5, label=f"{bound_name(health)} {bound:.1f}")
     allv = np.concatenate([np.array(p, dtype=float)[:, 1] for p in series.values()])
     pos = allv[allv > 0]
     if pos.size and bound > 0 and max(pos.max(), bound) > 100 * max(min(pos.min(), bound),

@@ -69,8 +69,8 @@ def exceedances(rows: Iterable[dict], bound: float | None) -> list[dict]:
     if bound is None:
         return out
     for row in rows:
-        value, name = critic_value(row)
-        if value is not None and value > bound:
+        if over_bound(row, bound):
+            value, name = critic_value(row)
             out.append(dict(step=row.get("step"), seed=row.get("seed"), value=value, name=name))
     return out
 
@@ -93,6 +93,12 @@ def critic_bound(config, env: Any = None, params: Any = None) -> dict | None:
             return None
     bound = return_bound(env, params)
     return None if bound is None else dict(bound=float(bound), source="env")
+
+
+def bound_name(health: dict) -> str:
+    """What a `critic_bound` / `critic_health` record's bound is, for a line or a legend."""
+    return ("the configured critic_bound" if health.get("source") == "config"
+            else "the task's return bound")
 
 
 def over_bound(row: dict, bound: float) -> bool:

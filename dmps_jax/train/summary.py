@@ -6,6 +6,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from dmps_jax.train.health import bound_name
+
 
 #: (key, header, format) of the summary table's columns
 SUMMARY_COLUMNS = (
@@ -98,9 +100,7 @@ def critic_health_text(health: Mapping[str, Any]) -> str:
     """One line for a `dmps_jax.train.health.critic_health` record that found chunks above the
     bound."""
     f, m = health["first"], health["largest"]
-    what = ("the configured critic_bound" if health.get("source") == "config"
-            else "the task's return bound")
-    return (f"critic above {what} {health['bound']:.1f} in "
+    return (f"critic above {bound_name(health)} {health['bound']:.1f} in "
             f"{health['chunks_over']} of {health['chunks']} chunk rows, from step {f['step']} "
             f"(seed {f['seed']}, {f['name']} {f['value']:.4g}; largest {m['value']:.4g}): its "
             "values cannot be true returns (docs/fidelity.md)")
